@@ -215,3 +215,23 @@ def test_frozen_bn_formula_and_state():
     # a state dict carrying num_batches_tracked (ordinary BN) still loads strictly
     bn.load_state_dict(ref.state_dict(), strict=True)
     torch.testing.assert_close(FrozenBatchNorm2d(3)(x[:, :3]), x[:, :3])  # fresh = identity
+
+
+# ------------------------------------------------------------------ output stride 4 (CPU option)
+def test_output_stride_4_keeps_the_keys_and_doubles_the_grid():
+    x = torch.randn(2, 3, 64, 96)
+    s8 = DilatedResNet34(in_channels=3, out_channels=8, width=4)
+    s4 = DilatedResNet34(in_channels=3, out_channels=8, width=4, output_stride=4)
+    assert _shapes(s8) == _shapes(s4)  # no parameters change: checkpoints load into both
+    assert tuple(s8(x).shape) == (2, 8, 8, 12)
+    assert tuple(s4(x).shape) == (2, 8, 16, 24)
+    s4.load_state_dict(s8.state_dict())
+    net = UCNRGBDBackbone(fusion="add", embedding_dim=8, width=4, output_stride=4)
+    out = net(torch.randn(1, 3, 40, 56), torch.randn(1, 3, 40, 56))["res_embed"]
+    assert tuple(out.shape) == (1, 8, 40, 56)
+    assert torch.allclose(out.norm(dim=1), torch.ones(1, 40, 56), atol=1e-5)
+
+
+def test_bad_output_stride_is_refused():
+    with pytest.raises(ValueError, match="output_stride must be 4 or 8, got 16"):
+        ResNet34_8s(embedding_dim=8, width=4, output_stride=16)

@@ -63,13 +63,18 @@ class DilatedResNet34(nn.Module):
         in_channels: input channels (3, or 6 for early RGB-D fusion).
         out_channels: channels of the ``fc`` output (the embedding dimension).
         width: channels of layer1; layers 2-4 use 2x, 4x, 8x (64 = published ResNet-34).
+        output_stride: 8 (published) or 4 (the stem's max-pool dropped: a CPU option for
+            small inputs, where a stride-8 grid gives objects only a cell or two).
     """
 
-    def __init__(self, *, in_channels: int = 3, out_channels: int = 64, width: int = 64):
+    def __init__(self, *, in_channels: int = 3, out_channels: int = 64, width: int = 64, output_stride: int = 8):
         super().__init__()
+        if output_stride not in (4, 8):
+            raise ValueError(f"DilatedResNet34: output_stride must be 4 or 8, got {output_stride!r}")
         self.conv1 = nn.Conv2d(in_channels, width, 7, stride=2, padding=3, bias=False)
         self.bn1 = nn.BatchNorm2d(width)
-        self.maxpool = nn.MaxPool2d(kernel_size=3, stride=2, padding=1)
+        # no parameters either way, so checkpoints load into both
+        self.maxpool = nn.MaxPool2d(kernel_size=3, stride=2, padding=1) if output_stride == 8 else nn.Identity()
         self._in = width
         self.layer1 = self._make_layer(width, 3, stride=1, dilation=1)
         self.layer2 = self._make_layer(2 * width, 4, stride=2, dilation=1)
@@ -106,7 +111,7 @@ class DilatedResNet34(nn.Module):
         return nn.Sequential(*blocks)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x: (B, in_channels, H, W) -> (B, out_channels, ceil(H/8), ceil(W/8)) (about)."""
+        """x: (B, in_channels, H, W) -> (B, out_channels, ~H/s, ~W/s), s = output_stride."""
         x = self.maxpool(F.relu(self.bn1(self.conv1(x)), inplace=True))
         x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
         return self.fc(x)
@@ -121,16 +126,19 @@ class ResNet34_8s(nn.Module):
         in_channels: input channels (3, or 6 for early RGB-D fusion).
         embedding_dim: output channels (64 in the published model).
         width: base width of the trunk (64 = published shape; 16 or 32 for CPU models).
+        output_stride: 8 (published) or 4 (see DilatedResNet34).
     """
 
-    def __init__(self, *, in_channels: int = 3, embedding_dim: int = 64, width: int = 64):
+    def __init__(self, *, in_channels: int = 3, embedding_dim: int = 64, width: int = 64, output_stride: int = 8):
         super().__init__()
         for name, value in (("in_channels", in_channels), ("embedding_dim", embedding_dim), ("width", width)):
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"ResNet34_8s: {name} must be a positive int, got {value!r}")
         self.in_channels = in_channels
         self.embedding_dim = embedding_dim
-        self.resnet34_8s = DilatedResNet34(in_channels=in_channels, out_channels=embedding_dim, width=width)
+        self.resnet34_8s = DilatedResNet34(
+            in_channels=in_channels, out_channels=embedding_dim, width=width, output_stride=output_stride
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (B, in_channels, H, W), any H, W -> (B, embedding_dim, H, W)."""

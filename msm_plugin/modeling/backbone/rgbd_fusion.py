@@ -37,6 +37,7 @@ class UCNRGBDBackbone(nn.Module):
         fusion: one of "add", "cat", "early", "rgb", "depth".
         embedding_dim: channels per branch (64 in the published model).
         width: base width of each ResNet34-8s (64 = published shape).
+        output_stride: stride of the trunks before upsampling: 8 (published) or 4.
         normalize: L2-normalise the fused embedding over channels.
         out_feature: name of the output feature map.
     """
@@ -47,6 +48,7 @@ class UCNRGBDBackbone(nn.Module):
         fusion: str = "add",
         embedding_dim: int = 64,
         width: int = 64,
+        output_stride: int = 8,
         normalize: bool = True,
         out_feature: str = "res_embed",
     ):
@@ -58,9 +60,13 @@ class UCNRGBDBackbone(nn.Module):
         self.normalize = normalize
         self.out_feature = out_feature
         in_channels = 6 if fusion == "early" else 3
-        self.fcn = ResNet34_8s(in_channels=in_channels, embedding_dim=embedding_dim, width=width)
+        self.fcn = ResNet34_8s(
+            in_channels=in_channels, embedding_dim=embedding_dim, width=width, output_stride=output_stride
+        )
         if fusion in ("add", "cat"):
-            self.fcn_depth = ResNet34_8s(in_channels=3, embedding_dim=embedding_dim, width=width)
+            self.fcn_depth = ResNet34_8s(
+                in_channels=3, embedding_dim=embedding_dim, width=width, output_stride=output_stride
+            )
 
     @property
     def out_channels(self) -> int:
