@@ -206,3 +206,20 @@ def test_simple_decoder_keys_and_params_match_published():
     assert _shapes(dec) == ref
     assert sum(p.numel() for p in dec.parameters()) == 147_712
     dec.load_state_dict(fake_state_dict("official_rgbd_first_stage.keys", PREFIX), strict=True)
+
+
+def test_simple_decoder_memory_stride_pools_the_memory_only():
+    torch.manual_seed(0)
+    x = torch.randn(2, 8, 24, 33)
+    full = SimplePixelDecoder(in_channels=8, mask_dim=16)
+    pooled = SimplePixelDecoder(in_channels=8, mask_dim=16, memory_stride=2)
+    pooled.load_state_dict(full.state_dict())  # same parameters
+    mask_full, (mem_full,) = full.forward_features({"res_embed": x})
+    mask_pooled, (mem_pooled,) = pooled.forward_features({"res_embed": x})
+    assert torch.equal(mem_full, x)
+    assert torch.equal(mask_full, mask_pooled) and tuple(mask_pooled.shape) == (2, 16, 24, 33)
+    assert tuple(mem_pooled.shape) == (2, 8, 12, 17)  # rounded up
+    assert torch.allclose(mem_pooled[:, :, 3, 5], x[:, :, 6:8, 10:12].mean(dim=(-2, -1)), atol=1e-6)
+    assert torch.allclose(mem_pooled[:, :, 0, 16], x[:, :, 0:2, 32].mean(dim=-1), atol=1e-6)  # edge: no padding
+    with pytest.raises(ValueError, match="memory_stride must be a positive int, got 0"):
+        SimplePixelDecoder(in_channels=8, mask_dim=16, memory_stride=0)
