@@ -130,6 +130,26 @@ def test_most_confident_mask_wins_and_confidence_is_normalised():
     assert res["confidence"][2, 0] == 1.0  # mask 2 peaks at 2.0 on its own pixels
 
 
+@pytest.mark.parametrize("threshold,kept", [(0.0, 3), (0.3, 3), (0.5, 2), (1.0, 2)])
+def test_overlap_threshold_drops_masks_mostly_covered_by_more_confident_ones(threshold, kept):
+    model = tiny_model(score_threshold=0.0, topk=3, overlap_threshold=threshold).eval()
+    logits = torch.tensor([[-9.0, 5.0, -9.0], [-9.0, 3.0, 0.0], [-9.0, 1.0, 0.0], [-9.0, -9.0, 9.0]])
+    mask_logits = torch.full((4, 4, 8), -5.0)
+    mask_logits[0, :, :4] = 4.0  # most confident: the left half (16 pixels)
+    mask_logits[1, :, 5:] = 3.0  # the right 3 columns (12 pixels), on its own
+    mask_logits[2, :, 2:5] = 2.0  # 12 pixels, 8 under mask 0: a third of it is free
+    res = model.postprocess(logits, mask_logits, (4, 8), (4, 8), (4, 8))
+    assert res["instances"]["masks"].shape[0] == kept
+    ids = set(res["label_map"].unique().tolist()) - {0}
+    assert ids == set(range(1, kept + 1))  # 1..N, contiguous
+    lm = res["label_map"]
+    assert torch.all(lm[:, :4] == 1) and torch.all(lm[:, 5:] == 2)
+    assert torch.all(lm[:, 4] == (3 if kept == 3 else 0))  # the dropped mask's free column
+    assert torch.all((res["confidence"] > 0) == (lm > 0))
+    with pytest.raises(ValueError, match="overlap_threshold must be in"):
+        tiny_model(overlap_threshold=1.5)
+
+
 def test_score_threshold_filters_instances():
     model = tiny_model(score_threshold=1.0).eval()
     with torch.no_grad():
@@ -203,3 +223,34 @@ def test_cuda_training_step_and_inference_under_autocast():
         (res,) = model([frame(45, 61)])
     assert res["label_map"].shape == (45, 61) and res["label_map"].is_cuda
     assert res["confidence"].max() <= 1
+
+
+def test_a_pooled_memory_trains_and_predicts_at_full_resolution():
+    model = tiny_model()
+    model.sem_seg_head.pixel_decoder.memory_stride = 2
+    model.train()
+    losses = model([synthetic_scene(0), synthetic_scene(1)])
+    sum(losses.values()).backward()
+    assert model.sem_seg_head.predictor.query_feat.weight.grad.abs().sum() > 0
+    model.eval()
+    with torch.no_grad():
+        out = model([frame(32, 32)])[0]
+    assert tuple(out["label_map"].shape) == (32, 32)
+
+
+def test_a_frozen_backbone_gets_no_gradients_and_keeps_its_statistics():
+    model = tiny_model(freeze_backbone=True).train()
+    assert not model.backbone.training and model.sem_seg_head.training
+    bn = model.backbone.fcn.resnet34_8s.bn1
+    before = bn.running_mean.clone()
+    losses = model([synthetic_scene(0), synthetic_scene(1)])
+    sum(losses.values()).backward()
+    assert torch.equal(bn.running_mean, before)
+    assert all(p.grad is None and not p.requires_grad for p in model.backbone.parameters())
+    assert model.sem_seg_head.predictor.query_feat.weight.grad.abs().sum() > 0
+    # the optimizer's parameter groups leave the frozen backbone out
+    from msm_plugin.solver import get_default_optimizer_params
+
+    params = {id(p) for g in get_default_optimizer_params(model) for p in g["params"]}
+    assert not params & {id(p) for p in model.backbone.parameters()}
+    assert params

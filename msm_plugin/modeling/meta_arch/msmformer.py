@@ -32,7 +32,8 @@ class MSMFormer(nn.Module):
     Post-processing (the authors' instance inference): softmax over the 3 logits; top-K
     of the flattened (query, class in {0 background, 1 object}) probabilities; mask =
     logit > 0; score = class probability x mean sigmoid inside the mask; keep score >
-    ``score_threshold``. Confidence: per kept mask, ReLU(mask logit) divided by its
+    ``score_threshold``; optionally drop masks mostly covered by more confident ones
+    (``overlap_threshold``). Confidence: per kept mask, ReLU(mask logit) divided by its
     maximum inside the mask, read from the mask that owns each pixel; 0 elsewhere.
 
     Args:
@@ -45,10 +46,16 @@ class MSMFormer(nn.Module):
         pixel_std: per-channel std in 0..255 units.
         size_divisibility: pad H and W up to a multiple of it.
         score_threshold: keep instances whose score exceeds it.
+        overlap_threshold: then, in score order, drop a mask whose pixels not already
+            taken by more confident kept masks are under this fraction of its area
+            (Mask2Former's panoptic rule; 0 = keep all, as published).
         topk: candidates taken from the flattened (query, class) probabilities.
         num_queries: the decoder's query count (checked against its output).
         channels_last: feed the backbone channels_last (NHWC) tensors: faster convolutions
             (oneDNN on CPU, tensor cores on CUDA); outputs equal up to float rounding.
+        freeze_backbone: train the decoder only (after UCN pre-training): the backbone's
+            parameters get no gradients, it runs without autograd, and its BatchNorm stays
+            in eval mode (the pre-trained running statistics are kept).
     """
 
     def __init__(
@@ -63,9 +70,11 @@ class MSMFormer(nn.Module):
         pixel_std: Sequence[float] = (255.0, 255.0, 255.0),
         size_divisibility: int = 32,
         score_threshold: float = 0.7,
+        overlap_threshold: float = 0.0,
         topk: int = 20,
         num_queries: int = 100,
         channels_last: bool = False,
+        freeze_backbone: bool = False,
     ):
         super().__init__()
         if input_format not in INPUT_FORMATS:
@@ -78,9 +87,15 @@ class MSMFormer(nn.Module):
         self.input_format = input_format
         self.size_divisibility = size_divisibility
         self.score_threshold = score_threshold
+        if not 0.0 <= overlap_threshold <= 1.0:
+            raise ValueError(f"MSMFormer: overlap_threshold must be in [0, 1], got {overlap_threshold!r}")
+        self.overlap_threshold = overlap_threshold
         self.topk = topk
         self.num_queries = num_queries
         self.channels_last = channels_last
+        self.freeze_backbone = freeze_backbone
+        if freeze_backbone:
+            self.backbone.requires_grad_(False)
         # not saved in checkpoints (the published ones have no such keys)
         self.register_buffer("pixel_mean", torch.tensor(pixel_mean, dtype=torch.float32).view(3, 1, 1), False)
         self.register_buffer("pixel_std", torch.tensor(pixel_std, dtype=torch.float32).view(3, 1, 1), False)
@@ -88,6 +103,12 @@ class MSMFormer(nn.Module):
     @property
     def device(self) -> torch.device:
         return self.pixel_mean.device
+
+    def train(self, mode: bool = True) -> "MSMFormer":
+        super().train(mode)
+        if self.freeze_backbone:
+            self.backbone.eval()
+        return self
 
     # ---------------------------------------------------------------- preprocessing
     def _check_inputs(self, batched_inputs: List[dict]) -> None:
@@ -158,7 +179,8 @@ class MSMFormer(nn.Module):
         if self.channels_last:
             images = images.contiguous(memory_format=torch.channels_last)
             xyz = None if xyz is None else xyz.contiguous(memory_format=torch.channels_last)
-        features = self.backbone(images, xyz) if xyz is not None else self.backbone(images)
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze_backbone):
+            features = self.backbone(images, xyz) if xyz is not None else self.backbone(images)
         return self.sem_seg_head(features)
 
     def forward(self, batched_inputs: List[dict]):
@@ -242,6 +264,19 @@ class MSMFormer(nn.Module):
         # stable descending order (ties broken by top-K rank): deterministic
         order = torch.sort(scores, descending=True, stable=True)[1]
         scores, masks, m = scores[order], masks[order], m[order]
+        if self.overlap_threshold > 0 and masks.shape[0] > 0:
+            # Mask2Former's overlap rule: drop a mask that more confident kept masks mostly
+            # cover (duplicates, fragments), so the next ones may claim its pixels
+            taken = torch.zeros_like(masks[0])
+            kept = []
+            for j in range(masks.shape[0]):
+                area = masks[j].sum()
+                visible = (masks[j] & ~taken).sum()
+                if area > 0 and visible >= self.overlap_threshold * area:
+                    kept.append(j)
+                    taken |= masks[j]
+            kept = torch.tensor(kept, dtype=torch.long, device=masks.device)
+            scores, masks, m = scores[kept], masks[kept], m[kept]
 
         h, w = out_size
         label_map = torch.zeros((h, w), dtype=torch.int64, device=m.device)
