@@ -1,6 +1,7 @@
 """The main job (configs/synthetic): configs instantiate; a few-iteration run with tiny
 overrides writes a checkpoint, the metrics JSON and overlay PNGs; the cached synthetic sets
 are generated once, atomically, and keyed by their parameters."""
+import importlib.util
 import json
 import os
 import subprocess
@@ -42,8 +43,13 @@ def test_synthetic_configs_instantiate_with_the_same_budget(name, arch, decoder)
     assert type(model).__name__ == arch
     if decoder:
         assert type(model.sem_seg_head.predictor).__name__ == decoder
-    for key in ("max_iter", "seed"):
-        assert cfg.train[key] == main.train[key]
+    assert cfg.train.seed == main.train.seed
+    if arch == "UCN":  # UCN alone gets the iterations of both stages of the main job
+        assert cfg.train.pretrain is None
+        assert cfg.train.max_iter == main.train.pretrain.max_iter + main.train.max_iter
+    else:  # the same stage 1 (UCN pre-training) and stage 2
+        assert cfg.train.pretrain == main.train.pretrain and cfg.train.max_iter == main.train.max_iter
+        assert os.path.isfile(cfg.train.pretrain.config_file)
     assert cfg.dataloader.train.total_batch_size == main.dataloader.train.total_batch_size
     assert cfg.dataloader.train.dataset == main.dataloader.train.dataset
     assert cfg.optimizer.lr == main.optimizer.lr
@@ -54,10 +60,19 @@ def test_the_main_job_writes_checkpoint_metrics_and_overlays(tmp_path):
     env = dict(os.environ, MSM_DATASETS=str(tmp_path / "datasets"), OMP_NUM_THREADS="2")
     out = tmp_path / "out"
     cmd = [sys.executable, str(ROOT / "tools" / "train_net.py"), "--config-file", str(CONFIGS / "msmformer_rgbd.py"),
-           f"train.output_dir={out}", "train.max_iter=2", "train.device=cpu", *TINY_MODEL, *TINY_DATA]
+           f"train.output_dir={out}", "train.max_iter=2", "train.pretrain.max_iter=3", "train.device=cpu",
+           *TINY_MODEL, *TINY_DATA]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (out / "model_final.pth").is_file()
+    # stage 1, UCN embedding pre-training, ran first with stage 2's (tiny) backbone and data
+    stage1 = torch.load(out / "pretrain" / "model_final.pth", weights_only=True)
+    assert stage1["iteration"] == 2  # 3 iterations: 0..2
+    stage2 = torch.load(out / "model_final.pth", weights_only=True)["model"]
+    assert stage1["model"].keys() <= stage2.keys()
+    assert stage1["model"]["backbone.fcn.resnet34_8s.conv1.weight"].shape[0] == 4  # width=4
+    log = (out / "log.txt").read_text()
+    assert "Stage 1 done: stage 2 starts from" in log
     metrics = json.loads((out / "synthetic_test_uois_metrics.json").read_text())
     assert {"overlap_f", "boundary_f", "percent_75"} <= set(metrics["uois"])
     assert metrics["uois"]["n_images"] == 5
@@ -68,6 +83,34 @@ def test_the_main_job_writes_checkpoint_metrics_and_overlays(tmp_path):
     # the sets were cached under $MSM_DATASETS/synthetic_tabletop/
     cached = sorted(p.name for p in (tmp_path / "datasets" / "synthetic_tabletop").iterdir())
     assert len(cached) == 2 and cached[0].startswith("test_") and cached[1].startswith("train_")
+
+
+def _train_net():
+    spec = importlib.util.spec_from_file_location("main_job_train_net", ROOT / "tools" / "train_net.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_stage_1_is_not_trained_again_and_must_fit_stage_2(tmp_path):
+    train_net = _train_net()
+    cfg = LazyConfig.apply_overrides(LazyConfig.load(str(CONFIGS / "msmformer_rgbd.py")),
+                                     [f"train.output_dir={tmp_path}", *TINY_MODEL])
+    model = instantiate(cfg.model)
+    final = tmp_path / "pretrain" / "model_final.pth"
+    final.parent.mkdir()
+    # a stage-1 checkpoint of another backbone width is there already: reused, then refused
+    other = LazyConfig.apply_overrides(LazyConfig.load(str(CONFIGS / "ucn_rgbd.py")), [*TINY_MODEL[:1], "model.backbone.width=8"])
+    torch.save({"model": instantiate(other.model).state_dict()}, final)
+    assert train_net.do_pretrain(cfg) == str(final)
+    with pytest.raises(ValueError, match="does not fit stage 2's backbone: missing \\[\\], wrong shape \\['backbone.fcn"):
+        train_net._check_backbone_fits(str(final), model)
+    torch.save({"model": {k: v for k, v in model.state_dict().items() if k.startswith("backbone.")}}, final)
+    train_net._check_backbone_fits(str(final), model)  # fits
+    cfg.train.pretrain.config_file = str(CONFIGS / "msmformer_rgbd.py")  # has a pretrain of its own
+    final.unlink()
+    with pytest.raises(ValueError, match="has a train.pretrain of its own"):
+        train_net.do_pretrain(cfg)
 
 
 def test_cache_is_keyed_by_parameters_and_reused(tmp_path, monkeypatch):

@@ -2,25 +2,30 @@
 
     python tools/train_net.py --config-file configs/synthetic/msmformer_rgbd.py
 
-One stage (no UCN pre-training): the backbone and the MS decoder are trained together from
-random weights. The training and the held-out test sets are generated on first use and
-cached under $MSM_DATASETS/synthetic_tabletop/ (msm_plugin.data.datasets.synthetic_cached).
-Training ends with the UOIS evaluation on the test set; the output folder gets
-model_final.pth, synthetic_test_uois_metrics.json and overlays/*.png.
-Measured on the 2-core CPU, otherwise idle: 10 min 19 s in all from an empty cache; held-out
-test set overlap F 59.4, boundary F 25.3, %75 37.8 (docs/RESULTS.md).
+Two stages in one command, as the paper trains it: stage 1 pre-trains the RGB-D embedding
+backbone with UCN's metric-learning loss (configs/synthetic/ucn_rgbd.py, 1,000 iterations,
+into <output_dir>/pretrain); stage 2 trains the whole MSMFormer (backbone fine-tuned at the
+full learning rate, MS decoder from random weights) from it for 750 iterations. The training
+and the held-out test sets are generated on first use and cached under
+$MSM_DATASETS/synthetic_tabletop/ (msm_plugin.data.datasets.synthetic_cached). Training ends
+with the UOIS evaluation on the test set; the output folder gets model_final.pth,
+synthetic_test_uois_metrics.json and overlays/*.png. Measured numbers: docs/RESULTS.md.
 
 CPU-sized model and budget (in brackets: the published model, configs/tabletop/msmformer_rgbd.py):
-  input 96 x 128 (480 x 640), UCN ResNet34-8s width 16 (64), embedding 32 (64), decoder
-  hidden 64 (256), 4 heads (8), FFN 128 (2048), 20 queries (100), 3 layers (6), mask
-  features 64 (256), 1024 sampled points (12544), batch 4 (4), 1200 iterations (71,000),
-  AdamW lr 1e-3 (1e-4) with a cosine decay, no 0.1x backbone lr (trained from scratch),
-  gradient clipping at 1.0 (0.01), no augmentation, score threshold 0.5 (0.7); 400 training scenes x 5 views, 20 test
+  input 96 x 128 (480 x 640), UCN ResNet34-8s width 16 (64) at output stride 4 (8),
+  embedding 32 (64), decoder hidden 64 (256), 4 heads (8), FFN 128 (2048), 20 queries
+  (100), 3 layers (6), cross-attention memory pooled 2x (full resolution), mask features 64
+  (256), 1024 sampled points (12544), batch 4 (4), 1,000 UCN + 750 MSMFormer iterations
+  (UCN: 200,000 at batch 16; MSMFormer: 71,000), AdamW lr 1e-3 (1e-4) with a cosine decay in
+  both stages, no 0.1x backbone lr, gradient clipping at 1.0 (0.01), no augmentation, score
+  threshold 0.5 (0.7), overlap threshold 0.5 (none); 400 training scenes x 5 views, 20 test
   scenes x 5 views (another seed); the camera's focal length x2 (a centre crop of a 192 x 256
   view: at 96 x 128 with the Tabletop field of view most objects would be under 10 pixels).
 The same command on a GPU with the full model: add the overrides of _FULL_MODEL_OVERRIDES
 below, or train configs/tabletop/msmformer_rgbd.py on the real Tabletop Object Dataset.
 """
+import os
+
 from fvcore.common.param_scheduler import CosineParamScheduler
 
 from msm_plugin.config import LazyCall as L
@@ -32,6 +37,7 @@ HEIGHT, WIDTH = 96, 128
 TRAIN_SCENES, TEST_SCENES = 400, 20  # x 5 views each
 FOCAL_SCALE = 2.0  # the Tabletop focal length x2: a centre crop of a 192 x 256 view
 WIDTH_BACKBONE, EMBED, HIDDEN, QUERIES, LAYERS, POINTS = 16, 32, 64, 20, 3, 1024
+PRETRAIN_ITERS, ITERS = 1000, 750  # stage 1 (UCN embedding), stage 2 (the whole MSMFormer)
 
 # What brings back the published model (on a GPU; `--num-gpus N` as usual):
 _FULL_MODEL_OVERRIDES = [
@@ -47,11 +53,22 @@ _FULL_MODEL_OVERRIDES = [
     "dataloader.test.synthetic_test.dataset.height=480", "dataloader.test.synthetic_test.dataset.width=640",
     "dataloader.train.dataset.focal_scale=1.0", "dataloader.test.synthetic_test.dataset.focal_scale=1.0",
     "dataloader.train.dataset.num_scenes=40000", "train.max_iter=71000",
+    "model.backbone.output_stride=8", "model.pixel_decoder.memory_stride=1",
+    "model.score_threshold=0.7", "model.overlap_threshold=0.0",
+    # UCN's published recipe for stage 1: Adam at 1e-5, batch 16, 16 epochs
+    "train.pretrain.max_iter=200000", "train.pretrain.overrides=[optimizer.lr=1e-5,dataloader.train.total_batch_size=16]",
 ]
 
 model.backbone.width = WIDTH_BACKBONE
 model.backbone.embedding_dim = EMBED
+# Stride 4 (the stem's max-pool dropped) instead of 8: at 96 x 128 a stride-8 grid gives a
+# median object (300 pixels) 2 x 2 cells. Overlap / boundary F at 600 iterations: 57.4 / 29.9
+# vs 53.7 / 20.8; 1.5x the time per iteration.
+model.backbone.output_stride = 4
 model.pixel_decoder.in_channels = EMBED
+# cross-attention reads the embedding average-pooled 2x (masks stay at 96 x 128): 1.5x
+# faster per iteration at stride 4, overlap F 55.3 vs 57.4 at 600 iterations
+model.pixel_decoder.memory_stride = 2
 model.pixel_decoder.mask_dim = HIDDEN
 model.transformer_decoder.in_channels = EMBED
 model.transformer_decoder.hidden_dim = HIDDEN
@@ -65,6 +82,10 @@ model.topk = QUERIES
 # 0.7 in the paper: this small, briefly trained model scores its masks lower (overlap F on the
 # test set at 400 iterations: 27.7 at 0.7, 46.9 at 0.5, 46.6 at 0.3)
 model.score_threshold = 0.5
+# Drop masks that more confident ones mostly cover (fragments, duplicates; Mask2Former's
+# rule). Chosen on a validation set (seed 2000, not the test set) with a 1,200 + 900
+# iteration checkpoint: overlap / boundary F 73.1 / 44.3 without, 74.9 / 52.7 at 0.5.
+model.overlap_threshold = 0.5
 model.criterion.num_points = POINTS
 model.criterion.matcher.num_points = POINTS
 
@@ -89,13 +110,23 @@ dataloader.evaluator = L("msm_plugin.registry.build_evaluator")(
     overlay_dir="${train.output_dir}/overlays", num_overlays=8,
 )
 
-optimizer.lr = 1e-3  # 6e-4: overlap F 56.1 at 1,200 iterations; 1e-3: 59.4
+optimizer.lr = 1e-3  # one stage, 1,200 iterations: 6e-4 gave overlap F 56.1, 1e-3 59.4, 2e-3 58.7
 optimizer.params.backbone_multiplier = 1.0
 lr_multiplier.scheduler = L(CosineParamScheduler)(start_value=1.0, end_value=0.02)
 lr_multiplier.warmup_length = 0.02
 
 train.output_dir = "./output/synthetic_msmformer_rgbd"
-train.max_iter = 1200
+train.max_iter = ITERS
+# Stage 1, run first by tools/train_net.py into <output_dir>/pretrain (skipped when its
+# model_final.pth exists; --resume resumes it): UCN's metric-learning loss trains the
+# embedding backbone alone, then stage 2 trains the whole model from it. With the same
+# backbone and data (train_net.py hands stage 2's model.backbone and dataloader.train over).
+train.pretrain = dict(
+    config_file=os.path.join(os.path.dirname(__file__), "ucn_rgbd.py"),
+    max_iter=PRETRAIN_ITERS,
+    overrides=[],
+    output_dir="",  # "": <train.output_dir>/pretrain
+)
 train.amp = dict(enabled=False)
 train.clip_grad = dict(enabled=True, max_norm=1.0)
 train.checkpointer = dict(period=100, max_to_keep=1)

@@ -1,9 +1,9 @@
 model:
   _target_: msm_plugin.modeling.meta_arch.msmformer.MSMFormer
   backbone: {_target_: msm_plugin.registry.build_backbone, name: UCNRGBDBackbone, fusion: add, embedding_dim: 32,
-    width: 16, out_feature: res_embed}
+    width: 16, out_feature: res_embed, output_stride: 4}
   pixel_decoder: {_target_: msm_plugin.registry.build_pixel_decoder, name: SimplePixelDecoder, in_feature: res_embed,
-    in_channels: 32, mask_dim: 64}
+    in_channels: 32, mask_dim: 64, memory_stride: 2}
   transformer_decoder: {_target_: msm_plugin.registry.build_transformer_decoder, name: MSDecoder, in_channels: 32,
     num_classes: 2, hidden_dim: 64, num_queries: 20, nheads: 4, dim_feedforward: 128, num_layers: 3, mask_dim: 64,
     num_feature_levels: 1, attention_impl: sdpa}
@@ -26,5 +26,6 @@ model:
   score_threshold: 0.5
   topk: 20
   num_queries: 20
+  overlap_threshold: 0.5
 demo:
   input_size: [96, 128]
