@@ -4,12 +4,16 @@
     python bench/bench_train.py                               # synthetic config, 2 warm-up + 5 timed
     python bench/bench_train.py --config configs/tabletop/msmformer_rgbd.py --size 120x160 --batch 1
     python bench/bench_train.py --impls sdpa,chunked,reference --json train.json
+    python bench/bench_train.py --impls sdpa --variants "model.backbone.output_stride=8 model.pixel_decoder.memory_stride=1;"
 
 One training step = forward, losses, backward, optimizer step (the config's optimizer and
 gradient clipping if enabled), as tools/train_net.py runs it. Batches are random RGB-D
 scenes (box-shaped objects on a plane) at the config's training resolution, built once, so
 the loader is not timed; ``--data config`` times the config's own loader too. Each
 implementation runs in a fresh subprocess (peak RSS / CUDA max allocated do not mix).
+``--variants "A;B;..."`` times each set of extra overrides (space-separated key=value; an
+empty set is the config as it is) with each implementation, and gives the ratios against
+the first variant instead of against the reference implementation.
 """
 import argparse
 import json
@@ -123,6 +127,8 @@ def main(argv: Optional[List[str]] = None) -> None:
     p.add_argument("--size", type=_parse_size, default=None, help="HxW of the random batches (default: the config's)")
     p.add_argument("--data", choices=("random", "config"), default="random")
     p.add_argument("--json", default=None)
+    p.add_argument("--variants", default=None,
+                   help="';'-separated sets of extra overrides to compare (ratios vs the first set)")
     p.add_argument("overrides", nargs="*", help="config overrides, key=value")
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -137,32 +143,43 @@ def main(argv: Optional[List[str]] = None) -> None:
             args.size = [120, 160]  # the published model at a CPU-sized input
     if not (ROOT / config).is_file() and not Path(config).is_file():
         p.error(f"--config: no such file {config!r}")
+    variants = [v.split() for v in args.variants.split(";")] if args.variants is not None else [[]]
     results = []
-    for impl in [i for i in args.impls.split(",") if i]:
-        spec = dict(config=config, overrides=overrides, impl=impl, device=args.device, threads=args.threads,
-                    warmup=args.warmup, iters=args.iters, batch=args.batch, size=args.size, data=args.data)
-        print(f"training {config} with attention_impl={impl} ...", file=sys.stderr, flush=True)
-        env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads))
-        proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--child", json.dumps(spec)],
-                              capture_output=True, text=True, env=env, cwd=str(ROOT))
-        line = next((ln for ln in proc.stdout.splitlines()[::-1] if ln.startswith("RESULT ")), None)
-        results.append(json.loads(line[7:]) if line else dict(spec, error=(proc.stderr or proc.stdout)[-2000:]))
+    for k, extra in enumerate(variants):
+        for impl in [i for i in args.impls.split(",") if i]:
+            spec = dict(config=config, overrides=overrides + extra, impl=impl, device=args.device, threads=args.threads,
+                        warmup=args.warmup, iters=args.iters, batch=args.batch, size=args.size, data=args.data,
+                        variant=k, variant_overrides=" ".join(extra) or "(as configured)")
+            print(f"training {config} {' '.join(extra)} with attention_impl={impl} ...", file=sys.stderr, flush=True)
+            env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads))
+            proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--child", json.dumps(spec)],
+                                  capture_output=True, text=True, env=env, cwd=str(ROOT))
+            line = next((ln for ln in proc.stdout.splitlines()[::-1] if ln.startswith("RESULT ")), None)
+            results.append(json.loads(line[7:]) if line else dict(spec, error=(proc.stderr or proc.stdout)[-2000:]))
 
-    ref = next((r for r in results if r["impl"] == "reference" and "error" not in r), None)
-    print(f"{'impl':<10} {'batch':>5} {'size':<9} {'s/iter':>7} {'iter/s':>7} {'img/s':>6} {'peak MB':>8} {'speedup':>7} {'mem x':>6}")
+    def baseline(r):
+        """The row ``r`` is compared with: the first variant (same impl), or the reference impl."""
+        if len(variants) > 1:
+            return next((b for b in results if b["variant"] == 0 and b["impl"] == r["impl"] and "error" not in b), None)
+        return next((b for b in results if b["impl"] == "reference" and "error" not in b), None)
+
+    vs = "1st variant" if len(variants) > 1 else "reference"
+    print(f"{'impl':<10} {'batch':>5} {'size':<9} {'s/iter':>7} {'iter/s':>7} {'img/s':>6} {'peak MB':>8} {'speedup':>7} {'mem x':>6}"
+          f"  (ratios vs the {vs})")
     for r in results:
         if "error" in r:
             print(f"{r['impl']:<10} ERROR: {r['error'].splitlines()[-1] if r['error'] else '?'}")
             continue
         peak_key = "cuda_max_allocated_mb" if "cuda_max_allocated_mb" in r else "peak_rss_mb"
+        ref = baseline(r)
         if ref is not None:
-            r["speedup_vs_reference"] = ref["median_iter_s"] / r["median_iter_s"]
-            r["memory_ratio_vs_reference"] = ref[peak_key] / r[peak_key]
+            r["speedup_vs_baseline"] = ref["median_iter_s"] / r["median_iter_s"]
+            r["memory_ratio_vs_baseline"] = ref[peak_key] / r[peak_key]
         size = "x".join(map(str, r["size"])) if r["size"] else "config"
-        sp, mem = r.get("speedup_vs_reference"), r.get("memory_ratio_vs_reference")
+        sp, mem = r.get("speedup_vs_baseline"), r.get("memory_ratio_vs_baseline")
         print(f"{r['impl']:<10} {r['batch']:>5} {size:<9} {r['median_iter_s']:>7.2f} {r['iters_per_s']:>7.3f} "
               f"{r['images_per_s']:>6.2f} {r[peak_key]:>8.0f} {'' if sp is None else f'{sp:.2f}x':>7} "
-              f"{'' if mem is None else f'{mem:.2f}x':>6}")
+              f"{'' if mem is None else f'{mem:.2f}x':>6}" + (f"  {r['variant_overrides']}" if len(variants) > 1 else ""))
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"config": config, "threads": args.threads, "results": results}, f, indent=2)

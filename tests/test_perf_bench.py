@@ -45,3 +45,25 @@ def test_bench_inference_options_run_on_cpu(tmp_path):
 def test_bench_rejects_bad_arguments():
     with pytest.raises(SystemExit):
         _bench().main(["--models", "nope"])
+
+
+def test_bench_train_compares_override_variants(tmp_path, capsys):
+    spec = importlib.util.spec_from_file_location("bench_train", ROOT / "bench" / "bench_train.py")
+    bench_train = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench_train)
+    out = tmp_path / "train.json"
+    tiny = ["model.backbone.width=4", "model.backbone.embedding_dim=8", "model.pixel_decoder.in_channels=8",
+            "model.pixel_decoder.mask_dim=16", "model.transformer_decoder.in_channels=8",
+            "model.transformer_decoder.hidden_dim=16", "model.transformer_decoder.mask_dim=16",
+            "model.transformer_decoder.nheads=2", "model.transformer_decoder.dim_feedforward=16",
+            "model.criterion.num_points=64", "model.criterion.matcher.num_points=64"]
+    bench_train.main(["--impls", "sdpa", "--warmup", "0", "--iters", "1", "--threads", "1", "--batch", "1",
+                      "--size", "32x48", "--json", str(out), "--variants", ";model.pixel_decoder.memory_stride=2",
+                      *tiny])
+    results = json.loads(out.read_text())["results"]
+    assert [r["variant_overrides"] for r in results] == ["(as configured)", "model.pixel_decoder.memory_stride=2"]
+    for r in results:
+        assert "error" not in r, r.get("error")
+        assert r["median_iter_s"] > 0 and r["speedup_vs_baseline"] > 0
+    assert results[0]["speedup_vs_baseline"] == 1.0
+    assert "ratios vs the 1st variant" in capsys.readouterr().out
