@@ -3,19 +3,19 @@
     python tools/train_net.py --config-file configs/synthetic/msmformer_rgbd.py
 
 Two stages in one command, as the paper trains it: stage 1 pre-trains the RGB-D embedding
-backbone with UCN's metric-learning loss (configs/synthetic/ucn_rgbd.py, 1,000 iterations,
+backbone with UCN's metric-learning loss (configs/synthetic/ucn_rgbd.py, 1,600 iterations,
 into <output_dir>/pretrain); stage 2 trains the whole MSMFormer (backbone fine-tuned at the
-full learning rate, MS decoder from random weights) from it for 750 iterations. The training
+full learning rate, MS decoder from random weights) from it for 1,200 iterations. The training
 and the held-out test sets are generated on first use and cached under
 $MSM_DATASETS/synthetic_tabletop/ (msm_plugin.data.datasets.synthetic_cached). Training ends
 with the UOIS evaluation on the test set; the output folder gets model_final.pth,
 synthetic_test_uois_metrics.json and overlays/*.png. Measured numbers: docs/RESULTS.md.
 
 CPU-sized model and budget (in brackets: the published model, configs/tabletop/msmformer_rgbd.py):
-  input 96 x 128 (480 x 640), UCN ResNet34-8s width 16 (64) at output stride 4 (8),
-  embedding 32 (64), decoder hidden 64 (256), 4 heads (8), FFN 128 (2048), 20 queries
+  input 96 x 128 (480 x 640), one UCN ResNet34-8s on RGB + XYZ, "early" fusion (two
+  networks summed, "add"), width 16 (64) at output stride 4 (8), embedding 32 (64), decoder hidden 64 (256), 4 heads (8), FFN 128 (2048), 20 queries
   (100), 3 layers (6), cross-attention memory pooled 2x (full resolution), mask features 64
-  (256), 1024 sampled points (12544), batch 4 (4), 1,000 UCN + 750 MSMFormer iterations
+  (256), 1024 sampled points (12544), batch 4 (4), 1,600 UCN + 1,200 MSMFormer iterations
   (UCN: 200,000 at batch 16; MSMFormer: 71,000), AdamW lr 1e-3 (1e-4) with a cosine decay in
   both stages, no 0.1x backbone lr, gradient clipping at 1.0 (0.01), no augmentation, score
   threshold 0.5 (0.7), overlap threshold 0.5 (none); 400 training scenes x 5 views, 20 test
@@ -37,7 +37,7 @@ HEIGHT, WIDTH = 96, 128
 TRAIN_SCENES, TEST_SCENES = 400, 20  # x 5 views each
 FOCAL_SCALE = 2.0  # the Tabletop focal length x2: a centre crop of a 192 x 256 view
 WIDTH_BACKBONE, EMBED, HIDDEN, QUERIES, LAYERS, POINTS = 16, 32, 64, 20, 3, 1024
-PRETRAIN_ITERS, ITERS = 1000, 750  # stage 1 (UCN embedding), stage 2 (the whole MSMFormer)
+PRETRAIN_ITERS, ITERS = 1600, 1200  # stage 1 (UCN embedding), stage 2 (the whole MSMFormer)
 
 # What brings back the published model (on a GPU; `--num-gpus N` as usual):
 _FULL_MODEL_OVERRIDES = [
@@ -53,7 +53,7 @@ _FULL_MODEL_OVERRIDES = [
     "dataloader.test.synthetic_test.dataset.height=480", "dataloader.test.synthetic_test.dataset.width=640",
     "dataloader.train.dataset.focal_scale=1.0", "dataloader.test.synthetic_test.dataset.focal_scale=1.0",
     "dataloader.train.dataset.num_scenes=40000", "train.max_iter=71000",
-    "model.backbone.output_stride=8", "model.pixel_decoder.memory_stride=1",
+    "model.backbone.fusion=add", "model.backbone.output_stride=8", "model.pixel_decoder.memory_stride=1",
     "model.score_threshold=0.7", "model.overlap_threshold=0.0",
     # UCN's published recipe for stage 1: Adam at 1e-5, batch 16, 16 epochs
     "train.pretrain.max_iter=200000", "train.pretrain.overrides=[optimizer.lr=1e-5,dataloader.train.total_batch_size=16]",
@@ -61,6 +61,11 @@ _FULL_MODEL_OVERRIDES = [
 
 model.backbone.width = WIDTH_BACKBONE
 model.backbone.embedding_dim = EMBED
+# Early fusion (UCN's option: one ResNet34-8s on RGB + XYZ, 6 channels) instead of the
+# published "add" (two networks): 1.5-1.7x faster per iteration, so more iterations in the
+# same time. Same ~14 min budget: early, 1,600 + 1,200 iterations: overlap / boundary F
+# 77.7 / 59.2; add, 1,000 + 750: 70.2 / 49.4 (early at add's 1,000 + 750: 68.5 / 45.7).
+model.backbone.fusion = "early"
 # Stride 4 (the stem's max-pool dropped) instead of 8: at 96 x 128 a stride-8 grid gives a
 # median object (300 pixels) 2 x 2 cells. Overlap / boundary F at 600 iterations: 57.4 / 29.9
 # vs 53.7 / 20.8; 1.5x the time per iteration.

@@ -1,6 +1,6 @@
 model:
   _target_: msm_plugin.modeling.meta_arch.msmformer.MSMFormer
-  backbone: {_target_: msm_plugin.registry.build_backbone, name: UCNRGBDBackbone, fusion: add, embedding_dim: 32,
+  backbone: {_target_: msm_plugin.registry.build_backbone, name: UCNRGBDBackbone, fusion: early, embedding_dim: 32,
     width: 16, out_feature: res_embed, output_stride: 4}
   pixel_decoder: {_target_: msm_plugin.registry.build_pixel_decoder, name: SimplePixelDecoder, in_feature: res_embed,
     in_channels: 32, mask_dim: 64, memory_stride: 2}
