@@ -129,5 +129,9 @@ def _distributed_worker(
     comm.synchronize()
     try:
         main_func(*args)
+        # every worker leaves the group together: destroying it while another worker is still
+        # in its last collective can abort the process ("terminate called without an active
+        # exception", seen on CPU with gloo)
+        comm.synchronize()
     finally:
         dist.destroy_process_group()
