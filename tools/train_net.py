@@ -144,7 +144,8 @@ def _check_backbone_fits(checkpoint: str, model: nn.Module) -> None:
         raise ValueError(
             f"Stage 1 checkpoint {checkpoint} does not fit stage 2's backbone: "
             f"missing {missing[:5]}{'...' if len(missing) > 5 else ''}, "
-            f"wrong shape {wrong[:5]}{'...' if len(wrong) > 5 else ''}"
+            f"wrong shape {wrong[:5]}{'...' if len(wrong) > 5 else ''}; remove "
+            f"{os.path.dirname(checkpoint)} to train stage 1 again with this backbone"
         )
 
 

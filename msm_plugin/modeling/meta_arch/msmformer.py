@@ -54,8 +54,8 @@ class MSMFormer(nn.Module):
         channels_last: feed the backbone channels_last (NHWC) tensors: faster convolutions
             (oneDNN on CPU, tensor cores on CUDA); outputs equal up to float rounding.
         freeze_backbone: train the decoder only (after UCN pre-training): the backbone's
-            parameters get no gradients, it runs without autograd, and its BatchNorm stays
-            in eval mode (the pre-trained running statistics are kept).
+            parameters do not require grad (so autograd records nothing there), and its
+            BatchNorm stays in eval mode (the pre-trained running statistics are kept).
     """
 
     def __init__(
@@ -179,8 +179,8 @@ class MSMFormer(nn.Module):
         if self.channels_last:
             images = images.contiguous(memory_format=torch.channels_last)
             xyz = None if xyz is None else xyz.contiguous(memory_format=torch.channels_last)
-        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze_backbone):
-            features = self.backbone(images, xyz) if xyz is not None else self.backbone(images)
+        # a frozen backbone records no graph: none of its parameters requires grad
+        features = self.backbone(images, xyz) if xyz is not None else self.backbone(images)
         return self.sem_seg_head(features)
 
     def forward(self, batched_inputs: List[dict]):
