@@ -1,0 +1,234 @@
+"""The supporting table plane of an organised point cloud: a seeded, vectorised RANSAC fit and
+the table's extent.
+
+A plane is ``n . p + offset = 0`` with a unit normal ``n`` that points to the camera side
+(the camera, at the origin, has height ``offset > 0``), so points on objects standing on the
+table have a positive height. The table's extent is the convex hull, in plane coordinates, of
+the largest image-connected patch of inliers: a point is "over the table" when its orthogonal
+projection onto the plane falls inside that hull, which holds for every pixel of an object
+standing on the table, also the pixels that the image shows above the table's far edge.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import cv2
+import numpy as np
+
+__all__ = ["TablePlane", "fit_table_plane", "valid_points"]
+
+
+def valid_points(xyz: np.ndarray) -> np.ndarray:
+    """(H, W) bool: finite points with depth z > 0 (depth 0 means no reading)."""
+    xyz = np.asarray(xyz)
+    return np.isfinite(xyz).all(-1) & (xyz[..., 2] > 0)
+
+
+def _check_xyz(xyz, name: str = "xyz") -> np.ndarray:
+    if hasattr(xyz, "detach"):  # a torch tensor
+        xyz = xyz.detach().cpu().numpy()
+    xyz = np.asarray(xyz)
+    if xyz.ndim != 3 or xyz.shape[2] != 3:
+        raise ValueError(f"{name}: expected an organised (H, W, 3) point cloud in metres, got shape {xyz.shape}")
+    return xyz
+
+
+@dataclass(frozen=True)
+class TablePlane:
+    """A fitted table plane.
+
+    Attributes:
+        normal: (3,) unit normal, pointing to the camera side.
+        offset: plane offset d of ``normal . p + d = 0``, in metres (the camera's height above it).
+        inliers: (H, W) bool, valid points within the fit's distance threshold of the plane.
+        support: (H, W) bool, the largest 8-connected patch of ``inliers`` (the table top).
+        origin: (3,) a point on the plane (the projected centroid of ``support``).
+        axes: (2, 3) orthonormal in-plane directions; plane coordinates are ``(p - origin) @ axes.T``.
+        hull: (V, 2) the convex hull of ``support`` in plane coordinates, counter-clockwise.
+        rms: root-mean-square distance of the ``support`` points to the plane, metres.
+    """
+
+    normal: np.ndarray
+    offset: float
+    inliers: np.ndarray
+    support: np.ndarray
+    origin: np.ndarray
+    axes: np.ndarray
+    hull: np.ndarray
+    rms: float
+
+    def height(self, xyz: np.ndarray) -> np.ndarray:
+        """(...,) signed distance of (..., 3) points to the plane, positive on the camera side."""
+        return np.asarray(xyz, dtype=np.float64) @ self.normal + self.offset
+
+    def over_table(self, xyz: np.ndarray, *, margin: float = 0.0) -> np.ndarray:
+        """(...,) bool: the orthogonal projection of (..., 3) points lies inside the table's hull
+        (or within ``margin`` metres of it). Says nothing about height or validity."""
+        uv = (np.asarray(xyz, dtype=np.float64) - self.origin) @ self.axes.T
+        return _hull_distance(self.hull, uv) >= -margin
+
+    def region(self, xyz: np.ndarray, *, margin: float = 0.0) -> np.ndarray:
+        """(H, W) bool "table region": valid pixels of (H, W, 3) ``xyz`` over the table."""
+        xyz = _check_xyz(xyz)
+        out = np.zeros(xyz.shape[:2], dtype=bool)
+        valid = valid_points(xyz)
+        out[valid] = self.over_table(xyz[valid], margin=margin)
+        return out
+
+
+def _hull_distance(hull: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(...,) distance inside a counter-clockwise convex polygon (V, 2) of points (..., 2):
+    the smallest distance to an edge line, negative outside."""
+    if len(hull) < 3:
+        return np.full(uv.shape[:-1], -np.inf)
+    a = hull
+    edge = np.roll(hull, -1, axis=0) - a
+    length = np.linalg.norm(edge, axis=1)
+    keep = length > 0
+    a, edge, length = a[keep], edge[keep], length[keep]
+    inward = np.stack([-edge[:, 1], edge[:, 0]], axis=1) / length[:, None]  # left of each edge
+    flat = uv.reshape(-1, 2)
+    dist = np.full(len(flat), np.inf)
+    # one edge at a time keeps the memory at O(points)
+    for k in range(len(a)):
+        np.minimum(dist, (flat - a[k]) @ inward[k], out=dist)
+    return dist.reshape(uv.shape[:-1])
+
+
+def _plane_through(points: np.ndarray):
+    """Least-squares plane (normal (3,), offset) of (M, 3) points."""
+    centroid = points.mean(axis=0)
+    # the normal is the direction of least variance
+    _, _, vt = np.linalg.svd(points - centroid, full_matrices=False)
+    normal = vt[2]
+    return normal, -float(normal @ centroid)
+
+
+def _largest_component(mask: np.ndarray) -> np.ndarray:
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if count <= 1:
+        return mask.copy()
+    biggest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    return labels == biggest
+
+
+def _ransac_plane(points: np.ndarray, rng: np.random.Generator, *, distance_threshold: float,
+                  num_iterations: int, max_sample_points: int, refine_steps: int):
+    """(normal (3,), offset) of the plane with the most inliers among (M, 3) ``points``, or None
+    when every sampled triple is collinear. All hypotheses are scored at once on a subset."""
+    sample = points if len(points) <= max_sample_points else points[rng.choice(len(points), max_sample_points,
+                                                                                replace=False)]
+    triples = points[rng.integers(0, len(points), size=(num_iterations, 3))]  # (I, 3, 3)
+    normals = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
+    norms = np.linalg.norm(normals, axis=1)
+    proper = norms > 1e-12
+    if not proper.any():
+        return None
+    normals = normals[proper] / norms[proper, None]
+    offsets = -np.einsum("ij,ij->i", normals, triples[proper, 0])
+    counts = (np.abs(sample @ normals.T + offsets) < distance_threshold).sum(axis=0)  # (I,)
+    best = int(np.argmax(counts))
+    normal, offset = normals[best], float(offsets[best])
+    for _ in range(refine_steps):
+        close = np.abs(points @ normal + offset) < distance_threshold
+        if close.sum() < 3:
+            break
+        normal, offset = _plane_through(points[close])
+    if offset < 0:  # the camera (origin) on the positive side
+        normal, offset = -normal, -offset
+    return normal, offset
+
+
+def fit_table_plane(
+    xyz: np.ndarray,
+    valid: Optional[np.ndarray] = None,
+    *,
+    distance_threshold: float = 0.01,
+    num_iterations: int = 256,
+    max_sample_points: int = 20000,
+    refine_steps: int = 2,
+    num_candidates: int = 3,
+    min_relative_support: float = 0.25,
+    max_tilt_deg: float = 15.0,
+    seed: int = 0,
+) -> TablePlane:
+    """Fit the table plane of an organised point cloud.
+
+    RANSAC (all hypotheses scored at once on a random subset of points, then least-squares
+    refits on the inliers) finds up to ``num_candidates`` planes one after another, each on the
+    points the previous ones left. A visible floor can hold more pixels than the table, so the
+    table is taken as the highest one (the nearest to the camera along its normal) of the
+    candidates that are parallel to the largest within ``max_tilt_deg`` and whose table-top
+    patch has at least ``min_relative_support`` of the largest one's pixels.
+
+    Args:
+        xyz: (H, W, 3) points in metres, camera frame; z <= 0 or non-finite means no reading.
+        valid: optional (H, W) bool of the points to use (and'ed with the valid readings).
+        distance_threshold: inlier distance to the plane, metres (1 cm: a few times the
+            RealSense noise on a table at about 1 m).
+        num_iterations: RANSAC hypotheses per plane (three random points each).
+        max_sample_points: hypotheses are scored on at most this many random points.
+        refine_steps: least-squares refits on the inliers of the current plane.
+        num_candidates, min_relative_support, max_tilt_deg: the choice among several planes
+            (``num_candidates=1``: the plane with the most inliers).
+        seed: seed of the random sampling (the fit is deterministic for a seed).
+    Returns a :class:`TablePlane`. Raises ValueError with fewer than 3 valid points or when no
+    hypothesis is a proper plane (all samples collinear).
+    """
+    xyz = _check_xyz(xyz)
+    usable = valid_points(xyz)
+    if valid is not None:
+        valid = np.asarray(valid, dtype=bool)
+        if valid.shape != usable.shape:
+            raise ValueError(f"valid: expected shape {usable.shape} (that of xyz), got {valid.shape}")
+        usable &= valid
+    if num_iterations < 1 or distance_threshold <= 0 or num_candidates < 1:
+        raise ValueError(f"need num_iterations >= 1, distance_threshold > 0 and num_candidates >= 1, got "
+                         f"{num_iterations}, {distance_threshold}, {num_candidates}")
+    points = xyz[usable].astype(np.float64)
+    if len(points) < 3:
+        raise ValueError(f"fit_table_plane: {len(points)} valid points, need at least 3")
+    rng = np.random.default_rng(seed)
+    left = np.ones(len(points), dtype=bool)
+    candidates = []  # (normal, offset, inliers (H, W), support (H, W))
+    for _ in range(num_candidates):
+        if left.sum() < 3:
+            break
+        found = _ransac_plane(points[left], rng, distance_threshold=distance_threshold,
+                              num_iterations=num_iterations, max_sample_points=max_sample_points,
+                              refine_steps=refine_steps)
+        if found is None:
+            if not candidates:
+                raise ValueError("fit_table_plane: every sampled point triple is collinear; the points span no plane")
+            break
+        normal, offset = found
+        close = np.abs(points @ normal + offset) < distance_threshold
+        inliers = np.zeros(usable.shape, dtype=bool)
+        inliers[usable] = close
+        candidates.append((normal, offset, inliers, _largest_component(inliers)))
+        left &= ~close
+    largest = max(candidates, key=lambda c: c[3].sum())
+    cos_tilt = np.cos(np.deg2rad(max_tilt_deg))
+    eligible = [c for c in candidates if abs(float(c[0] @ largest[0])) >= cos_tilt
+                and c[3].sum() >= min_relative_support * largest[3].sum()]
+    normal, offset, inliers, support = min(eligible, key=lambda c: c[1])
+
+    top = xyz[support].astype(np.float64)
+    centroid = top.mean(axis=0)
+    origin = centroid - (centroid @ normal + offset) * normal
+    # in-plane axes: any orthonormal pair; seeded from the camera axis least aligned with n
+    helper = np.eye(3)[int(np.argmin(np.abs(normal)))]
+    e1 = np.cross(normal, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(normal, e1)
+    axes = np.stack([e1, e2])
+    uv = (top - origin) @ axes.T
+    hull = cv2.convexHull(uv.astype(np.float32)).reshape(-1, 2).astype(np.float64)
+    if len(hull) >= 3:
+        signed_area = np.sum(hull[:, 0] * np.roll(hull[:, 1], -1) - np.roll(hull[:, 0], -1) * hull[:, 1])
+        if signed_area < 0:
+            hull = hull[::-1].copy()
+    rms = float(np.sqrt(np.mean((top @ normal + offset) ** 2)))
+    return TablePlane(normal=normal, offset=offset, inliers=inliers, support=support, origin=origin,
+                      axes=axes, hull=hull, rms=rms)

@@ -1,0 +1,87 @@
+"""A hand-made depth scene for the geometry tests: a tilted table (a finite rectangle on a plane),
+boxes standing on it and, optionally, a floor below, ray-cast exactly through a pinhole camera
+with fx != fy and cx != cy."""
+from dataclasses import dataclass
+from typing import Optional, Sequence, Tuple
+
+import numpy as np
+
+CAMERA = {"fx": 150.0, "fy": 140.0, "cx": 81.3, "cy": 57.6}
+
+
+@dataclass
+class Scene:
+    xyz: np.ndarray     # (H, W, 3) float32 metres, 0 where nothing is hit
+    label: np.ndarray   # (H, W) int64: 0 background (table, floor, nothing), 1..K the boxes
+    surface: np.ndarray  # (H, W) int64: 0 nothing, 1 table, 2 floor, 3 + k box k
+    normal: np.ndarray  # (3,) table normal, towards the camera
+    offset: float       # table plane offset: normal . p + offset = 0
+    origin: np.ndarray  # (3,) table centre
+    axes: np.ndarray    # (2, 3) table in-plane axes
+
+
+def _frame(tilt_deg: float):
+    """Table normal (towards the camera, which looks along +z with y down) and in-plane axes."""
+    t = np.deg2rad(tilt_deg)
+    normal = np.array([0.0, -np.cos(t), -np.sin(t)])  # up is -y; tilted towards the camera
+    e1 = np.array([1.0, 0.0, 0.0])
+    e2 = np.cross(normal, e1)
+    return normal, np.stack([e1, e2])
+
+
+def make_scene(*, height: int = 120, width: int = 160, tilt_deg: float = 50.0, distance: float = 0.9,
+               table_half: Tuple[float, float] = (0.35, 0.3),
+               boxes: Sequence[Tuple[float, float, float, float, float]] = ((-0.12, 0.0, 0.05, 0.04, 0.08),
+                                                                           (0.12, 0.05, 0.04, 0.06, 0.05)),
+               floor_drop: Optional[float] = None, noise: float = 0.0, seed: int = 0,
+               camera: dict = CAMERA) -> Scene:
+    """Ray-cast the scene. ``boxes``: (u, v, half u, half v, height) in table coordinates, metres;
+    ``floor_drop``: a floor parallel to the table this far below it (None: no floor);
+    ``noise``: Gaussian depth noise, metres (seeded)."""
+    normal, axes = _frame(tilt_deg)
+    # the table centre lies straight ahead of the camera (along +z)
+    origin = np.array([0.0, 0.0, distance])
+    offset = -float(normal @ origin)
+    u = np.arange(width)[None, :]
+    v = np.arange(height)[:, None]
+    rays = np.stack(np.broadcast_arrays((u - camera["cx"]) / camera["fx"], (v - camera["cy"]) / camera["fy"],
+                                        np.ones((height, width))), axis=-1)  # (H, W, 3), z = 1: t is depth
+    # rays in table coordinates: p = t * ray, q = (p - origin) @ [e1, e2, n]
+    basis = np.concatenate([axes, normal[None]], axis=0)  # (3, 3)
+    o = -origin @ basis.T  # camera position in table coordinates
+    d = rays @ basis.T
+    best = np.full((height, width), np.inf)
+    surface = np.zeros((height, width), np.int64)
+
+    def hit_plane(level, half, kind):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (level - o[2]) / d[..., 2]
+        q = o + t[..., None] * d
+        inside = (t > 0) & np.isfinite(t)
+        if half is not None:
+            inside &= (np.abs(q[..., 0]) <= half[0]) & (np.abs(q[..., 1]) <= half[1])
+        closer = inside & (t < best)
+        best[closer] = t[closer]
+        surface[closer] = kind
+
+    hit_plane(0.0, table_half, 1)
+    if floor_drop is not None:
+        hit_plane(-floor_drop, None, 2)
+    for k, (bu, bv, hu, hv, bh) in enumerate(boxes):
+        lo = np.array([bu - hu, bv - hv, 0.0])
+        hi = np.array([bu + hu, bv + hv, bh])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1 = (lo - o) / d
+            t2 = (hi - o) / d
+        t_near = np.nanmax(np.minimum(t1, t2), axis=-1)
+        t_far = np.nanmin(np.maximum(t1, t2), axis=-1)
+        inside = (t_near <= t_far) & (t_near > 0)
+        closer = inside & (t_near < best)
+        best[closer] = t_near[closer]
+        surface[closer] = 3 + k
+    depth = np.where(np.isfinite(best), best, 0.0)
+    if noise:
+        depth = np.where(depth > 0, depth + np.random.default_rng(seed).normal(0, noise, depth.shape), 0.0)
+    xyz = (rays * depth[..., None]).astype(np.float32)
+    label = np.where(surface >= 3, surface - 2, 0)
+    return Scene(xyz=xyz, label=label, surface=surface, normal=normal, offset=offset, origin=origin, axes=axes)
