@@ -139,5 +139,10 @@ def test_table_filter_drops_masks_below_on_or_off_the_table_and_keeps_one_above(
     out, out_scores = filter_label_map_off_table(label, {1: 0.5, 2: 0.9, 3: 0.8}, xyz, plane)
     assert np.array_equal(out == 1, box) and np.array_equal(out == 2, scene.label == 2)
     assert out_scores == {1: 0.9, 2: 0.8}
+    # no masks at all (a model that found nothing)
+    none, _, keep = filter_instances_off_table(np.zeros((0, *box.shape), bool), np.zeros(0), xyz, plane)
+    assert none.shape == (0, *box.shape) and keep.shape == (0,)
+    out, out_scores = filter_label_map_off_table(np.zeros(box.shape, np.int64), {}, xyz, plane)
+    assert not out.any() and out_scores == {}
     with pytest.raises(ValueError, match="masks: expected"):
         filter_instances_off_table(masks[:, :10], scores, xyz, plane)

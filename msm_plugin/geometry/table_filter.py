@@ -41,7 +41,7 @@ def on_table_fractions(masks, xyz, plane: TablePlane, *, min_above: float = 0.01
     on = np.zeros_like(valid)
     pts = xyz[valid]
     on[valid] = (plane.height(pts) > min_above) & plane.over_table(pts, margin=margin)
-    flat = masks.reshape(len(masks), -1)
+    flat = masks.reshape(len(masks), valid.size)
     area = flat.sum(1)
     n_valid = (flat & valid.ravel()).sum(1)
     n_on = (flat & on.ravel()).sum(1)

@@ -1,0 +1,307 @@
+#!/usr/bin/env python
+"""Score segmenters side by side on a folder of labelled RGB-D frames with the UOIS metrics.
+
+    python tools/score_frames.py --input-dir FOLDER --output out/
+    python tools/score_frames.py --input-dir FOLDER --output out/ --methods baseline,model --table-filter
+    python tools/score_frames.py --input-dir FOLDER --output out/ --config-file C --weights W --input-size 192 256
+
+A folder holds STEM-color.png + STEM-depth.png (uint16 mm) pairs (or rgb/ + depth/, or *.pcd),
+camera_params.json (fx, fy, x_offset, y_offset) and, for the scored frames, STEM-label.png
+(uint16 ids, 0 background including the table; label/STEM.png for rgb/ + depth/). Frames
+without a label are segmented and drawn, but not scored.
+
+Methods: ``baseline`` (RANSAC table plane + 3-D connected components, depth only) and
+``model`` (an MSMFormer; default: the shipped model of msm_plugin/model_zoo). With
+``--table-filter`` the model is also scored with its masks off the table dropped
+(``model+table``). Writes scores.json (per frame and mean; metric values are fractions),
+scores.csv, overlays/STEM.png (image | ground truth | each method) and labels/STEM-METHOD.png.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import os
+import sys
+import time
+from typing import Dict, List, Optional, Sequence
+
+import cv2
+import numpy as np
+
+from msm_plugin.baselines import PlaneComponents
+from msm_plugin.data.io import read_label
+from msm_plugin.evaluation import METRIC_KEYS, uois_metrics
+from msm_plugin.geometry import filter_label_map_off_table
+from msm_plugin.tools.demo import build_predictor, find_frames, load_frame, segment_frame
+from msm_plugin.utils.visualize import overlay, side_by_side
+
+METHODS = ("baseline", "model")
+FILTERED = "model+table"
+COLUMNS = {"overlap_p": "Ov P", "overlap_r": "Ov R", "overlap_f": "Ov F", "boundary_p": "Bd P",
+           "boundary_r": "Bd R", "boundary_f": "Bd F", "percent_75": "%75", "miou": "mIoU"}
+
+
+# ------------------------------------------------------------------ files
+def _atomic_write(path: str, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file: a failure leaves no partial file."""
+    folder, name = os.path.split(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    tmp = os.path.join(folder, f".{name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def _write_png(path: str, image: np.ndarray) -> None:
+    ok, buf = cv2.imencode(".png", image)
+    if not ok:
+        raise ValueError(f"cannot encode {path!r} as PNG")
+    _atomic_write(path, buf.tobytes())
+
+
+def read_camera(path: str) -> dict:
+    """{"fx", "fy", "cx", "cy"} from a JSON file with fx, fy, x_offset (or cx), y_offset (or cy)."""
+    try:
+        with open(path) as fh:
+            data = json.load(fh)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"camera file not found: {path!r}") from None
+    except (OSError, ValueError) as e:
+        raise ValueError(f"cannot parse camera file {path!r}: {e}") from None
+    camera = {}
+    for key, names in {"fx": ("fx",), "fy": ("fy",), "cx": ("x_offset", "cx"), "cy": ("y_offset", "cy")}.items():
+        value = next((data[n] for n in names if n in data), None)
+        if not isinstance(value, (int, float)):
+            raise ValueError(f"camera file {path!r}: {' or '.join(map(repr, names))} missing or not a number")
+        camera[key] = float(value)
+    return camera
+
+
+def label_path(job: dict) -> str:
+    """Where a frame's label lies: STEM-label.png beside STEM-color.png (or the .pcd), or
+    label/NAME.png beside rgb/NAME.png."""
+    if "pcd" in job and not job.get("color"):
+        return os.path.splitext(job["pcd"])[0] + "-label.png"
+    color = job["color"]
+    if color.endswith("-color.png"):
+        return color[: -len("-color.png")] + "-label.png"
+    folder, name = os.path.split(color)
+    return os.path.join(os.path.dirname(folder), "label", os.path.splitext(name)[0] + ".png")
+
+
+# ------------------------------------------------------------------ drawing
+def _panel(bgr: np.ndarray, title: str, width: Optional[int]) -> np.ndarray:
+    if width and width != bgr.shape[1]:
+        bgr = cv2.resize(bgr, (width, round(bgr.shape[0] * width / bgr.shape[1])), interpolation=cv2.INTER_AREA)
+    out = bgr.copy()
+    scale = max(0.35, out.shape[1] / 900)
+    (tw, th), base = cv2.getTextSize(title, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    cv2.rectangle(out, (0, 0), (tw + 6, th + base + 6), (0, 0, 0), -1)
+    cv2.putText(out, title, (3, th + 3), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
+    return out
+
+
+def draw_frame(bgr: np.ndarray, gt: Optional[np.ndarray], labels: Dict[str, np.ndarray],
+               scores: Dict[str, dict], width: Optional[int] = None) -> np.ndarray:
+    """(h, W_total, 3) BGR: image | ground truth | each method, titled (with overlap F)."""
+    panels = [_panel(bgr, "image", width)]
+    if gt is not None:
+        panels.append(_panel(overlay(gt, bgr), "ground truth", width))
+    for name, lab in labels.items():
+        title = name if name not in scores else f"{name} F={100 * scores[name]['overlap_f']:.1f}"
+        panels.append(_panel(overlay(lab, bgr), title, width))
+    return side_by_side(*panels)
+
+
+# ------------------------------------------------------------------ scoring
+def _mean(rows: List[dict]) -> dict:
+    out = {k: float(np.mean([r[k] for r in rows])) for k in METRIC_KEYS}
+    out.update({k: int(sum(r[k] for r in rows)) for k in ("n_gt", "n_pred", "n_matched")})
+    out["n_frames"] = len(rows)
+    return out
+
+
+def format_table(frames: List[dict], mean: Dict[str, dict], methods: Sequence[str]) -> str:
+    """A plain-text table: one row per (frame, method) and per method's mean, values x100."""
+    header = ["frame", "method", *COLUMNS.values(), "#pred", "#gt", "s"]
+    rows = []
+    for fr in frames:
+        for m in methods:
+            if m in fr["scores"]:
+                s = fr["scores"][m]
+                rows.append([fr["name"], m, *(f"{100 * s[k]:.1f}" for k in COLUMNS), str(s["n_pred"]),
+                             str(s["n_gt"]), f"{fr['time_s'][m]:.2f}"])
+    for m in methods:
+        if m in mean:
+            s = mean[m]
+            rows.append([f"mean ({s['n_frames']})", m, *(f"{100 * s[k]:.1f}" for k in COLUMNS),
+                         str(s["n_pred"]), str(s["n_gt"]), ""])
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+
+    def fmt(row):  # names left-aligned, numbers right-aligned
+        return "  ".join(c.rjust(w) if i > 1 else c.ljust(w) for i, (c, w) in enumerate(zip(row, widths)))
+
+    return "\n".join([fmt(header), fmt(["-" * w for w in widths]), *map(fmt, rows)])
+
+
+def _csv_text(frames: List[dict], mean: Dict[str, dict], methods: Sequence[str]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["frame", "method", *METRIC_KEYS, "n_gt", "n_pred", "n_matched", "time_s"])
+    for fr in frames:
+        for m in methods:
+            if m in fr["scores"]:
+                s = fr["scores"][m]
+                w.writerow([fr["name"], m, *(f"{s[k]:.6f}" for k in METRIC_KEYS), s["n_gt"], s["n_pred"],
+                            s["n_matched"], f"{fr['time_s'][m]:.4f}"])
+    for m in methods:
+        if m in mean:
+            s = mean[m]
+            w.writerow(["mean", m, *(f"{s[k]:.6f}" for k in METRIC_KEYS), s["n_gt"], s["n_pred"], s["n_matched"], ""])
+    return buf.getvalue()
+
+
+def _parse_methods(text: str, table_filter: bool) -> List[str]:
+    methods = [m.strip() for m in text.split(",") if m.strip()]
+    bad = [m for m in methods if m not in METHODS]
+    if bad or not methods:
+        raise ValueError(f"--methods: unknown {bad or text!r}; choose from {', '.join(METHODS)}")
+    if table_filter:
+        if "model" not in methods:
+            raise ValueError("--table-filter filters the model's masks: add 'model' to --methods")
+        methods.insert(methods.index("model") + 1, FILTERED)
+    return list(dict.fromkeys(methods))
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Segment and score every frame; write the outputs; returns the scores.json content."""
+    methods = _parse_methods(args.methods, args.table_filter)
+    jobs = find_frames(args.input_dir)
+    camera = read_camera(args.camera or os.path.join(args.input_dir, "camera_params.json")) \
+        if any("pcd" not in j for j in jobs) else None
+    baseline = PlaneComponents(min_height=args.min_height, neighbour_gap=args.neighbour_gap,
+                               min_area=args.min_area, seed=args.seed)
+    model = size = None
+    if "model" in methods:
+        ns = argparse.Namespace(config_file=args.config_file, weights=args.weights, device=args.device,
+                                score_threshold=args.score_threshold, refine=False, refine_config_file=None,
+                                refine_weights=None)
+        model, size = build_predictor(ns)
+        if args.input_size:
+            size = tuple(args.input_size)
+    filter_kw = dict(min_above=args.filter_min_above, min_fraction_on_table=args.filter_min_fraction,
+                     min_valid_fraction=args.filter_min_valid)
+    frames, unlabelled = [], []
+    for job in jobs:
+        frame = load_frame(camera=None if "pcd" in job else camera, **job)
+        lpath = label_path(job)
+        gt = None
+        if os.path.isfile(lpath):
+            gt = read_label(lpath)
+            if gt.shape != frame.bgr.shape[:2]:
+                raise ValueError(f"label {lpath!r} is {gt.shape[1]}x{gt.shape[0]}, the frame "
+                                 f"{frame.bgr.shape[1]}x{frame.bgr.shape[0]}")
+        else:
+            unlabelled.append(frame.name)
+        labels, times = {}, {}
+        t0 = time.perf_counter()
+        plane = baseline.fit_plane(frame.xyz)
+        plane_time = time.perf_counter() - t0
+        if "baseline" in methods:
+            t0 = time.perf_counter()
+            labels["baseline"] = baseline(frame.xyz, plane)
+            times["baseline"] = plane_time + time.perf_counter() - t0
+        if model is not None:
+            t0 = time.perf_counter()
+            result = segment_frame(model, frame, device=args.device, input_size=size)
+            labels["model"] = result["label_map"]
+            times["model"] = time.perf_counter() - t0
+            if FILTERED in methods:
+                t0 = time.perf_counter()
+                labels[FILTERED], _ = filter_label_map_off_table(result["label_map"], result["scores"], frame.xyz,
+                                                                 plane, **filter_kw)
+                times[FILTERED] = times["model"] + plane_time + time.perf_counter() - t0
+        scores = {m: uois_metrics(lab, gt) for m, lab in labels.items()} if gt is not None else {}
+        frames.append({"name": frame.name, "labelled": gt is not None, "scores": scores, "time_s": times})
+        for m, lab in labels.items():
+            if lab.max(initial=0) > 65535:
+                raise ValueError(f"{frame.name}: {m} has more than 65535 objects (no uint16 label PNG)")
+            _write_png(os.path.join(args.output, "labels", f"{frame.name}-{m}.png"), lab.astype(np.uint16))
+        _write_png(os.path.join(args.output, "overlays", f"{frame.name}.png"),
+                   draw_frame(frame.bgr, gt, labels, scores, args.overlay_width))
+    scored = [f for f in frames if f["labelled"]]
+    mean = {m: _mean([f["scores"][m] for f in scored]) for m in methods} if scored else {}
+    report = {
+        "input_dir": args.input_dir, "methods": methods, "metric_values": "fractions in [0, 1]",
+        "settings": {"baseline": {"min_height": baseline.min_height, "neighbour_gap": baseline.neighbour_gap,
+                                  "min_area": baseline.min_area, "seed": baseline.seed},
+                     "model": None if model is None else {"config_file": args.config_file or "model_zoo default",
+                                                          "weights": args.weights or "model_zoo default",
+                                                          "input_size": list(size) if size else None},
+                     "table_filter": filter_kw if args.table_filter else None},
+        "frames": frames, "mean": mean, "unlabelled": unlabelled,
+    }
+    _atomic_write(os.path.join(args.output, "scores.json"), json.dumps(report, indent=1).encode())
+    _atomic_write(os.path.join(args.output, "scores.csv"), _csv_text(frames, mean, methods).encode())
+    return report
+
+
+def argument_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--input-dir", required=True, help="folder of frames (see above)")
+    p.add_argument("--output", required=True, help="output folder")
+    p.add_argument("--methods", default="baseline,model", help="comma-separated: baseline, model")
+    p.add_argument("--camera", help="camera JSON (default: INPUT_DIR/camera_params.json)")
+    g = p.add_argument_group("model")
+    g.add_argument("--config-file", help="model config (.py or .yaml); default: the shipped model")
+    g.add_argument("--weights", help="checkpoint (.pth)")
+    g.add_argument("--input-size", type=int, nargs=2, metavar=("H", "W"),
+                   help="resize frames to this size for the model (default: the config's demo.input_size)")
+    g.add_argument("--score-threshold", type=float, help="keep instances scoring above it (config default)")
+    g.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    f = p.add_argument_group("table filter (model+table)")
+    f.add_argument("--table-filter", action="store_true", help="also score the model with masks off the table dropped")
+    f.add_argument("--filter-min-above", type=float, default=0.01, help="metres above the table plane")
+    f.add_argument("--filter-min-fraction", type=float, default=0.5, help="on-table share of a mask's valid pixels")
+    f.add_argument("--filter-min-valid", type=float, default=0.5, help="share of a mask's pixels with depth")
+    b = p.add_argument_group("baseline")
+    b.add_argument("--min-height", type=float, default=0.01, help="metres above the table plane")
+    b.add_argument("--neighbour-gap", type=float, default=0.015, help="metres between neighbouring points")
+    b.add_argument("--min-area", type=int, default=300, help="smallest object, pixels at 640 x 480")
+    b.add_argument("--seed", type=int, default=0, help="RANSAC seed")
+    p.add_argument("--overlay-width", type=int, help="width of each overlay panel (default: the frame's)")
+    return p
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = argument_parser().parse_args(argv)
+    if args.device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            print("score_frames: error: --device cuda, but CUDA is not available", file=sys.stderr)
+            return 2
+    try:
+        report = run(args)
+    except (FileNotFoundError, ValueError, RuntimeError) as e:
+        print(f"score_frames: error: {e}", file=sys.stderr)
+        return 2
+    print(format_table(report["frames"], report["mean"], report["methods"]))
+    if report["unlabelled"]:
+        print(f"not scored (no label): {', '.join(report['unlabelled'])}")
+    if not report["mean"]:
+        print("no labelled frame: nothing scored")
+    print(f"score_frames: wrote {len(report['frames'])} frame(s) to {args.output}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
