@@ -60,7 +60,8 @@ def _atomic_write(path: str, data: bytes) -> None:
 
 
 def _write_png(path: str, image: np.ndarray) -> None:
-    ok, buf = cv2.imencode(".png", image)
+    # an explicit zlib level: OpenCV's default PNG encoding makes files about twice as large
+    ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 6])
     if not ok:
         raise ValueError(f"cannot encode {path!r} as PNG")
     _atomic_write(path, buf.tobytes())
