@@ -9,12 +9,20 @@ ocid writes <out>/ARID20/..., osd writes <out>/{image_color,annotation,disparity
 coco writes <out>/annotations/coco_anns_synthetic_<split>.json and images beside it.
 The Tabletop camera (fx = fy = 579.411 at 640 x 480) is scaled to --height/--width unless
 --fx/--fy/--cx/--cy are given.
+
+--generator pybullet uses the physics generator (YCB meshes, primitives and random meshes
+dropped on a table with pybullet, RealSense / Kinect v1 cameras, a depth-sensor model; needs
+the "sim" extra), e.g. a 240 x 320 training set on 2 processes:
+
+    python tools/make_synthetic_tabletop.py --out datasets/synthetic_sim --format tod --scenes 2000 \
+        --generator pybullet --height 240 --width 320 --workers 2
 """
 import argparse
 import sys
 import time
 
 from msm_plugin.data.synthetic import FORMATS, Intrinsics, generate_dataset
+from msm_plugin.data.synthetic.formats import GENERATORS
 
 
 def main(argv=None) -> int:
@@ -35,17 +43,32 @@ def main(argv=None) -> int:
     deg = p.add_mutually_exclusive_group()
     deg.add_argument("--degrade", dest="degrade", action="store_true", default=None,
                      help="sensor-like depth noise and holes (default for ocid, osd)")
-    deg.add_argument("--no-degrade", dest="degrade", action="store_false")
+    deg.add_argument("--no-degrade", dest="degrade", action="store_false",
+                     help="pybullet: turns its sensor model off (on by default)")
+    p.add_argument("--generator", choices=GENERATORS, default="raycast")
+    p.add_argument("--objects", type=int, nargs=2, default=(1, 20), metavar=("MIN", "MAX"),
+                   help="pybullet: objects dropped per scene")
+    p.add_argument("--camera", choices=("mixed", "realsense", "kinect"), default="mixed",
+                   help="pybullet: camera model (mixed: RealSense or Kinect v1 per scene)")
+    p.add_argument("--focal-scale", type=float, default=1.0, help="pybullet: multiplies the camera's focal length")
+    p.add_argument("--workers", type=int, default=1, help="processes writing scenes (same output)")
     a = p.parse_args(argv)
     if a.scenes < 1 or a.height < 8 or a.width < 8:
         p.error("--scenes must be >= 1 and --height/--width >= 8")
-    base = Intrinsics.tabletop(height=a.height, width=a.width)
-    intr = Intrinsics(a.fx or base.fx, a.fy or base.fy, base.cx if a.cx is None else a.cx,
-                      base.cy if a.cy is None else a.cy, a.height, a.width)
+    given = any(v is not None for v in (a.fx, a.fy, a.cx, a.cy))
+    options = None
+    if a.generator == "pybullet":
+        options = {"objects": tuple(a.objects), "camera": a.camera, "focal_scale": a.focal_scale}
+    intr = None
+    if a.generator == "raycast" or given:
+        base = Intrinsics.tabletop(height=a.height, width=a.width)
+        intr = Intrinsics(a.fx or base.fx, a.fy or base.fy, base.cx if a.cx is None else a.cx,
+                          base.cy if a.cy is None else a.cy, a.height, a.width)
     t0 = time.time()
-    n = generate_dataset(a.out, fmt=a.format, num_scenes=a.scenes, seed=a.seed, intrinsics=intr,
-                         degrade=a.degrade, split=a.split or "train", frames_per_sequence=a.frames_per_sequence,
-                         pcd_data=a.pcd_data, progress=True)
+    n = generate_dataset(a.out, fmt=a.format, num_scenes=a.scenes, seed=a.seed, intrinsics=intr, height=a.height,
+                         width=a.width, degrade=a.degrade, split=a.split or "train",
+                         frames_per_sequence=a.frames_per_sequence, pcd_data=a.pcd_data, progress=True,
+                         generator=a.generator, generator_options=options, num_workers=a.workers)
     print(f"wrote {n} images ({a.format}, {a.scenes} scenes, {a.height}x{a.width}) to {a.out} "
           f"in {time.time() - t0:.1f} s")
     return 0

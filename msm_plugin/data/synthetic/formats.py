@@ -1,6 +1,12 @@
 """Write synthetic scenes in each dataset's on-disk layout: Tabletop Object Dataset (tod),
 OCID, OSD and COCO-format JSON. Scene i is drawn from numpy.random.default_rng([seed, i]),
-so the output is a pure function of the arguments."""
+so the output is a pure function of the arguments.
+
+Scenes, camera poses and views come from a view source: ``RaycastSource`` (the ray-casting
+generator of this package, the default) or the physics generator of ``msm_plugin.data.sim``
+(``generator="pybullet"``). A source has ``scene(rng, on_floor=, max_objects=)``,
+``intrinsics(scene, intr)``, ``pose(rng, scene, distance_range=, elevation_deg=)`` and
+``render(scene, intr, pose, show_table=, objects=, degrade=, rng=)`` -> RenderedView."""
 from __future__ import annotations
 
 import json
@@ -17,6 +23,7 @@ from .render import LABEL_FIRST_OBJECT, RenderedView, render_view
 from .scene import sample_scene
 
 FORMATS = ("tod", "ocid", "osd", "coco")
+GENERATORS = ("raycast", "pybullet")
 TOD_SPLIT_DIRS = {"train": "training_set", "test": "test_set"}
 COCO_JSON = "annotations/coco_anns_synthetic_{split}.json"
 
@@ -31,6 +38,38 @@ def depth_to_pcd_xyz(depth_mm: np.ndarray, intr: Intrinsics) -> np.ndarray:
     return xyz
 
 
+class RaycastSource:
+    """The ray-casting generator (scene.py, render.py) as a view source."""
+
+    name = "raycast"
+
+    def scene(self, rng, *, on_floor: bool = False, max_objects: int = 20):
+        return sample_scene(rng, on_floor=on_floor, max_objects=max_objects)
+
+    def intrinsics(self, scene, intr: Intrinsics) -> Intrinsics:
+        return intr
+
+    def pose(self, rng, scene, **kw):
+        return sample_pose(rng, scene.focus, azimuth=scene.azimuth, **{k: v for k, v in kw.items() if v is not None})
+
+    def render(self, scene, intr: Intrinsics, pose, **kw) -> RenderedView:
+        return render_view(scene, intr, pose, **kw)
+
+
+def make_source(generator: str = "raycast", **options):
+    """A view source by name: "raycast" (no options) or "pybullet" (options of
+    msm_plugin.data.sim.PhysicsSource: objects, camera, focal_scale, intrinsics)."""
+    if generator == "raycast":
+        if options:
+            raise ValueError(f"the raycast generator takes no options, got {sorted(options)}")
+        return RaycastSource()
+    if generator == "pybullet":
+        from ..sim.source import PhysicsSource
+
+        return PhysicsSource(**options)
+    raise ValueError(f"unknown generator {generator!r}; expected one of {GENERATORS}")
+
+
 def _write_rgb(path: str, view: RenderedView) -> None:
     params = [cv2.IMWRITE_JPEG_QUALITY, 95] if path.endswith(".jpeg") else []
     if not cv2.imwrite(path, view.rgb[..., ::-1], params):
@@ -42,15 +81,16 @@ def _write_png(path: str, array: np.ndarray) -> None:
         raise OSError(f"could not write {path}")
 
 
-def _write_tod_scene(root: str, i: int, rng, intr: Intrinsics, degrade: bool) -> int:
-    scene = sample_scene(rng)
+def _write_tod_scene(root: str, i: int, rng, intr: Intrinsics, degrade: bool, source) -> int:
+    scene = source.scene(rng)
+    intr = source.intrinsics(scene, intr)
     d = os.path.join(root, f"scene_{i:05d}")
     os.makedirs(d, exist_ok=True)
     views = []
     for v in range(7):
-        pose = sample_pose(rng, scene.focus, azimuth=scene.azimuth)
-        r = render_view(scene, intr, pose, show_table=v >= 1, objects=None if v >= 2 else [],
-                        degrade=degrade, rng=rng)
+        pose = source.pose(rng, scene)
+        r = source.render(scene, intr, pose, show_table=v >= 1, objects=None if v >= 2 else [],
+                          degrade=degrade, rng=rng)
         # TOD labels: 0 background, 1 table, objects from 2.
         seg = np.where(r.label >= LABEL_FIRST_OBJECT, r.label - 1, np.where(r.label == 2, 1, 0))
         _write_rgb(os.path.join(d, f"rgb_{v:05d}.jpeg"), r)
@@ -65,21 +105,21 @@ def _write_tod_scene(root: str, i: int, rng, intr: Intrinsics, degrade: bool) ->
     return 7
 
 
-def _write_ocid_sequence(root: str, i: int, rng, intr: Intrinsics, degrade: bool, counters: dict,
-                         frames: int, pcd_data: str) -> int:
+def _write_ocid_sequence(root: str, i: int, rng, intr: Intrinsics, degrade: bool, frames: int, pcd_data: str,
+                         source) -> int:
     kind = "table" if i % 2 == 0 else "floor"
     level = "top" if (i // 2) % 2 == 0 else "bottom"
-    counters[(kind, level)] = counters.get((kind, level), 0) + 1
-    seq = os.path.join(root, "ARID20", kind, level, f"seq{counters[(kind, level)]:02d}")
+    seq = os.path.join(root, "ARID20", kind, level, f"seq{i // 4 + 1:02d}")  # (kind, level) cycles every 4
     for sub in ("rgb", "depth", "label", "pcd"):
         os.makedirs(os.path.join(seq, sub), exist_ok=True)
-    scene = sample_scene(rng, on_floor=kind == "floor", max_objects=12)
+    scene = source.scene(rng, on_floor=kind == "floor", max_objects=12)
+    intr = source.intrinsics(scene, intr)
     elev = (50.0, 70.0) if level == "top" else (20.0, 45.0)
-    pose = sample_pose(rng, scene.focus, azimuth=scene.azimuth, distance_range=(0.6, 1.3), elevation_deg=elev)
+    pose = source.pose(rng, scene, distance_range=(0.6, 1.3), elevation_deg=elev)
     n = len(scene.objects)
     counts = sorted({max(1, int(np.ceil(n * (j + 1) / frames))) for j in range(frames)})
     for j, count in enumerate(counts):
-        r = render_view(scene, intr, pose, objects=list(range(count)), degrade=degrade, rng=rng)
+        r = source.render(scene, intr, pose, objects=list(range(count)), degrade=degrade, rng=rng)
         # OCID labels: 1 floor, 2 table (table scenes), objects above that.
         first = 3 if kind == "table" else 2
         lab = np.where(r.label >= LABEL_FIRST_OBJECT, r.label - LABEL_FIRST_OBJECT + first, r.label)
@@ -96,10 +136,11 @@ def _osd_names(num: int) -> list:
     return [f"learn{i}" if i < n_learn else f"test{i - n_learn}" for i in range(num)]
 
 
-def _write_osd_scene(root: str, name: str, rng, intr: Intrinsics, degrade: bool, pcd_data: str) -> int:
-    scene = sample_scene(rng, max_objects=15)
-    pose = sample_pose(rng, scene.focus, azimuth=scene.azimuth, distance_range=(0.6, 1.3))
-    r = render_view(scene, intr, pose, degrade=degrade, rng=rng)
+def _write_osd_scene(root: str, name: str, rng, intr: Intrinsics, degrade: bool, pcd_data: str, source) -> int:
+    scene = source.scene(rng, max_objects=15)
+    intr = source.intrinsics(scene, intr)
+    pose = source.pose(rng, scene, distance_range=(0.6, 1.3))
+    r = source.render(scene, intr, pose, degrade=degrade, rng=rng)
     lab = np.zeros_like(r.label)
     for new, old in enumerate(sorted(set(np.unique(r.label)) - {0, 1, 2}), start=1):
         lab[r.label == old] = new  # OSD: objects 1..N, table and everything else 0
@@ -112,12 +153,14 @@ def _write_osd_scene(root: str, name: str, rng, intr: Intrinsics, degrade: bool,
     return 1
 
 
-def _coco_scene(root: str, split: str, i: int, rng, intr: Intrinsics, degrade: bool, ann_id: list) -> tuple:
+def _coco_scene(root: str, split: str, i: int, rng, intr: Intrinsics, degrade: bool, source) -> tuple:
+    """Writes the images of scene i; returns (image record, annotations without their "id")."""
     from pycocotools import mask as mask_utils
 
-    scene = sample_scene(rng)
-    pose = sample_pose(rng, scene.focus, azimuth=scene.azimuth)
-    r = render_view(scene, intr, pose, degrade=degrade, rng=rng)
+    scene = source.scene(rng)
+    intr = source.intrinsics(scene, intr)
+    pose = source.pose(rng, scene)
+    r = source.render(scene, intr, pose, degrade=degrade, rng=rng)
     rel_rgb, rel_depth = f"{split}/color/{i:06d}.png", f"{split}/depth/{i:06d}.png"
     for rel in (rel_rgb, rel_depth):
         os.makedirs(os.path.dirname(os.path.join(root, rel)), exist_ok=True)
@@ -130,10 +173,35 @@ def _coco_scene(root: str, split: str, i: int, rng, intr: Intrinsics, degrade: b
         m = np.asfortranarray((r.label == old).astype(np.uint8))
         rle = mask_utils.encode(m)
         rle["counts"] = rle["counts"].decode("ascii")
-        anns.append({"id": ann_id[0], "image_id": i, "category_id": 1, "iscrowd": 0, "segmentation": rle,
+        anns.append({"image_id": i, "category_id": 1, "iscrowd": 0, "segmentation": rle,
                      "area": float(mask_utils.area(rle)), "bbox": [float(x) for x in mask_utils.toBbox(rle)]})
-        ann_id[0] += 1
     return image, anns
+
+
+_WORKER_SOURCE: dict = {}
+
+
+def _write_scene(task: tuple):
+    """Write scene i of a set (in this process or a pool worker); returns the writer's result."""
+    fmt, out, i, seed, intr, degrade, extra, generator, options = task
+    key = (generator, repr(sorted(options.items())))
+    if key not in _WORKER_SOURCE:
+        _WORKER_SOURCE.clear()
+        _WORKER_SOURCE[key] = make_source(generator, **options)
+    source = _WORKER_SOURCE[key]
+    rng = np.random.default_rng([seed, i])
+    if fmt == "tod":
+        return _write_tod_scene(os.path.join(out, TOD_SPLIT_DIRS[extra["split"]]), i, rng, intr, degrade, source)
+    if fmt == "ocid":
+        return _write_ocid_sequence(out, i, rng, intr, degrade, extra["frames"], extra["pcd_data"], source)
+    if fmt == "osd":
+        return _write_osd_scene(out, extra["names"][i], rng, intr, degrade, extra["pcd_data"], source)
+    return _coco_scene(out, extra["split"], i, rng, intr, degrade, source)
+
+
+def _worker_init() -> None:
+    os.environ["OMP_NUM_THREADS"] = "1"
+    cv2.setNumThreads(1)
 
 
 def generate_dataset(
@@ -150,53 +218,70 @@ def generate_dataset(
     frames_per_sequence: int = 3,
     pcd_data: str = "binary",
     progress: bool = False,
+    generator: str = "raycast",
+    generator_options: Optional[dict] = None,
+    num_workers: int = 1,
 ) -> int:
     """Write ``num_scenes`` scenes under ``out`` (the dataset root) in layout ``fmt``.
 
     Args:
-        intrinsics: default: the Tabletop camera scaled to height x width.
-        degrade: sensor-like depth; default on for the real-sensor layouts (ocid, osd).
+        intrinsics: default: the Tabletop camera scaled to height x width (raycast) or the
+            scene's camera model at height x width (pybullet).
+        degrade: sensor-like depth; default: on for the real-sensor layouts (ocid, osd) with
+            raycast, always on with pybullet (its sensor model).
         split: tod: "train" -> out/training_set, "test" -> out/test_set; coco: the JSON's name.
         frames_per_sequence: OCID: frames per sequence, objects added one group at a time.
+        generator: "raycast" or "pybullet"; generator_options: the pybullet generator's
+            options (objects=(min, max), camera="mixed"|"realsense"|"kinect", focal_scale).
+        num_workers: > 1: scenes are written by a pool of processes (same output).
     Returns the number of images written.
     """
     if fmt not in FORMATS:
         raise ValueError(f"unknown format {fmt!r}; expected one of {FORMATS}")
+    options = dict(generator_options or {})
+    if generator == "pybullet" and intrinsics is not None:
+        options["intrinsics"] = intrinsics
+    make_source(generator, **options)  # checks the generator and its options before any work
     intr = intrinsics or Intrinsics.tabletop(height=height, width=width)
     if degrade is None:
-        degrade = fmt in ("ocid", "osd")
+        degrade = fmt in ("ocid", "osd") or generator == "pybullet"
+    if fmt == "tod" and split not in TOD_SPLIT_DIRS:
+        raise ValueError(f"tod split must be one of {tuple(TOD_SPLIT_DIRS)}, got {split!r}")
     os.makedirs(out, exist_ok=True)
-    it = range(num_scenes)
+    extra = {"split": split, "frames": frames_per_sequence, "pcd_data": pcd_data}
+    if fmt == "osd":
+        extra["names"] = _osd_names(num_scenes)
+    tasks = [(fmt, out, i, seed, intr, degrade, extra, generator, options) for i in range(num_scenes)]
+    if num_workers > 1 and num_scenes > 1:
+        import multiprocessing as mp
+
+        # spawn: no pybullet client or thread pool is inherited from the parent
+        pool = mp.get_context("spawn").Pool(min(int(num_workers), num_scenes), initializer=_worker_init)
+        results = pool.imap(_write_scene, tasks, chunksize=1)
+    else:
+        pool, results = None, map(_write_scene, tasks)
     if progress:
         from tqdm import tqdm
 
-        it = tqdm(it, desc=f"synthetic {fmt}")
-    rngs = (np.random.default_rng([seed, i]) for i in it)
-    total = 0
-    if fmt == "tod":
-        if split not in TOD_SPLIT_DIRS:
-            raise ValueError(f"tod split must be one of {tuple(TOD_SPLIT_DIRS)}, got {split!r}")
-        root = os.path.join(out, TOD_SPLIT_DIRS[split])
-        for i, rng in enumerate(rngs):
-            total += _write_tod_scene(root, i, rng, intr, degrade)
-    elif fmt == "ocid":
-        counters: dict = {}
-        for i, rng in enumerate(rngs):
-            total += _write_ocid_sequence(out, i, rng, intr, degrade, counters, frames_per_sequence, pcd_data)
-    elif fmt == "osd":
-        names = _osd_names(num_scenes)
-        for i, rng in enumerate(rngs):
-            total += _write_osd_scene(out, names[i], rng, intr, degrade, pcd_data)
-    else:
-        images, anns, ann_id = [], [], [1]
-        for i, rng in enumerate(rngs):
-            img, a = _coco_scene(out, split, i, rng, intr, degrade, ann_id)
-            images.append(img)
-            anns.extend(a)
-        path = os.path.join(out, COCO_JSON.format(split=split))
-        os.makedirs(os.path.dirname(path), exist_ok=True)
-        with open(path, "w") as fh:
-            json.dump({"images": images, "annotations": anns,
-                       "categories": [{"id": 1, "name": "object", "supercategory": "object"}]}, fh)
-        total = len(images)
-    return total
+        results = tqdm(results, total=num_scenes, desc=f"synthetic {fmt} ({generator})")
+    try:
+        results = list(results)
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+        for source in _WORKER_SOURCE.values():
+            getattr(source, "close", lambda: None)()
+        _WORKER_SOURCE.clear()
+    if fmt != "coco":
+        return int(sum(results))
+    images, anns = [], []
+    for image, scene_anns in results:
+        images.append(image)
+        anns.extend({"id": len(anns) + 1, **a} for a in scene_anns)
+    path = os.path.join(out, COCO_JSON.format(split=split))
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path, "w") as fh:
+        json.dump({"images": images, "annotations": anns,
+                   "categories": [{"id": 1, "name": "object", "supercategory": "object"}]}, fh)
+    return len(images)

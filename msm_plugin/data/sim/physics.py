@@ -1,0 +1,318 @@
+"""Physics scenes: a table with background (floor, walls, furniture-like blocks), objects
+dropped onto it with pybullet and simulated until they rest, touching, leaning and stacked.
+
+World z is up; the support (the table top, or the floor in floor scenes) is the plane z = 0.
+One pybullet client per process (DIRECT mode, no GUI), reset for every scene.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import List, Optional, Tuple
+
+import numpy as np
+
+from . import assets
+from .appearance import Appearance, random_appearance
+
+_FAR_AWAY = (0.0, 0.0, -100.0)  # where hidden bodies wait (under the floor, out of every view)
+
+
+def _pybullet():
+    try:
+        import pybullet
+    except ImportError:
+        raise ImportError('the physics generator needs pybullet; install the "sim" extra: '
+                          'pip install "msm_plugin[sim]" (or pip install pybullet)') from None
+    return pybullet
+
+
+@dataclass
+class Body:
+    """A rigid body of the scene. label: 0 background (walls, furniture), 1 floor, 2 table,
+    3 + k object k; mesh: local-frame shape; appearance: its surface."""
+
+    uid: int
+    label: int
+    mesh: assets.Mesh
+    appearance: Appearance
+    position: np.ndarray = None
+    rotation: np.ndarray = None  # (3, 3) local -> world
+
+
+@dataclass
+class PhysicsScene:
+    """A settled scene. objects: the bodies still on the support, in drop order (object k has
+    label 3 + k); background: floor, walls, furniture and the table (its top and legs)."""
+
+    client: int
+    objects: List[Body]
+    background: List[Body]
+    table: Optional[dict]
+    focus: np.ndarray
+    azimuth: float
+    light_dir: np.ndarray
+    ambient: float
+    camera: object = None
+    steps: int = 0
+    removed: int = 0
+    info: dict = field(default_factory=dict)
+
+    def bodies(self) -> List[Body]:
+        return self.background + self.objects
+
+    def describe(self) -> dict:
+        return {
+            "generator": "pybullet",
+            "table": self.table,
+            "physics_steps": self.steps,
+            "objects_removed": self.removed,
+            "camera_model": getattr(self.camera, "name", None),
+            "object_descriptions": [{"shape": b.mesh.name, "position": b.position.round(5).tolist(),
+                                     "rotation": b.rotation.round(6).tolist(),
+                                     "half_extents": b.mesh.half_extents.round(5).tolist(),
+                                     **b.appearance.describe()} for b in self.objects],
+        }
+
+
+class World:
+    """A pybullet client (DIRECT) that builds and settles scenes; reset for every scene."""
+
+    def __init__(self):
+        self.p = _pybullet()
+        self.client = self.p.connect(self.p.DIRECT)
+
+    def close(self) -> None:
+        if self.client is not None and self.p.isConnected(self.client):
+            self.p.disconnect(self.client)
+        self.client = None
+
+    # ------------------------------------------------------------ bodies
+    def _add(self, mesh: assets.Mesh, *, mass: float, position, orientation=(0, 0, 0, 1),
+             collide: bool = True) -> int:
+        p, c = self.p, self.client
+        he = mesh.half_extents
+        col = -1
+        if collide:
+            if mesh.collision == "box":
+                col = p.createCollisionShape(p.GEOM_BOX, halfExtents=he.tolist(), physicsClientId=c)
+            elif mesh.collision == "cylinder":
+                col = p.createCollisionShape(p.GEOM_CYLINDER, radius=float(he[0]), height=float(2 * he[2]),
+                                             physicsClientId=c)
+            elif mesh.collision == "sphere":
+                col = p.createCollisionShape(p.GEOM_SPHERE, radius=float(he[0]), physicsClientId=c)
+            else:
+                col = p.createCollisionShape(p.GEOM_MESH, vertices=mesh.vertices.tolist(), physicsClientId=c)
+        vis = p.createVisualShape(p.GEOM_MESH, vertices=mesh.vertices.tolist(),
+                                  indices=mesh.faces.reshape(-1).tolist(), physicsClientId=c)
+        return p.createMultiBody(baseMass=mass, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
+                                 basePosition=list(position), baseOrientation=list(orientation), physicsClientId=c)
+
+    def pose_of(self, uid: int) -> Tuple[np.ndarray, np.ndarray]:
+        pos, orn = self.p.getBasePositionAndOrientation(uid, physicsClientId=self.client)
+        rot = np.asarray(self.p.getMatrixFromQuaternion(orn), dtype=np.float64).reshape(3, 3)
+        return np.asarray(pos, dtype=np.float64), rot
+
+    def hide(self, bodies: List[Body]) -> None:
+        for b in bodies:
+            self.p.resetBasePositionAndOrientation(b.uid, _FAR_AWAY, (0, 0, 0, 1), physicsClientId=self.client)
+
+    def show(self, bodies: List[Body]) -> None:
+        for b in bodies:
+            q = _quat_from_matrix(b.rotation)
+            self.p.resetBasePositionAndOrientation(b.uid, b.position.tolist(), q, physicsClientId=self.client)
+
+    # ------------------------------------------------------------ scenes
+    def build(self, rng: np.random.Generator, *, num_objects: int, on_floor: bool = False,
+              max_steps: int = 1200, rest_speed: float = 0.01, ycb_p: float = 0.5,
+              primitive_p: float = 0.35) -> PhysicsScene:
+        """Build and settle a scene with ``num_objects`` dropped objects (those that fall off
+        the support or are still moving after ``max_steps`` steps of 1/240 s are removed)."""
+        p, c = self.p, self.client
+        p.resetSimulation(physicsClientId=c)
+        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        p.setPhysicsEngineParameter(fixedTimeStep=1.0 / 240, numSolverIterations=30, physicsClientId=c)
+        background: List[Body] = []
+
+        def static(mesh, label, pos, app, yaw=0.0):
+            q = p.getQuaternionFromEuler([0, 0, yaw])
+            uid = self._add(mesh, mass=0.0, position=pos, orientation=q)
+            b = Body(uid, label, mesh, app)
+            b.position, b.rotation = self.pose_of(uid)
+            background.append(b)
+            return b
+
+        # table top at z = 0 (or no table: objects on the floor at z = 0)
+        table = None
+        if on_floor:
+            floor_z = 0.0
+            half = np.array([1.2, 1.2])
+        else:
+            height = rng.uniform(0.55, 0.9)
+            floor_z = -height
+            half = np.array([rng.uniform(0.3, 0.8), rng.uniform(0.25, 0.55)])
+            thick = rng.uniform(0.02, 0.06)
+            top_app = random_appearance(rng, period=(0.1, 0.6), gloss_p=0.3, dark_p=0.05)
+            static(assets.box(half[0], half[1], thick / 2, "table"), 2, (0, 0, -thick / 2), top_app)
+            leg_app = random_appearance(rng, period=(0.1, 0.5), gloss_p=0.2, dark_p=0.15)
+            leg = rng.uniform(0.015, 0.04)
+            leg_h = (height - thick) / 2
+            inset = rng.uniform(0.02, 0.1)
+            if rng.uniform() < 0.3:  # a panel below the edge (desk) instead of legs
+                static(assets.box(half[0], 0.01, leg_h, "table_panel"), 2, (0, half[1] - inset, -thick - leg_h),
+                       leg_app)
+            for sx in (-1, 1):
+                for sy in (-1, 1):
+                    static(assets.box(leg, leg, leg_h, "table_leg"), 2,
+                           (sx * (half[0] - inset), sy * (half[1] - inset), -thick - leg_h), leg_app)
+            table = {"half_size": half.round(4).tolist(), "height": round(float(height), 4),
+                     "thickness": round(float(thick), 4), "texture": top_app.kind}
+        floor_app = random_appearance(rng, period=(0.2, 1.0), gloss_p=0.2, dark_p=0.05)
+        static(assets.box(4.0, 4.0, 0.01, "floor"), 1, (0, 0, floor_z - 0.01), floor_app)
+        azimuth = rng.uniform(0, 2 * np.pi)
+        # walls and furniture-like blocks behind or beside the table
+        for k in range(int(rng.integers(0, 3))):
+            ang = azimuth + np.pi + k * np.pi / 2 + rng.uniform(-0.3, 0.3)
+            dist = rng.uniform(0.8, 2.2)
+            app = random_appearance(rng, period=(0.2, 1.5), gloss_p=0.05, dark_p=0.03)
+            static(assets.box(3.0, 0.02, 1.4, "wall"), 0,
+                   (dist * np.cos(ang), dist * np.sin(ang), floor_z + 1.4), app, yaw=ang + np.pi / 2)
+        for _ in range(int(rng.integers(0, 5))):
+            ang = rng.uniform(0, 2 * np.pi)
+            dist = np.linalg.norm(half) + rng.uniform(0.2, 1.0)
+            pos = np.array([dist * np.cos(ang), dist * np.sin(ang)])
+            app = random_appearance(rng, period=(0.1, 0.8), gloss_p=0.2, dark_p=0.15)
+            yaw = rng.uniform(0, np.pi)
+            if rng.uniform() < 0.5:  # a box, cabinet or crate
+                he = np.array([rng.uniform(0.15, 0.5), rng.uniform(0.15, 0.5), rng.uniform(0.2, 0.7)])
+                static(assets.box(*he, name="furniture"), 0, (pos[0], pos[1], floor_z + he[2]), app, yaw)
+            else:  # a chair-like block: seat and back
+                seat_h = rng.uniform(0.4, 0.5)
+                w = rng.uniform(0.18, 0.25)
+                static(assets.box(w, w, seat_h / 2, "chair_seat"), 0, (pos[0], pos[1], floor_z + seat_h / 2), app, yaw)
+                back = np.array([-np.sin(yaw), np.cos(yaw)]) * w
+                static(assets.box(w, 0.02, 0.25, "chair_back"), 0,
+                       (pos[0] + back[0], pos[1] + back[1], floor_z + seat_h + 0.25), app, yaw)
+
+        # objects dropped over a cluster on the support
+        limit = half - 0.04
+        spread = rng.uniform(0.08, 0.3)
+        focus_xy = rng.uniform(-1, 1, 2) * np.maximum(limit - spread, 0.0)
+        if rng.uniform() < 0.2:  # sometimes the objects crowd an edge of the table
+            side = int(rng.integers(2))
+            focus_xy[side] = np.sign(rng.uniform(-1, 1)) * max(limit[side] - spread * 0.5, 0.0)
+        dropped: List[Body] = []
+        aabbs = []
+        for _ in range(num_objects):
+            mesh = _random_object(rng, ycb_p=ycb_p, primitive_p=primitive_p)
+            he = mesh.half_extents
+            if rng.uniform() < 0.5:
+                q = p.getQuaternionFromEuler([0, 0, rng.uniform(0, 2 * np.pi)])  # as it stands
+            else:
+                v = rng.normal(size=4)
+                q = tuple(v / np.linalg.norm(v))
+            rot = np.asarray(p.getMatrixFromQuaternion(q)).reshape(3, 3)
+            ext = np.abs(rot) @ he  # world half extents of the rotated box
+            r = spread * np.sqrt(rng.uniform())
+            ang = rng.uniform(0, 2 * np.pi)
+            xy = np.clip(focus_xy + r * np.array([np.cos(ang), np.sin(ang)]), -limit, limit)
+            z = 0.0
+            for (lo, hi) in aabbs:  # above everything already dropped that overlaps in x, y
+                if np.all(xy + ext[:2] > lo[:2]) and np.all(xy - ext[:2] < hi[:2]):
+                    z = max(z, hi[2])
+            z += ext[2] + 0.003
+            aabbs.append((np.r_[xy - ext[:2], z - ext[2]], np.r_[xy + ext[:2], z + ext[2]]))
+            vol = float(np.prod(2 * he))
+            mass = float(np.clip(vol * rng.uniform(150, 700), 0.01, 2.0))
+            uid = self._add(mesh, mass=mass, position=(xy[0], xy[1], z), orientation=q)
+            p.changeDynamics(uid, -1, lateralFriction=float(rng.uniform(0.5, 1.0)), rollingFriction=0.002,
+                             spinningFriction=0.002, restitution=0.0, linearDamping=0.1, angularDamping=0.3,
+                             physicsClientId=c)
+            dropped.append(Body(uid, 0, mesh, random_appearance(rng, period=(0.02, 0.2))))
+        steps = 0
+        moving = dropped
+        while steps < max_steps:
+            for _ in range(24):
+                p.stepSimulation(physicsClientId=c)
+            steps += 24
+            moving = [b for b in dropped if self._speed(b.uid) > rest_speed]
+            if not moving:
+                break
+        keep, removed = [], 0
+        still_moving = {b.uid for b in moving}
+        for b in dropped:
+            b.position, b.rotation = self.pose_of(b.uid)
+            lo, hi = p.getAABB(b.uid, physicsClientId=c)
+            off = lo[2] < -0.02 or np.any(np.abs(b.position[:2]) > half)
+            if off or b.uid in still_moving:
+                p.removeBody(b.uid, physicsClientId=c)
+                removed += 1
+                continue
+            p.resetBaseVelocity(b.uid, [0, 0, 0], [0, 0, 0], physicsClientId=c)
+            b.label = 3 + len(keep)
+            keep.append(b)
+        el, az = np.deg2rad(rng.uniform(30, 85)), rng.uniform(0, 2 * np.pi)
+        light = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        centre = np.mean([b.position for b in keep], 0) if keep else np.r_[focus_xy, 0.0]
+        focus = np.array([centre[0], centre[1], 0.0])
+        return PhysicsScene(c, keep, background, table, focus, float(azimuth), light,
+                            float(rng.uniform(0.2, 0.5)), steps=steps, removed=removed,
+                            info={"spread": float(spread)})
+
+    def _speed(self, uid: int) -> float:
+        lin, ang = self.p.getBaseVelocity(uid, physicsClientId=self.client)
+        # angular speed weighted by a 5 cm lever: what a point on the surface moves
+        return max(float(np.linalg.norm(lin)), 0.05 * float(np.linalg.norm(ang)))
+
+
+def _quat_from_matrix(r: np.ndarray) -> list:
+    """(x, y, z, w) quaternion of a rotation matrix."""
+    tr = np.trace(r)
+    if tr > 0:
+        s = np.sqrt(tr + 1.0) * 2
+        q = [(r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, 0.25 * s]
+    else:
+        i = int(np.argmax(np.diag(r)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = np.sqrt(1.0 + r[i, i] - r[j, j] - r[k, k]) * 2
+        q = [0.0, 0.0, 0.0, (r[k, j] - r[j, k]) / s]
+        q[i] = 0.25 * s
+        q[j] = (r[j, i] + r[i, j]) / s
+        q[k] = (r[k, i] + r[i, k]) / s
+    q = np.asarray(q)
+    return (q / np.linalg.norm(q)).tolist()
+
+
+def _random_object(rng: np.random.Generator, *, ycb_p: float, primitive_p: float) -> assets.Mesh:
+    """A YCB mesh, a primitive or a random mesh, scaled to a tabletop size (longest side 3-30 cm)."""
+    u = rng.uniform()
+    if u < ycb_p:
+        names = assets.ycb_names()
+        mesh = assets.ycb_mesh(names[int(rng.integers(len(names)))])
+        longest = float(2 * mesh.half_extents.max())
+        target = np.clip(longest * np.exp(rng.uniform(np.log(0.6), np.log(1.6))), 0.03, 0.30)
+        return mesh.scaled(target / max(longest, 1e-6))
+    if u < ycb_p + primitive_p:
+        kind = int(rng.integers(7))
+        if kind == 0:  # box
+            return assets.box(*rng.uniform(0.015, 0.12, 3))
+        if kind == 1:  # thin board, book, packet lying flat
+            return assets.box(rng.uniform(0.04, 0.15), rng.uniform(0.03, 0.11), rng.uniform(0.004, 0.02), "board")
+        if kind == 2:  # can, bottle, plate
+            if rng.uniform() < 0.25:
+                return assets.cylinder(rng.uniform(0.05, 0.13), rng.uniform(0.008, 0.02))
+            return assets.cylinder(rng.uniform(0.015, 0.06), rng.uniform(0.03, 0.25))
+        if kind == 3:
+            r = rng.uniform(0.015, 0.07)
+            if rng.uniform() < 0.5:
+                return assets.ellipsoid(r, r, r)
+            return assets.ellipsoid(r, r * rng.uniform(0.5, 1.0), r * rng.uniform(0.4, 1.0))
+        if kind == 4:
+            r = rng.uniform(0.04, 0.12)
+            return assets.bowl(r, r * rng.uniform(0.35, 0.7), max(0.003, r * 0.06))
+        if kind == 5:
+            return assets.frustum(rng.uniform(0.02, 0.07), rng.uniform(0.0, 0.06), rng.uniform(0.03, 0.2))
+        return assets.box(*(rng.uniform(0.015, 0.05, 3) * [1, 1, 1]))  # small cube-ish block
+    size = rng.uniform(0.015, 0.09, 3)
+    if rng.uniform() < 0.5:
+        return assets.blob(rng, size)
+    return assets.random_hull(rng, size)

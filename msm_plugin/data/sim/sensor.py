@@ -1,0 +1,163 @@
+"""A depth-sensor model: what a RealSense D4xx or a Kinect v1 does to a clean depth image.
+
+Applied to (H, W) float32 metres (0 = no reading), it returns depth with
+- occlusion shadows: pixels the second view (the other imager, or the projector) cannot see,
+  found by ray geometry along each row, so the band beside a depth step is as wide as the
+  disparity difference (on the left of objects when the second view is on the right);
+- RealSense's invalid left band (columns the second imager does not see) and fixed borders;
+- holes on dark or shiny surfaces (a random fraction, in blobs) and along depth edges;
+- flying pixels at depth edges, interpolated between the foreground and background depth;
+- noise and quantisation in disparity, so both grow as z^2; the caller rounds to 1 mm.
+Widths are defined at 640 px wide and scale with the image (all geometry uses the actual fx).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import cv2
+import numpy as np
+
+from ..synthetic.camera import Intrinsics
+from .cameras import REF_HEIGHT, REF_WIDTH, CameraModel
+
+
+@dataclass(frozen=True)
+class SensorOptions:
+    """Probabilities and fractions of the model (per view, the rates are drawn in the ranges)."""
+
+    flying_p: tuple = (0.2, 0.6)  # of the pixels right beside a depth step
+    edge_hole_p: tuple = (0.1, 0.4)  # of the pixels within edge_hole_px of a depth step
+    edge_hole_px: float = 1.5  # at 640 px wide
+    dark_hole_fraction: tuple = (0.05, 0.6)  # of a dark surface's pixels
+    specular_hole: float = 0.5  # specular highlight strength above which depth is lost
+    step: float = 0.02  # metres (plus 3 % of z): a depth step
+    noise: bool = True
+    quantize: bool = True
+
+
+def shadow_mask(depth: np.ndarray, intr: Intrinsics, camera: CameraModel) -> tuple:
+    """(occluded, outside) boolean (H, W): pixels the second view cannot see because a nearer
+    surface hides them, and pixels outside its image (the stereo left band)."""
+    h, w = depth.shape
+    z = np.where(depth > 0, depth, np.inf)
+    disp = intr.fx * camera.baseline / z  # pixels at this resolution; 0 where no reading
+    u = np.arange(w, dtype=np.float64)[None, :]
+    if camera.second_view_side == "right":
+        xr = u - disp  # column in the second view
+        # occluded if a pixel further right lands left of it in the second view
+        rmin = np.minimum.accumulate(xr[:, ::-1], axis=1)[:, ::-1]
+        later = np.concatenate([rmin[:, 1:], np.full((h, 1), np.inf)], axis=1)
+        occluded = xr > later + 1e-6
+        outside = xr < -0.5
+    else:
+        xr = u + disp
+        lmax = np.maximum.accumulate(xr, axis=1)
+        earlier = np.concatenate([np.full((h, 1), -np.inf), lmax[:, :-1]], axis=1)
+        occluded = xr < earlier - 1e-6
+        outside = xr > w - 0.5
+    valid = depth > 0
+    return occluded & valid, outside & valid
+
+
+def depth_steps(depth: np.ndarray, step: float) -> tuple:
+    """(near side, far side) boolean (H, W): pixels with a 4-neighbour more than ``step`` + 3 %
+    of z away, on the nearer and on the farther side of the step."""
+    z = np.where(depth > 0, depth, 50.0).astype(np.float32)
+    near = np.zeros(z.shape, bool)
+    far = np.zeros(z.shape, bool)
+    for axis in (0, 1):
+        d = np.diff(z, axis=axis)
+        thr = step + 0.03 * np.minimum(z[:-1] if axis == 0 else z[:, :-1], z[1:] if axis == 0 else z[:, 1:])
+        big = np.abs(d) > thr
+        lo = [slice(None)] * 2
+        hi = [slice(None)] * 2
+        lo[axis], hi[axis] = slice(0, -1), slice(1, None)
+        # d > 0: the first pixel is nearer
+        near[tuple(lo)] |= big & (d > 0)
+        far[tuple(hi)] |= big & (d > 0)
+        far[tuple(lo)] |= big & (d < 0)
+        near[tuple(hi)] |= big & (d < 0)
+    return near & (depth > 0), far & (depth > 0)
+
+
+def _blobs(rng: np.random.Generator, h: int, w: int, cells: int = 24) -> np.ndarray:
+    g = rng.uniform(0, 1, (max(2, h * cells // max(h, w)), cells)).astype(np.float32)
+    return cv2.resize(g, (w, h), interpolation=cv2.INTER_CUBIC)
+
+
+def apply_sensor(
+    depth: np.ndarray,
+    *,
+    intr: Intrinsics,
+    camera: CameraModel,
+    rng: np.random.Generator,
+    dark: Optional[np.ndarray] = None,
+    specular: Optional[np.ndarray] = None,
+    options: SensorOptions = SensorOptions(),
+) -> np.ndarray:
+    """Sensor-like (H, W) float32 depth in metres (0 = no reading) from clean ``depth``.
+
+    Args:
+        dark: (H, W) bool, surfaces dark or shiny enough to lose depth in patches.
+        specular: (H, W) float, specular highlight strength.
+    """
+    h, w = depth.shape
+    sx = w / REF_WIDTH
+    o = options
+    valid = depth > 0
+    z = depth.astype(np.float64).copy()
+    near, far = depth_steps(depth, o.step)
+    # flying pixels: beside a step, interpolated between the two sides (pixels on the far side
+    # take a value between their depth and their nearest neighbour's)
+    fly = far & (rng.uniform(size=(h, w)) < rng.uniform(*o.flying_p) * min(1.0, sx))
+    if fly.any():
+        zz = np.where(valid, z, 0.0)
+        nearest = np.full((h, w), np.inf)
+        for dv, du in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+            shifted = np.roll(zz, (dv, du), axis=(0, 1))
+            nearest = np.minimum(nearest, np.where(shifted > 0, shifted, np.inf))
+        t = rng.uniform(0.15, 0.85, size=(h, w))
+        ok = fly & np.isfinite(nearest) & (nearest < z)
+        z[ok] = nearest[ok] + t[ok] * (z[ok] - nearest[ok])
+    holes = np.zeros((h, w), bool)
+    # occlusion shadow and the stereo left band
+    occluded, outside = shadow_mask(depth, intr, camera)
+    holes |= occluded
+    if camera.left_band:
+        holes |= outside
+    # holes along depth edges
+    k = max(1, int(round(o.edge_hole_px * sx)))
+    edge = cv2.dilate((near | far).astype(np.uint8), np.ones((2 * k - 1, 2 * k - 1), np.uint8)).astype(bool)
+    holes |= edge & (rng.uniform(size=(h, w)) < rng.uniform(*o.edge_hole_p))
+    # dark and shiny surfaces
+    if dark is not None and dark.any():
+        holes |= dark & (_blobs(rng, h, w) < rng.uniform(*o.dark_hole_fraction))
+    if specular is not None:
+        holes |= specular > o.specular_hole
+    # noise and quantisation in disparity, at 640 px wide: z^2 growth
+    f640 = intr.fx / sx
+    disp = np.where(valid, f640 * camera.baseline / np.where(valid, z, 1.0), 0.0)
+    if o.noise:
+        smooth = cv2.resize(rng.standard_normal((max(2, h // 8), max(2, w // 8))).astype(np.float32), (w, h),
+                            interpolation=cv2.INTER_LINEAR)
+        disp = disp + camera.disparity_noise * (0.6 * smooth + 0.8 * rng.standard_normal((h, w)))
+    if o.quantize:
+        disp = np.round(disp / camera.disparity_step) * camera.disparity_step
+    with np.errstate(divide="ignore"):
+        out = np.where(valid & (disp > 0), f640 * camera.baseline / np.maximum(disp, 1e-9), 0.0)
+    out[holes] = 0.0
+    out[(out < camera.min_depth) | (out > camera.max_depth)] = 0.0
+    for side, width in camera.border:
+        n = int(round(width * (sx if side in ("left", "right") else h / REF_HEIGHT)))
+        if n <= 0:
+            continue
+        if side == "left":
+            out[:, :n] = 0
+        elif side == "right":
+            out[:, w - n:] = 0
+        elif side == "top":
+            out[:n] = 0
+        else:
+            out[h - n:] = 0
+    return out.astype(np.float32)

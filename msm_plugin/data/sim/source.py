@@ -1,0 +1,90 @@
+"""The physics generator as a view source for the dataset-layout writers
+(synthetic.formats): scenes built and settled with pybullet, cameras like real ones,
+rendered with TinyRenderer depth and ids and numpy shading, depth through the sensor model."""
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import numpy as np
+
+from ..synthetic.camera import CameraPose, Intrinsics
+from ..synthetic.render import RenderedView
+from .cameras import CAMERA_CHOICES, pick_camera, sample_view
+from .physics import PhysicsScene, World
+from .render import render_physics_view
+from .sensor import SensorOptions
+
+DEFAULT_OBJECTS = (1, 20)
+
+
+class PhysicsSource:
+    """Scene / pose / render functions of the physics generator (one pybullet client, opened
+    on first use).
+
+    Args:
+        objects: (min, max) objects dropped per scene (some may fall off and be removed).
+        camera: "mixed" (RealSense or Kinect per scene), "realsense" or "kinect".
+        sensor: the sensor model's default when the writer does not decide (see degrade).
+        focal_scale: multiplies the camera's focal length (2: the central half of the view).
+        intrinsics: fixed intrinsics instead of the camera model's (e.g. a given real camera).
+    """
+
+    name = "pybullet"
+
+    def __init__(self, *, objects: Sequence[int] = DEFAULT_OBJECTS, camera: str = "mixed",
+                 focal_scale: float = 1.0, intrinsics: Optional[Intrinsics] = None,
+                 sensor_options: SensorOptions = SensorOptions(), max_steps: int = 1200):
+        lo, hi = (int(x) for x in objects)
+        if not 1 <= lo <= hi:
+            raise ValueError(f"objects must be (min, max) with 1 <= min <= max, got {tuple(objects)}")
+        if camera not in CAMERA_CHOICES:
+            raise ValueError(f"unknown camera {camera!r}; expected one of {CAMERA_CHOICES}")
+        if not float(focal_scale) > 0:
+            raise ValueError(f"focal_scale must be > 0, got {focal_scale}")
+        self.objects, self.camera, self.focal_scale = (lo, hi), camera, float(focal_scale)
+        self.fixed_intrinsics = intrinsics
+        self.sensor_options = sensor_options
+        self.max_steps = int(max_steps)
+        self._world: Optional[World] = None
+
+    @property
+    def world(self) -> World:
+        if self._world is None:
+            self._world = World()
+        return self._world
+
+    def close(self) -> None:
+        if self._world is not None:
+            self._world.close()
+            self._world = None
+
+    def scene(self, rng: np.random.Generator, *, on_floor: bool = False, max_objects: int = 20) -> PhysicsScene:
+        lo, hi = self.objects
+        hi = max(lo, min(hi, int(max_objects)))
+        camera = pick_camera(self.camera, rng)
+        jitter_seed = int(rng.integers(2 ** 32))  # this unit's intrinsics jitter
+        scene = self.world.build(rng, num_objects=int(rng.integers(lo, hi + 1)), on_floor=on_floor,
+                                 max_steps=self.max_steps)
+        scene.camera = camera
+        scene.info["intrinsics_seed"] = jitter_seed
+        return scene
+
+    def intrinsics(self, scene: PhysicsScene, intr: Intrinsics) -> Intrinsics:
+        """The scene's camera at ``intr``'s size (or the fixed intrinsics)."""
+        if self.fixed_intrinsics is not None:
+            return self.fixed_intrinsics
+        rng = np.random.default_rng(scene.info["intrinsics_seed"])
+        return scene.camera.intrinsics(height=intr.height, width=intr.width, rng=rng, focal_scale=self.focal_scale)
+
+    def pose(self, rng: np.random.Generator, scene: PhysicsScene, *, distance_range=None,
+             elevation_deg=None) -> CameraPose:
+        kw = {}
+        if distance_range is not None:
+            kw["distance_range"] = (max(0.4, distance_range[0]), distance_range[1])
+        if elevation_deg is not None:
+            kw["elevation_deg"] = elevation_deg
+        return sample_view(rng, scene.focus, target_jitter=min(0.08, 0.3 * scene.info.get("spread", 0.1) + 0.02),
+                           **kw)
+
+    def render(self, scene: PhysicsScene, intr: Intrinsics, pose: CameraPose, **kw) -> RenderedView:
+        return render_physics_view(self.world, scene, intr, pose, sensor_options=self.sensor_options, **kw)
