@@ -125,7 +125,12 @@ def ycb_mesh(name: str, cells: int = 24) -> Mesh:
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no YCB mesh {name!r}: {path!r} is missing; reinstall {_SIM_EXTRA}")
     v, f = cluster_simplify(read_stl(path), cells=cells)
-    return _centred("ycb/" + name, v, f)
+    verts = v.astype(np.float64)
+    centre = (verts.max(0) + verts.min(0)) / 2.0
+    # both windings: clustering merges the two sides of thin walls (lids, plates, cups) into
+    # one sheet, which back-face culling would otherwise leave with holes
+    faces = np.concatenate([f, f[:, ::-1]], 0).astype(np.int32)
+    return Mesh("ycb/" + name, (verts - centre).astype(np.float32), faces)
 
 
 # ---------------------------------------------------------------- procedural shapes

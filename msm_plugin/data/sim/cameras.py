@@ -81,12 +81,15 @@ def sample_view(
     elevation_deg: tuple = (20.0, 80.0),
     roll_deg: float = 4.0,
     target_jitter: float = 0.08,
+    azimuth: float = 0.0,
+    azimuth_range_deg: float = 180.0,
 ) -> CameraPose:
     """A camera ``distance_range`` metres from a jittered ``target``, looking down at
-    ``elevation_deg`` degrees, any yaw, rolled by N(0, ``roll_deg``) degrees (clipped at 3 sigma)."""
+    ``elevation_deg`` degrees, from an azimuth within ``azimuth_range_deg`` of ``azimuth``
+    (radians; 180: any yaw), rolled by N(0, ``roll_deg``) degrees (clipped at 3 sigma)."""
     dist = rng.uniform(*distance_range)
     elev = np.deg2rad(rng.uniform(*elevation_deg))
-    az = rng.uniform(0, 2 * np.pi)
+    az = azimuth + np.deg2rad(rng.uniform(-azimuth_range_deg, azimuth_range_deg))
     tgt = np.asarray(target, dtype=np.float64) + np.r_[rng.uniform(-target_jitter, target_jitter, 2), 0.0]
     pos = tgt + dist * np.array([np.cos(elev) * np.cos(az), np.cos(elev) * np.sin(az), np.sin(elev)])
     pose = look_at(pos, tgt)

@@ -168,16 +168,16 @@ class World:
                      "thickness": round(float(thick), 4), "texture": top_app.kind}
         floor_app = random_appearance(rng, period=(0.2, 1.0), gloss_p=0.2, dark_p=0.05)
         static(assets.box(4.0, 4.0, 0.01, "floor"), 1, (0, 0, floor_z - 0.01), floor_app)
-        azimuth = rng.uniform(0, 2 * np.pi)
+        azimuth = rng.uniform(0, 2 * np.pi)  # the side the cameras look from
         # walls and furniture-like blocks behind or beside the table
         for k in range(int(rng.integers(0, 3))):
-            ang = azimuth + np.pi + k * np.pi / 2 + rng.uniform(-0.3, 0.3)
-            dist = rng.uniform(0.8, 2.2)
+            ang = azimuth + np.pi + rng.uniform(-0.7, 0.7)  # behind the table, never behind a camera
+            dist = rng.uniform(1.2, 2.5)
             app = random_appearance(rng, period=(0.2, 1.5), gloss_p=0.05, dark_p=0.03)
             static(assets.box(3.0, 0.02, 1.4, "wall"), 0,
                    (dist * np.cos(ang), dist * np.sin(ang), floor_z + 1.4), app, yaw=ang + np.pi / 2)
         for _ in range(int(rng.integers(0, 5))):
-            ang = rng.uniform(0, 2 * np.pi)
+            ang = azimuth + np.pi + rng.uniform(-0.5, 0.5) * np.pi  # on the far side of the cameras
             dist = np.linalg.norm(half) + rng.uniform(0.2, 1.0)
             pos = np.array([dist * np.cos(ang), dist * np.sin(ang)])
             app = random_appearance(rng, period=(0.1, 0.8), gloss_p=0.2, dark_p=0.15)
@@ -200,56 +200,59 @@ class World:
         if rng.uniform() < 0.2:  # sometimes the objects crowd an edge of the table
             side = int(rng.integers(2))
             focus_xy[side] = np.sign(rng.uniform(-1, 1)) * max(limit[side] - spread * 0.5, 0.0)
-        dropped: List[Body] = []
-        aabbs = []
-        for _ in range(num_objects):
-            mesh = _random_object(rng, ycb_p=ycb_p, primitive_p=primitive_p)
-            he = mesh.half_extents
-            if rng.uniform() < 0.5:
-                q = p.getQuaternionFromEuler([0, 0, rng.uniform(0, 2 * np.pi)])  # as it stands
-            else:
-                v = rng.normal(size=4)
-                q = tuple(v / np.linalg.norm(v))
-            rot = np.asarray(p.getMatrixFromQuaternion(q)).reshape(3, 3)
-            ext = np.abs(rot) @ he  # world half extents of the rotated box
-            r = spread * np.sqrt(rng.uniform())
-            ang = rng.uniform(0, 2 * np.pi)
-            xy = np.clip(focus_xy + r * np.array([np.cos(ang), np.sin(ang)]), -limit, limit)
-            z = 0.0
-            for (lo, hi) in aabbs:  # above everything already dropped that overlaps in x, y
-                if np.all(xy + ext[:2] > lo[:2]) and np.all(xy - ext[:2] < hi[:2]):
-                    z = max(z, hi[2])
-            z += ext[2] + 0.003
-            aabbs.append((np.r_[xy - ext[:2], z - ext[2]], np.r_[xy + ext[:2], z + ext[2]]))
-            vol = float(np.prod(2 * he))
-            mass = float(np.clip(vol * rng.uniform(150, 700), 0.01, 2.0))
-            uid = self._add(mesh, mass=mass, position=(xy[0], xy[1], z), orientation=q)
-            p.changeDynamics(uid, -1, lateralFriction=float(rng.uniform(0.5, 1.0)), rollingFriction=0.002,
-                             spinningFriction=0.002, restitution=0.0, linearDamping=0.1, angularDamping=0.3,
-                             physicsClientId=c)
-            dropped.append(Body(uid, 0, mesh, random_appearance(rng, period=(0.02, 0.2))))
-        steps = 0
-        moving = dropped
-        while steps < max_steps:
-            for _ in range(24):
-                p.stepSimulation(physicsClientId=c)
-            steps += 24
-            moving = [b for b in dropped if self._speed(b.uid) > rest_speed]
-            if not moving:
+        keep: List[Body] = []
+        steps = removed = 0
+        for _attempt in range(3):  # drop again in the rare case that everything fell off
+            dropped: List[Body] = []
+            aabbs = []
+            for _ in range(num_objects):
+                mesh = _random_object(rng, ycb_p=ycb_p, primitive_p=primitive_p)
+                he = mesh.half_extents
+                if rng.uniform() < 0.5:
+                    q = p.getQuaternionFromEuler([0, 0, rng.uniform(0, 2 * np.pi)])  # as it stands
+                else:
+                    v = rng.normal(size=4)
+                    q = tuple(v / np.linalg.norm(v))
+                rot = np.asarray(p.getMatrixFromQuaternion(q)).reshape(3, 3)
+                ext = np.abs(rot) @ he  # world half extents of the rotated box
+                r = spread * np.sqrt(rng.uniform())
+                ang = rng.uniform(0, 2 * np.pi)
+                xy = np.clip(focus_xy + r * np.array([np.cos(ang), np.sin(ang)]), -limit, limit)
+                z = 0.0
+                for (lo, hi) in aabbs:  # above everything already dropped that overlaps in x, y
+                    if np.all(xy + ext[:2] > lo[:2]) and np.all(xy - ext[:2] < hi[:2]):
+                        z = max(z, hi[2])
+                z += ext[2] + 0.003
+                aabbs.append((np.r_[xy - ext[:2], z - ext[2]], np.r_[xy + ext[:2], z + ext[2]]))
+                vol = float(np.prod(2 * he))
+                mass = float(np.clip(vol * rng.uniform(150, 700), 0.01, 2.0))
+                uid = self._add(mesh, mass=mass, position=(xy[0], xy[1], z), orientation=q)
+                p.changeDynamics(uid, -1, lateralFriction=float(rng.uniform(0.5, 1.0)), rollingFriction=0.002,
+                                 spinningFriction=0.002, restitution=0.0, linearDamping=0.1, angularDamping=0.3,
+                                 physicsClientId=c)
+                dropped.append(Body(uid, 0, mesh, random_appearance(rng, period=(0.02, 0.2))))
+            moving = dropped
+            start = steps
+            while steps - start < max_steps:
+                for _ in range(24):
+                    p.stepSimulation(physicsClientId=c)
+                steps += 24
+                moving = [b for b in dropped if self._speed(b.uid) > rest_speed]
+                if not moving:
+                    break
+            still_moving = {b.uid for b in moving}
+            for b in dropped:
+                b.position, b.rotation = self.pose_of(b.uid)
+                lowest = float((b.mesh.vertices @ b.rotation.T)[:, 2].min() + b.position[2])
+                off = lowest < -0.02 or np.any(np.abs(b.position[:2]) > half)  # fell off the support
+                if off or b.uid in still_moving:
+                    p.removeBody(b.uid, physicsClientId=c)
+                    removed += 1
+                    continue
+                b.label = 3 + len(keep)
+                keep.append(b)
+            if keep:
                 break
-        keep, removed = [], 0
-        still_moving = {b.uid for b in moving}
-        for b in dropped:
-            b.position, b.rotation = self.pose_of(b.uid)
-            lo, hi = p.getAABB(b.uid, physicsClientId=c)
-            off = lo[2] < -0.02 or np.any(np.abs(b.position[:2]) > half)
-            if off or b.uid in still_moving:
-                p.removeBody(b.uid, physicsClientId=c)
-                removed += 1
-                continue
-            p.resetBaseVelocity(b.uid, [0, 0, 0], [0, 0, 0], physicsClientId=c)
-            b.label = 3 + len(keep)
-            keep.append(b)
         el, az = np.deg2rad(rng.uniform(30, 85)), rng.uniform(0, 2 * np.pi)
         light = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
         centre = np.mean([b.position for b in keep], 0) if keep else np.r_[focus_xy, 0.0]

@@ -72,9 +72,13 @@ def render_physics_view(
     gloss = np.zeros(h * w, dtype=np.float32)
     dark = np.zeros(h * w, dtype=bool)
     flat = seg.reshape(-1)
-    for uid in np.unique(flat[flat >= 0]):
+    order = np.argsort(flat, kind="stable")  # pixels grouped by body: one pass, not one per body
+    uids, starts, counts = np.unique(flat[order], return_index=True, return_counts=True)
+    for uid, s0, n in zip(uids, starts, counts):
+        if uid < 0:
+            continue
         b = bodies[int(uid)]
-        m = flat == uid
+        m = order[s0:s0 + n]
         rot = b.rotation.astype(np.float32)
         local = (pts[m] - b.position.astype(np.float32)) @ rot
         albedo[m] = sample_albedo(b.appearance, local, normals_w[m] @ rot)
@@ -119,7 +123,7 @@ def render_physics_view(
             raise ValueError("render_physics_view: degrade=True needs an rng")
         camera = scene.camera or CAMERAS["realsense"]
         lum = (albedo @ _LUMA) * shade
-        depth = apply_sensor(depth, intr=intr, camera=camera, rng=rng, dark=dark | (lum < 6),
+        depth = apply_sensor(depth, intr=intr, camera=camera, rng=rng, dark=dark | (lum < 3),
                              specular=spec, options=sensor_options)
     depth_mm = np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)
     return RenderedView(rgb=rgb, depth=depth, depth_mm=depth_mm, label=label)

@@ -30,7 +30,8 @@ class SensorOptions:
     edge_hole_p: tuple = (0.1, 0.4)  # of the pixels within edge_hole_px of a depth step
     edge_hole_px: float = 1.5  # at 640 px wide
     dark_hole_fraction: tuple = (0.05, 0.6)  # of a dark surface's pixels
-    specular_hole: float = 0.5  # specular highlight strength above which depth is lost
+    specular_hole: float = 0.6  # specular highlight strength above which depth may be lost
+    specular_hole_fraction: tuple = (0.2, 0.8)  # of those pixels
     step: float = 0.02  # metres (plus 3 % of z): a depth step
     noise: bool = True
     quantize: bool = True
@@ -133,8 +134,8 @@ def apply_sensor(
     # dark and shiny surfaces
     if dark is not None and dark.any():
         holes |= dark & (_blobs(rng, h, w) < rng.uniform(*o.dark_hole_fraction))
-    if specular is not None:
-        holes |= specular > o.specular_hole
+    if specular is not None and (specular > o.specular_hole).any():
+        holes |= (specular > o.specular_hole) & (_blobs(rng, h, w) < rng.uniform(*o.specular_hole_fraction))
     # noise and quantisation in disparity, at 640 px wide: z^2 growth
     f640 = intr.fx / sx
     disp = np.where(valid, f640 * camera.baseline / np.where(valid, z, 1.0), 0.0)

@@ -83,8 +83,9 @@ class PhysicsSource:
             kw["distance_range"] = (max(0.4, distance_range[0]), distance_range[1])
         if elevation_deg is not None:
             kw["elevation_deg"] = elevation_deg
+        # any yaw over the front half of the table; walls and furniture stand at the back
         return sample_view(rng, scene.focus, target_jitter=min(0.08, 0.3 * scene.info.get("spread", 0.1) + 0.02),
-                           **kw)
+                           azimuth=scene.azimuth, azimuth_range_deg=100.0, **kw)
 
     def render(self, scene: PhysicsScene, intr: Intrinsics, pose: CameraPose, **kw) -> RenderedView:
         return render_physics_view(self.world, scene, intr, pose, sensor_options=self.sensor_options, **kw)
