@@ -25,7 +25,7 @@ from msm_plugin.data.synthetic.camera import camera_rays  # noqa: E402
 
 H, W = 60, 80
 FEW = {"objects": (2, 4)}
-CLEAN = SensorOptions(flying_p=(0.0, 0.0), edge_hole_p=(0.0, 0.0), noise=False, quantize=False)
+CLEAN = SensorOptions(flying_p=(0.0, 0.0), edge_hole_p=(0.0, 0.0), noise=False, quantize=False, left_band_p=1.0)
 
 
 def _digest(root: Path) -> str:
@@ -135,11 +135,19 @@ def test_shadow_band_on_the_left_of_a_step_and_its_width():
     assert holes_left.max() == left_edge - 1  # the band touches the object
     assert (row[right_edge:] > 0).all()  # nothing on the right side
     assert (row[left_edge:right_edge] > 0).all()  # the object itself is seen
-    # the stereo left band: columns whose match would fall left of the second image
-    left_band = intr.fx * CAMERAS["realsense"].baseline / 1.0
-    assert (row[: int(left_band) - 1] == 0).all() and (row[int(left_band) + 1: 60] > 0).all()
+    # the stereo left band: columns whose match would fall left of the second image (a
+    # fraction of them where depth is aligned to the colour camera)
+    full = intr.fx * CAMERAS["realsense"].baseline / 1.0
+    width = int(np.argmax(row > 0))
+    assert (row[width:40] > 0).all()
+    frac = CAMERAS["realsense"].left_band
+    assert 0.85 * frac * full - 1 <= width <= 1.15 * frac * full + 1
     occluded, outside = shadow_mask(depth, intr, CAMERAS["realsense"])
     assert occluded[:, right_edge:].sum() == 0 and outside[:, 40:].sum() == 0
+    assert outside[60].sum() == pytest.approx(full, abs=1.01)
+    no_band = SensorOptions(**{**CLEAN.__dict__, "left_band_p": 0.0})
+    out = apply_sensor(depth, intr=intr, camera=CAMERAS["realsense"], rng=np.random.default_rng(0), options=no_band)
+    assert (out[:, :40] > 0).all()
 
 
 def test_border_bands_scale_with_the_image():

@@ -22,7 +22,9 @@ class CameraModel:
     view is ("right": occlusion shadows fall on the left of foreground objects).
     disparity_step / disparity_noise: sub-pixel quantisation step and noise std of the
     disparity, in pixels at 640 px wide, so depth noise and steps grow as z^2.
-    left_band: the stereo left band (columns the second imager does not see) is invalid.
+    left_band: the fraction of the stereo left band (the columns the second imager does not
+    see, f b / z wide) that is invalid; less than 1 where depth is aligned to a colour camera
+    beside the left imager (0: no band).
     border: fixed invalid band {"top"|"bottom"|"left"|"right": width in pixels at 640 x 480}.
     """
 
@@ -35,7 +37,7 @@ class CameraModel:
     second_view_side: str
     disparity_step: float
     disparity_noise: float
-    left_band: bool
+    left_band: float
     border: tuple
     min_depth: float
     max_depth: float
@@ -56,10 +58,10 @@ class CameraModel:
 # Intel RealSense D435 depth (aligned to the left imager; 50 mm stereo baseline) and Kinect v1
 # (structured light, 75 mm projector baseline, 1/8 px disparity steps: about 3 mm at 1 m).
 CAMERAS = {
-    "realsense": CameraModel("realsense", 615.0, 615.0, 320.0, 244.0, 0.050, "right", 1.0 / 16, 0.06,
-                             True, (("top", 2),), 0.2, 6.0),
+    "realsense": CameraModel("realsense", 615.0, 615.0, 320.0, 244.0, 0.050, "right", 1.0 / 16, 0.08,
+                             0.75, (("top", 2),), 0.2, 8.0),
     "kinect": CameraModel("kinect", 525.0, 525.0, 319.5, 239.5, 0.075, "right", 1.0 / 8, 0.05,
-                          False, (("right", 8),), 0.45, 6.0),
+                          0.0, (("right", 8),), 0.45, 8.0),
 }
 CAMERA_CHOICES = ("mixed",) + tuple(CAMERAS)
 

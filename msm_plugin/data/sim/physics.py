@@ -167,8 +167,17 @@ class World:
             table = {"half_size": half.round(4).tolist(), "height": round(float(height), 4),
                      "thickness": round(float(thick), 4), "texture": top_app.kind}
         floor_app = random_appearance(rng, period=(0.2, 1.0), gloss_p=0.2, dark_p=0.05)
-        static(assets.box(4.0, 4.0, 0.01, "floor"), 1, (0, 0, floor_z - 0.01), floor_app)
+        static(assets.box(6.0, 6.0, 0.01, "floor"), 1, (0, 0, floor_z - 0.01), floor_app)
         azimuth = rng.uniform(0, 2 * np.pi)  # the side the cameras look from
+        # the room: four walls 2.5-5 m away, so that every ray meets something
+        room = rng.uniform(2.5, 5.0, 4)
+        room_app = random_appearance(rng, period=(0.3, 2.0), gloss_p=0.0, dark_p=0.0,
+                                     kinds=("solid", "noise", "patches", "stripes"))
+        room_yaw = rng.uniform(0, np.pi / 2)
+        for k in range(4):
+            ang = room_yaw + k * np.pi / 2
+            static(assets.box(6.0, 0.02, 2.0, "room_wall"), 0,
+                   (room[k] * np.cos(ang), room[k] * np.sin(ang), floor_z + 2.0), room_app, yaw=ang + np.pi / 2)
         # walls and furniture-like blocks behind or beside the table
         for k in range(int(rng.integers(0, 3))):
             ang = azimuth + np.pi + rng.uniform(-0.7, 0.7)  # behind the table, never behind a camera

@@ -27,7 +27,8 @@ class SensorOptions:
     """Probabilities and fractions of the model (per view, the rates are drawn in the ranges)."""
 
     flying_p: tuple = (0.2, 0.6)  # of the pixels right beside a depth step
-    edge_hole_p: tuple = (0.1, 0.4)  # of the pixels within edge_hole_px of a depth step
+    edge_hole_p: tuple = (0.0, 0.2)  # of the pixels within edge_hole_px of a depth step
+    left_band_p: float = 0.85  # views with the stereo left band (its width varies by +-15 %)
     edge_hole_px: float = 1.5  # at 640 px wide
     dark_hole_fraction: tuple = (0.05, 0.6)  # of a dark surface's pixels
     specular_hole: float = 0.6  # specular highlight strength above which depth may be lost
@@ -37,9 +38,10 @@ class SensorOptions:
     quantize: bool = True
 
 
-def shadow_mask(depth: np.ndarray, intr: Intrinsics, camera: CameraModel) -> tuple:
+def shadow_mask(depth: np.ndarray, intr: Intrinsics, camera: CameraModel, band: float = 1.0) -> tuple:
     """(occluded, outside) boolean (H, W): pixels the second view cannot see because a nearer
-    surface hides them, and pixels outside its image (the stereo left band)."""
+    surface hides them, and pixels outside its image (the stereo left band; ``band``: the
+    fraction of its width f b / z that counts)."""
     h, w = depth.shape
     z = np.where(depth > 0, depth, np.inf)
     disp = intr.fx * camera.baseline / z  # pixels at this resolution; 0 where no reading
@@ -50,13 +52,13 @@ def shadow_mask(depth: np.ndarray, intr: Intrinsics, camera: CameraModel) -> tup
         rmin = np.minimum.accumulate(xr[:, ::-1], axis=1)[:, ::-1]
         later = np.concatenate([rmin[:, 1:], np.full((h, 1), np.inf)], axis=1)
         occluded = xr > later + 1e-6
-        outside = xr < -0.5
+        outside = u - band * disp < -0.5
     else:
         xr = u + disp
         lmax = np.maximum.accumulate(xr, axis=1)
         earlier = np.concatenate([np.full((h, 1), -np.inf), lmax[:, :-1]], axis=1)
         occluded = xr < earlier - 1e-6
-        outside = xr > w - 0.5
+        outside = u + band * disp > w - 0.5
     valid = depth > 0
     return occluded & valid, outside & valid
 
@@ -123,9 +125,10 @@ def apply_sensor(
         z[ok] = nearest[ok] + t[ok] * (z[ok] - nearest[ok])
     holes = np.zeros((h, w), bool)
     # occlusion shadow and the stereo left band
-    occluded, outside = shadow_mask(depth, intr, camera)
+    band = camera.left_band * rng.uniform(0.85, 1.15) if rng.uniform() < o.left_band_p else 0.0
+    occluded, outside = shadow_mask(depth, intr, camera, band)
     holes |= occluded
-    if camera.left_band:
+    if band > 0:
         holes |= outside
     # holes along depth edges
     k = max(1, int(round(o.edge_hole_px * sx)))
