@@ -7,11 +7,14 @@ import os
 
 import torch
 
-__all__ = ["MODEL_ZOO_DIR", "DEFAULT_CONFIG", "DEFAULT_WEIGHTS", "export_model"]
+__all__ = ["MODEL_ZOO_DIR", "DEFAULT_CONFIG", "DEFAULT_WEIGHTS", "MAIN_JOB_CONFIG", "MAIN_JOB_WEIGHTS", "export_model"]
 
 MODEL_ZOO_DIR = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_CONFIG = os.path.join(MODEL_ZOO_DIR, "synthetic_msmformer_rgbd.yaml")
 DEFAULT_WEIGHTS = os.path.join(MODEL_ZOO_DIR, "synthetic_msmformer_rgbd.pth")
+# The main job's model (configs/synthetic/msmformer_rgbd.py): the real-frames model starts from it.
+MAIN_JOB_CONFIG = os.path.join(MODEL_ZOO_DIR, "synthetic_msmformer_rgbd.yaml")
+MAIN_JOB_WEIGHTS = os.path.join(MODEL_ZOO_DIR, "synthetic_msmformer_rgbd.pth")
 
 
 def export_model(config_file: str, checkpoint: str, out_weights: str, out_config: str, *, half: bool = True) -> None:

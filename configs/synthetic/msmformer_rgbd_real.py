@@ -1,0 +1,44 @@
+"""The default model of msm-segment: MSMFormer RGB-D for real camera frames, trained on the
+physics scenes (msm_plugin.data.sim: YCB meshes, primitives and random meshes dropped with
+pybullet, RealSense / Kinect cameras, a depth-sensor model) at 240 x 320, on a CPU.
+
+    python tools/train_net.py --config-file configs/synthetic/msmformer_rgbd_real.py
+
+It fine-tunes the main job's model (configs/synthetic/msmformer_rgbd.py, shipped as
+msm_plugin/model_zoo/synthetic_msmformer_rgbd.pth; the main job's command reproduces it)
+on the physics scenes: same architecture, 2.5x the input size. The training and the held-out
+test sets are generated on first use and cached under $MSM_DATASETS/synthetic_tabletop/.
+`--resume` continues an interrupted run. Measured time and metrics: docs/RESULTS.md.
+
+At test time (msm-segment) the frame is segmented at 240 x 320 and its masks are refined
+with the table plane (msm_plugin.geometry.table_refine, the `demo.table_refine` entry): the
+model decides which pixels form which object, the depth decides where an object ends.
+"""
+from msm_plugin.config import LazyCall as L
+from msm_plugin.data.datasets.synthetic_cached import synthetic_tabletop_dicts
+from msm_plugin.model_zoo import MAIN_JOB_WEIGHTS
+
+from .msmformer_rgbd import dataloader, lr_multiplier, model, optimizer, train
+
+HEIGHT, WIDTH = 240, 320
+TRAIN_SCENES, TEST_SCENES = 320, 20  # x 5 views each
+ITERS = 1000
+
+_SCENES = dict(generator="pybullet", height=HEIGHT, width=WIDTH, num_workers=2)
+dataloader.train.dataset = L(synthetic_tabletop_dicts)(split="train", num_scenes=TRAIN_SCENES, seed=0, **_SCENES)
+dataloader.test.synthetic_test.dataset = L(synthetic_tabletop_dicts)(
+    split="test", num_scenes=TEST_SCENES, seed=1000, **_SCENES
+)
+dataloader.evaluator.dataset_name = "synthetic_test"
+# The sensor model already puts real holes, flying pixels and noise into the depth; the
+# rendered colours are flat, so colour jitter keeps the model from trusting them.
+dataloader.train.mapper.chromatic_jitter = True
+
+train.output_dir = "./output/synthetic_msmformer_rgbd_real"
+train.pretrain = None
+train.init_checkpoint = MAIN_JOB_WEIGHTS
+train.max_iter = ITERS
+train.checkpointer = dict(period=100, max_to_keep=2)
+optimizer.lr = 3e-4  # fine-tuning: 1e-3 is the main job's rate from random weights
+
+demo = dict(input_size=[HEIGHT, WIDTH])
