@@ -156,15 +156,6 @@ def test_depth_in_metres_or_disparity_warns():
         demo.check_depth_units(np.full((4, 4), 900, np.uint16), "d.png")
 
 
-def test_camera_json_uses_the_authors_keys(tmp_path):
-    p = tmp_path / "cam.json"
-    p.write_text(json.dumps({"fx": 600.0, "fy": 601.0, "x_offset": 320.5, "y_offset": 240.5}))
-    assert demo._camera_from_json(str(p)) == {"fx": 600.0, "fy": 601.0, "cx": 320.5, "cy": 240.5}
-    p.write_text(json.dumps({"fx": 600.0}))
-    with pytest.raises(ValueError, match="fy"):
-        demo._camera_from_json(str(p))
-
-
 def test_overlay_colours_ids_and_draws_contours():
     bgr = np.zeros((20, 20, 3), np.uint8)
     label = np.zeros((20, 20), np.int64)
@@ -207,3 +198,157 @@ def test_demo_refine_runs_the_zoom_in_second_stage(tiny_model, synthetic_pair, t
     with pytest.raises(ValueError, match="refine-config-file"):
         demo.build_predictor(demo.argument_parser().parse_args(
             ["--config-file", cfg, "--weights", w, "--refine", "--output", str(tmp_path)]))
+
+
+# ------------------------------------------------------------------ command line: bad inputs
+def _segment(*args, preexec_fn=None):
+    """Run msm-segment in a fresh process (as a user does); returns the CompletedProcess."""
+    import subprocess
+    import sys
+
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "PYTHONDONTWRITEBYTECODE": "1"}
+    return subprocess.run([sys.executable, "-m", "msm_plugin.tools.demo", *map(str, args)], capture_output=True,
+                          text=True, env=env, timeout=300, preexec_fn=preexec_fn)
+
+
+def _one_error_line(r, *needles):
+    """Exit 2, no traceback, and the error is one line ``msm-segment: error: ...`` (the last on
+    stderr, after any log lines) holding every needle."""
+    lines = r.stderr.strip().splitlines()
+    errors = [line for line in lines if "error" in line.lower()]
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert errors == lines[-1:] and lines[-1].startswith("msm-segment: error: "), r.stderr
+    for n in needles:
+        assert n in lines[-1], (n, lines[-1])
+    assert "wrote" not in r.stdout
+    return lines[-1]
+
+
+def _pair_args(pair):
+    return ["--color", pair / "000001-color.png", "--depth", pair / "000001-depth.png"]
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs POSIX resource limits")
+def test_cli_a_failed_write_exits_non_zero_naming_the_file(tiny_model, synthetic_pair, tmp_path):
+    """A full disk, simulated by a 2 KB file size limit: the small label PNG fits, the overlay does not."""
+    import resource
+    import signal
+
+    def limit_file_size():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (2048, 2048))
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit then fails with EFBIG
+
+    cfg, w = tiny_model
+    out = tmp_path / "out"
+    r = _segment("--config-file", cfg, "--weights", w, *_pair_args(synthetic_pair), "--output", out,
+                 preexec_fn=limit_file_size)
+    _one_error_line(r, f"cannot write '{out / '000001-overlay.png'}'")
+    assert sorted(os.listdir(out)) == ["000001-label.png"]  # nothing half-written, no temporary file
+
+
+def test_cli_an_unwritable_output_folder_fails_before_the_model(synthetic_pair, tmp_path):
+    (tmp_path / "taken").write_text("a file, not a folder")
+    r = _segment("--config-file", CONFIG, "--weights", tmp_path / "never-read.pth", *_pair_args(synthetic_pair),
+                 "--output", tmp_path / "taken" / "out")
+    _one_error_line(r, "output folder", "taken/out", "not writable")
+
+
+def test_cli_bad_intrinsics_are_refused(synthetic_pair, tmp_path):
+    r = _segment(*_pair_args(synthetic_pair), "--fx", 0, "--fy", 50, "--cx", 40, "--cy", 30, "--output", tmp_path)
+    _one_error_line(r, "--fx/--fy/--cx/--cy", "camera fx = 0.0", "> 0")
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps({"img_width": 640, "img_height": 480, "fx": 50, "fy": 50, "cx": 40, "cy": 30}))
+    r = _segment(*_pair_args(synthetic_pair), "--camera", cam, "--output", tmp_path)
+    _one_error_line(r, "000001-depth.png", "frame is 80x60", "for 640x480 images (img_width/img_height)")
+
+
+def test_cli_a_camera_value_that_is_not_a_number_names_file_and_key(synthetic_pair, tmp_path):
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps({"fx": "abc", "fy": 50, "x_offset": 40, "y_offset": 30}))
+    r = _segment(*_pair_args(synthetic_pair), "--camera", cam, "--output", tmp_path / "o")
+    _one_error_line(r, str(cam), "'fx' is 'abc', not a number")
+    r = _segment(*_pair_args(synthetic_pair), "--camera", cam, "--output", tmp_path / "o", "--debug")
+    assert r.returncode != 0 and "Traceback" in r.stderr and "'fx' is 'abc'" in r.stderr
+
+
+def test_cli_an_unorganised_pcd_is_refused(synthetic_pair, tmp_path):
+    from msm_plugin.data import write_pcd
+
+    write_pcd(str(tmp_path / "flat.pcd"), np.random.default_rng(0).random((1, 300, 3)).astype(np.float32) + 0.5,
+              np.zeros((1, 300, 3), np.uint8))
+    r = _segment("--pcd", tmp_path / "flat.pcd", "--output", tmp_path / "o")
+    _one_error_line(r, "flat.pcd", "unorganised point cloud (WIDTH 300 x HEIGHT 1)")
+
+
+def test_cli_a_frame_without_depth_is_refused(synthetic_pair, tmp_path):
+    cv2.imwrite(str(tmp_path / "zero-depth.png"), np.zeros((60, 80), np.uint16))
+    r = _segment("--color", synthetic_pair / "000001-color.png", "--depth", tmp_path / "zero-depth.png",
+                 "--camera", synthetic_pair / "camera_params.json", "--output", tmp_path / "o")
+    _one_error_line(r, "zero-depth.png", "no valid depth", "--allow-missing-depth")
+
+
+def test_cli_a_folder_of_unmatched_files_is_an_error_listing_them(synthetic_pair, tmp_path):
+    shutil.copy(synthetic_pair / "000001-depth.png", tmp_path / "000002-depth.png")
+    shutil.copy(synthetic_pair / "000001-color.png", tmp_path / "000003-color.png")
+    r = _segment("--input-dir", tmp_path, "--output", tmp_path / "o")
+    _one_error_line(r, "no frames in", "unmatched: 000002-depth.png, 000003-color.png")
+
+
+def test_cli_float_depth_colour_only_frames_and_unmatched_files(tiny_model, synthetic_pair, tmp_path):
+    """One folder: float32 metres TIFF depth, an all-zero depth allowed with --allow-missing-depth,
+    and a depth file without a colour file (skipped with a warning naming it)."""
+    src = tmp_path / "in"
+    src.mkdir()
+    depth_mm = cv2.imread(str(synthetic_pair / "000001-depth.png"), cv2.IMREAD_UNCHANGED)
+    for stem in ("000001", "000002"):
+        shutil.copy(synthetic_pair / "000001-color.png", src / f"{stem}-color.png")
+    assert cv2.imwrite(str(src / "000001-depth.tiff"), depth_mm.astype(np.float32) / 1000)
+    cv2.imwrite(str(src / "000002-depth.png"), np.zeros_like(depth_mm))
+    shutil.copy(synthetic_pair / "000001-depth.png", src / "000003-depth.png")
+    shutil.copy(synthetic_pair / "camera_params.json", src)
+    cfg, w = tiny_model
+    r = _segment("--config-file", cfg, "--weights", w, "--input-dir", src, "--output", tmp_path / "out",
+                 "--allow-missing-depth")
+    assert r.returncode == 0, r.stderr
+    assert "wrote 2 frame(s)" in r.stdout
+    assert "000001-depth.tiff: float32 depth, read as metres" in r.stderr
+    assert "msm-segment: 000002 has no valid depth; its result is from colour alone" in r.stderr
+    assert "msm-segment: warning:" in r.stderr and "skipped 1 colour/depth file(s)" in r.stderr
+    assert "000003-depth.png" in r.stderr and "Traceback" not in r.stderr
+    for stem in ("000001", "000002"):
+        _check_outputs(tmp_path / "out", stem, (60, 80))
+
+
+def test_segment_frame_resizes_as_the_mapper_does(synthetic_pair):
+    from msm_plugin.data import read_camera_json
+    from msm_plugin.data.transforms import resize_rgbd
+
+    frame = demo.load_frame(color=str(synthetic_pair / "000001-color.png"),
+                            depth=str(synthetic_pair / "000001-depth.png"),
+                            camera=read_camera_json(str(synthetic_pair / "camera_params.json")))
+    seen = {}
+
+    def model(inputs):
+        seen.update(inputs[0])
+        h, w = inputs[0]["image"].shape[1:]
+        return [{"label_map": torch.zeros(60, 80, dtype=torch.long),
+                 "instances": {"scores": torch.zeros(0)}, "confidence": torch.zeros(h, w)}]
+
+    out = demo.segment_frame(model, frame, input_size=(24, 32))
+    bgr, xyz = resize_rgbd(frame.bgr, frame.xyz, (24, 32))
+    np.testing.assert_array_equal(seen["image"].numpy().transpose(1, 2, 0), bgr)
+    np.testing.assert_array_equal(seen["xyz"].numpy().transpose(1, 2, 0), xyz)
+    assert (seen["height"], seen["width"]) == (60, 80) and out["confidence"].shape == (60, 80)
+
+
+def test_find_frames_warns_about_unmatched_files(synthetic_pair, tmp_path):
+    for name in ("000001-color.png", "000001-depth.png"):
+        shutil.copy(synthetic_pair / name, tmp_path / name)
+    shutil.copy(synthetic_pair / "000001-depth.png", tmp_path / "000009-depth.png")
+    (tmp_path / "cloud.pcd").write_text("")
+    with pytest.warns(UserWarning) as record:
+        frames = demo.find_frames(str(tmp_path))
+    assert frames == [{"color": str(tmp_path / "000001-color.png"), "depth": str(tmp_path / "000001-depth.png")}]
+    text = " | ".join(str(w.message) for w in record)
+    assert "skipped 1 colour/depth file(s) without a partner of the same name: 000009-depth.png" in text
+    assert "ignoring its 1 .pcd files" in text

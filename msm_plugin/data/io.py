@@ -1,13 +1,19 @@
 """Reading the files of a dataset with checks: every error names the file.
 
+Depth: datasets store uint16 millimetres (read_depth_mm). A user's frame may also hold
+floating-point depth (float32 TIFF, or EXR where OpenCV was built with it), which
+read_depth_m takes as metres, as depth cameras' SDKs write it.
+
 Label PNGs may be palette ("indexed") PNGs, as in the Tabletop Object Dataset; cv2 would
 expand those to colours, so palette PNGs are decoded here (zlib + PNG row filters) to their
 indices. A writer for palette PNGs is here too, for the synthetic generator.
 """
 from __future__ import annotations
 
+import logging
 import os
 import struct
+import warnings
 import zlib
 from typing import Optional
 
@@ -15,10 +21,17 @@ import cv2
 import numpy as np
 
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
+_EXR_SIG = b"\x76\x2f\x31\x01"
+
+logger = logging.getLogger(__name__)
 
 
 class DataFileError(ValueError):
     """A dataset file that is missing, unreadable or of the wrong kind (message names the file)."""
+
+
+class DepthUnitWarning(UserWarning):
+    """Depth values that do not look like the unit the file is read in (mm or m)."""
 
 
 def read_image_bgr(path: str) -> np.ndarray:
@@ -39,6 +52,76 @@ def read_depth_mm(path: str) -> np.ndarray:
             f"depth file {path!r} must be single-channel uint16 millimetres, got {depth.dtype} {depth.shape}"
         )
     return depth
+
+
+def check_depth_units(depth: np.ndarray, where: str, *, unit: str = "mm") -> None:
+    """Warn (DepthUnitWarning) when the valid (> 0) values of ``depth``, read as ``unit``
+    ("mm" or "m"), have a median implausible for a tabletop camera (2 cm .. 10-20 m)."""
+    if unit not in ("mm", "m"):
+        raise ValueError(f"check_depth_units: unit must be 'mm' or 'm', got {unit!r}")
+    depth = np.asarray(depth)
+    valid = depth[np.isfinite(depth) & (depth > 0)]
+    if valid.size == 0:
+        warnings.warn(f"{where}: depth has no valid pixel (all zero)", DepthUnitWarning, stacklevel=2)
+        return
+    median = float(np.median(valid))
+    if unit == "mm":
+        if median < 20:
+            warnings.warn(f"{where}: median depth {median:g} looks like metres (or cm), not millimetres; "
+                          "convert to uint16 millimetres", DepthUnitWarning, stacklevel=2)
+        elif median > 10000:
+            warnings.warn(f"{where}: median depth {median:g} (> 10 m) looks like disparity or sub-millimetre "
+                          "units, not millimetres", DepthUnitWarning, stacklevel=2)
+    elif median > 20:
+        warnings.warn(f"{where}: median depth {median:g} looks like millimetres, not metres (floating-point "
+                      "depth and .pcd points are read as metres); divide by 1000", DepthUnitWarning, stacklevel=2)
+    elif median < 0.02:
+        warnings.warn(f"{where}: median depth {median:g} m (< 2 cm) does not look like metres; floating-point "
+                      "depth and .pcd points must be in metres", DepthUnitWarning, stacklevel=2)
+
+
+def read_depth_m(path: str) -> np.ndarray:
+    """Read a user's depth image as (H, W) float32 metres, 0 where depth is missing.
+
+    uint16 images are millimetres (divided by 1000); float32/float64 images (TIFF, EXR) are
+    metres, and NaN, inf or negative values are missing. Anything else (8-bit, colour) raises
+    DataFileError naming the file; implausible units warn (DepthUnitWarning).
+    """
+    path = str(path)
+    if not os.path.isfile(path):
+        raise DataFileError(f"depth file not found: {path!r}")
+    with open(path, "rb") as fh:
+        is_exr = fh.read(4) == _EXR_SIG
+    try:
+        depth = cv2.imread(path, cv2.IMREAD_UNCHANGED)  # keeps uint16 and float32
+    except cv2.error:  # OpenCV built with OpenEXR but OPENCV_IO_ENABLE_OPENEXR unset raises
+        depth = None
+    if depth is None and (is_exr or path.lower().endswith(".exr")):
+        raise DataFileError(
+            f"cannot read EXR depth file {path!r}: this OpenCV reads EXR only when built with OpenEXR and run "
+            "with OPENCV_IO_ENABLE_OPENEXR=1; save the depth as float32 TIFF (metres) or uint16 PNG (millimetres)")
+    if depth is None:
+        raise DataFileError(f"cannot read depth file {path!r} (not an image)")
+    if depth.ndim != 2:
+        raise DataFileError(f"depth file {path!r} has {depth.shape[2]} channels; depth must be single-channel "
+                            "uint16 millimetres or float32 metres")
+    if depth.dtype == np.uint16:
+        depth_m = depth.astype(np.float32) / 1000.0
+        unit = "mm"
+    elif depth.dtype in (np.float32, np.float64):
+        depth_m = depth.astype(np.float32)
+        depth_m[~np.isfinite(depth_m) | (depth_m < 0)] = 0.0
+        unit = "m"
+        logger.info("%s: %s depth, read as metres", path, depth.dtype)
+    elif depth.dtype == np.uint8:
+        raise DataFileError(f"depth file {path!r} is 8-bit: 8-bit depth is usually disparity or a visualisation, "
+                            "not depth; save uint16 millimetres (PNG) or float32 metres (TIFF)")
+    else:
+        raise DataFileError(f"depth file {path!r} is {depth.dtype}; depth must be uint16 millimetres or float32 "
+                            "metres")
+    if (depth > 0).any():  # all-missing depth is the caller's to refuse
+        check_depth_units(depth, path, unit=unit)
+    return depth_m
 
 
 def _png_chunks(data: bytes):

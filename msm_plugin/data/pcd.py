@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 import struct
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Tuple
 
 import numpy as np
 
@@ -238,6 +238,20 @@ def read_pcd(path: str) -> PointCloud:
         rgb = np.stack([(bits >> 16) & 255, (bits >> 8) & 255, bits & 255], axis=-1).astype(np.uint8)
         rgb = rgb.reshape(h.height, h.width, 3)
     return PointCloud(xyz=xyz, rgb=rgb, header=h)
+
+
+def read_pcd_xyz(path: str) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+    """(xyz (H, W, 3) float32 metres with 0 where a point is invalid (NaN / inf), rgb (H, W, 3)
+    uint8 RGB or None) of an organised .pcd. An unorganised cloud (HEIGHT 1: a list of points,
+    not an image) raises PCDError, as a model needs one point per pixel."""
+    cloud = read_pcd(path)
+    h = cloud.header
+    if h.height == 1 and h.width > 1:
+        raise PCDError(f"{path}: an unorganised point cloud (WIDTH {h.width} x HEIGHT 1); an organised cloud "
+                       "with one point per image pixel (HEIGHT = image rows) is needed, as a depth camera's "
+                       "driver saves it")
+    xyz = np.where(np.isfinite(cloud.xyz).all(-1, keepdims=True), cloud.xyz, 0).astype(np.float32)
+    return xyz, cloud.rgb
 
 
 def write_pcd(path: str, xyz: np.ndarray, rgb: Optional[np.ndarray] = None, *, data: str = "binary") -> None:

@@ -5,16 +5,17 @@
     msm-segment --pcd cloud.pcd --output out/
     msm-segment ... --config-file cfg.py --weights model_final.pth [--refine --refine-config-file ... --refine-weights ...]
 
-Without --config-file/--weights the shipped synthetic model (msm_plugin/model_zoo) is used.
+Depth images are uint16 millimetres (PNG) or floating-point metres (float32 TIFF; EXR where
+OpenCV reads it); .pcd points are metres. Without --config-file/--weights the shipped
+synthetic model (msm_plugin/model_zoo) is used.
 Per frame it writes <stem>-label.png (uint16 ids, 0 background), <stem>-overlay.png,
 <stem>-confidence.png (heat map) and <stem>-instances.json (score, bbox [x, y, w, h], area,
-COCO RLE with ascii counts, for every id of the label map).
+COCO RLE with ascii counts, for every id of the label map). Errors are one line (exit 2);
+--debug shows the traceback.
 """
 from __future__ import annotations
 
 import argparse
-import glob
-import json
 import logging
 import os
 import sys
@@ -26,17 +27,20 @@ import cv2
 import numpy as np
 import torch
 
-from msm_plugin.data.io import read_image_bgr
+from msm_plugin.data.camera import check_intrinsics, read_camera_json
+from msm_plugin.data.frame import read_rgbd_frame
+from msm_plugin.data.io import DepthUnitWarning, check_depth_units
+from msm_plugin.data.transforms import resize_rgbd
 from msm_plugin.model_zoo import DEFAULT_CONFIG, DEFAULT_WEIGHTS
+from msm_plugin.utils.file_io import check_writable_dir, write_image, write_json
 
 __all__ = ["Frame", "DepthUnitWarning", "find_frames", "load_frame", "check_depth_units", "build_predictor",
            "segment_frame", "write_outputs", "main"]
 
 logger = logging.getLogger("msm_plugin.demo")
 
-
-class DepthUnitWarning(UserWarning):
-    """The depth image does not look like uint16 millimetres."""
+COLOR_EXTS = (".png", ".jpg", ".jpeg")
+DEPTH_EXTS = (".png", ".tif", ".tiff", ".exr")
 
 
 @dataclass
@@ -49,110 +53,32 @@ class Frame:
 
 
 # ------------------------------------------------------------------ inputs
-def _camera_from_json(path: str) -> dict:
-    try:
-        with open(path) as fh:
-            data = json.load(fh)
-    except FileNotFoundError:
-        raise FileNotFoundError(f"camera file not found: {path!r}") from None
-    except (OSError, ValueError) as e:
-        raise ValueError(f"cannot parse camera file {path!r}: {e}") from None
-    aliases = {"fx": ("fx",), "fy": ("fy",), "cx": ("x_offset", "cx"), "cy": ("y_offset", "cy")}
-    camera = {}
-    for key, names in aliases.items():
-        value = next((data[n] for n in names if n in data), None)
-        if value is None:
-            raise ValueError(f"camera file {path!r} has no {' or '.join(names)!r} (keys: {sorted(data)})")
-        camera[key] = float(value)
-    return camera
-
-
 def resolve_camera(args: argparse.Namespace, search_dirs: Sequence[str]) -> Optional[dict]:
     """Intrinsics from --fx/--fy/--cx/--cy, else --camera, else camera_params.json in ``search_dirs``."""
     given = [args.fx, args.fy, args.cx, args.cy]
     if any(v is not None for v in given):
         if any(v is None for v in given):
             raise ValueError("--fx, --fy, --cx and --cy must be given together")
-        return {"fx": args.fx, "fy": args.fy, "cx": args.cx, "cy": args.cy}
+        camera = {"fx": args.fx, "fy": args.fy, "cx": args.cx, "cy": args.cy}
+        check_intrinsics(camera, "--fx/--fy/--cx/--cy")
+        return camera
     if args.camera:
-        return _camera_from_json(args.camera)
+        return read_camera_json(args.camera)
     for d in search_dirs:
         path = os.path.join(d, "camera_params.json")
         if os.path.isfile(path):
-            return _camera_from_json(path)
+            return read_camera_json(path)
     return None
 
 
-def check_depth_units(depth: np.ndarray, where: str) -> None:
-    """Warn (DepthUnitWarning) when uint16 depth looks like metres or disparity, not mm."""
-    valid = depth[depth > 0]
-    if valid.size == 0:
-        warnings.warn(f"{where}: depth has no valid pixel (all zero)", DepthUnitWarning, stacklevel=2)
-        return
-    median = float(np.median(valid))
-    if median < 20:
-        warnings.warn(f"{where}: median depth {median:g} looks like metres (or cm), not millimetres; "
-                      "convert to uint16 millimetres", DepthUnitWarning, stacklevel=2)
-    elif median > 10000:
-        warnings.warn(f"{where}: median depth {median:g} (> 10 m) looks like disparity or sub-millimetre "
-                      "units, not millimetres", DepthUnitWarning, stacklevel=2)
-
-
-def _read_color(path: str) -> np.ndarray:
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"colour image not found: {path!r}")
-    return read_image_bgr(path)  # a DataFileError (a ValueError) names an unreadable file
-
-
-def _read_depth(path: str) -> np.ndarray:
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"depth image not found: {path!r}")
-    depth = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-    if depth is None:
-        raise ValueError(f"cannot read depth image {path!r} (not an image)")
-    if depth.ndim != 2:
-        raise ValueError(f"depth image {path!r} must be single-channel uint16 millimetres, got shape {depth.shape}")
-    if depth.dtype != np.uint16:
-        warnings.warn(f"{path}: depth is {depth.dtype}, not uint16 millimetres (8-bit depth is usually "
-                      "disparity or a visualisation); reading it as millimetres", DepthUnitWarning, stacklevel=2)
-        depth = depth.astype(np.uint16)
-    return depth
-
-
 def load_frame(*, color: Optional[str] = None, depth: Optional[str] = None, pcd: Optional[str] = None,
-               camera: Optional[dict] = None) -> Frame:
-    """Read one frame from a colour PNG + uint16 mm depth PNG (+ intrinsics), or from an
-    organised .pcd (with its rgb field, or ``color``)."""
-    from msm_plugin.data import read_pcd
-    from msm_plugin.data.transforms import depth_to_xyz
-
+               camera: Optional[dict] = None, allow_missing_depth: bool = False) -> Frame:
+    """Read one frame from a colour image + depth image (uint16 mm or float metres) + intrinsics,
+    or from an organised .pcd (with its rgb field, or ``color``); see data.read_rgbd_frame."""
+    bgr, xyz = read_rgbd_frame(color=color, depth=depth, pcd=pcd, camera=camera,
+                               allow_missing_depth=allow_missing_depth)
     if pcd is not None:
-        if not os.path.isfile(pcd):
-            raise FileNotFoundError(f"point cloud not found: {pcd!r}")
-        cloud = read_pcd(pcd)
-        xyz = np.where(np.isfinite(cloud.xyz).all(-1, keepdims=True), cloud.xyz, 0).astype(np.float32)
-        if color is not None:
-            bgr = _read_color(color)
-        elif cloud.rgb is not None:
-            bgr = np.ascontiguousarray(cloud.rgb[..., ::-1])
-        else:
-            raise ValueError(f"{pcd!r} has no rgb field; give the colour image with --color")
-        if bgr.shape[:2] != xyz.shape[:2]:
-            raise ValueError(f"size mismatch: colour {bgr.shape[1]}x{bgr.shape[0]} vs point cloud "
-                             f"{xyz.shape[1]}x{xyz.shape[0]} ({pcd!r}); the cloud must be organised")
         return Frame(os.path.splitext(os.path.basename(pcd))[0], bgr, xyz)
-    if color is None or depth is None:
-        raise ValueError("give a colour and a depth image (or a .pcd)")
-    bgr = _read_color(color)
-    depth_mm = _read_depth(depth)
-    if bgr.shape[:2] != depth_mm.shape:
-        raise ValueError(f"size mismatch: colour {color!r} is {bgr.shape[1]}x{bgr.shape[0]}, depth {depth!r} "
-                         f"is {depth_mm.shape[1]}x{depth_mm.shape[0]}")
-    check_depth_units(depth_mm, depth)
-    if camera is None:
-        raise ValueError(f"no camera intrinsics for {depth!r}: give --camera JSON (fx, fy, x_offset, y_offset), "
-                         "--fx/--fy/--cx/--cy, or put camera_params.json beside the images")
-    xyz = depth_to_xyz(depth_mm.astype(np.float32) / 1000.0, camera)
     stem = os.path.splitext(os.path.basename(color))[0]
     for suffix in ("-color", "_color", "-rgb", "_rgb"):
         if stem.endswith(suffix):
@@ -160,31 +86,73 @@ def load_frame(*, color: Optional[str] = None, depth: Optional[str] = None, pcd:
     return Frame(stem, bgr, xyz)
 
 
+def _by_stem(paths: Sequence[str], suffix: str, exts: Sequence[str]) -> Tuple[dict, List[str]]:
+    """{stem: path} of the files named <stem><suffix><ext> (the first of ``exts`` wins), and the
+    files of the same stem with a later extension."""
+    found, extra = {}, []
+    for ext in exts:
+        for p in paths:
+            name = os.path.basename(p)
+            if name.lower().endswith(suffix + ext):
+                stem = name[: len(name) - len(suffix + ext)]
+                if stem in found:
+                    extra.append(p)
+                else:
+                    found[stem] = p
+    return found, extra
+
+
+def _pair(colors: dict, depths: dict) -> Tuple[List[dict], List[str]]:
+    frames = [{"color": colors[s], "depth": depths[s]} for s in sorted(colors.keys() & depths.keys())]
+    unmatched = sorted([colors[s] for s in colors.keys() - depths.keys()] +
+                       [depths[s] for s in depths.keys() - colors.keys()])
+    return frames, unmatched
+
+
+def _listing(folder: str, sub: str = "") -> List[str]:
+    d = os.path.join(folder, sub)
+    if not os.path.isdir(d):
+        return []
+    return [os.path.join(d, f) for f in sorted(os.listdir(d)) if not f.startswith(".")]
+
+
+def _names(paths: Sequence[str], root: str, limit: int = 10) -> str:
+    names = [os.path.relpath(p, root) for p in paths]
+    return ", ".join(names[:limit]) + (f" and {len(names) - limit} more" if len(names) > limit else "")
+
+
 def find_frames(input_dir: str) -> List[dict]:
     """The frames of a folder as load_frame keyword dicts: NNNNNN-color.png + NNNNNN-depth.png
-    pairs, rgb/ + depth/ subfolders with matching names, or *.pcd files."""
+    (depth also .tif/.tiff/.exr) pairs, else rgb/ + depth/ subfolders with matching names, else
+    *.pcd files. Colour or depth files without a partner are skipped with a UserWarning that
+    lists them; a folder with no frame raises FileNotFoundError."""
     if not os.path.isdir(input_dir):
         raise FileNotFoundError(f"input folder not found: {input_dir!r}")
-    frames = []
-    for color in sorted(glob.glob(os.path.join(input_dir, "*-color.png"))):
-        depth = color[: -len("-color.png")] + "-depth.png"
-        if not os.path.isfile(depth):
-            raise FileNotFoundError(f"{color!r} has no depth image {depth!r}")
-        frames.append({"color": color, "depth": depth})
-    rgb_dir, depth_dir = os.path.join(input_dir, "rgb"), os.path.join(input_dir, "depth")
-    if not frames and os.path.isdir(rgb_dir) and os.path.isdir(depth_dir):
-        for color in sorted(glob.glob(os.path.join(rgb_dir, "*"))):
-            stem = os.path.splitext(os.path.basename(color))[0]
-            depth = os.path.join(depth_dir, stem + ".png")
-            if not os.path.isfile(depth):
-                raise FileNotFoundError(f"{color!r} has no depth image {depth!r}")
-            frames.append({"color": color, "depth": depth})
-    if not frames:
-        frames = [{"pcd": p} for p in sorted(glob.glob(os.path.join(input_dir, "*.pcd")))]
-    if not frames:
+    top = _listing(input_dir)
+    colors, extra_c = _by_stem(top, "-color", COLOR_EXTS)
+    depths, extra_d = _by_stem(top, "-depth", DEPTH_EXTS)
+    pairs, unmatched = _pair(colors, depths)
+    unmatched += extra_c + extra_d
+    layouts = [("NNNNNN-color/-depth pairs", pairs)]
+    if os.path.isdir(os.path.join(input_dir, "rgb")) or os.path.isdir(os.path.join(input_dir, "depth")):
+        colors, extra_c = _by_stem(_listing(input_dir, "rgb"), "", COLOR_EXTS)
+        depths, extra_d = _by_stem(_listing(input_dir, "depth"), "", DEPTH_EXTS)
+        sub, sub_unmatched = _pair(colors, depths)
+        unmatched += sub_unmatched + extra_c + extra_d
+        layouts.append(("rgb/ + depth/ subfolders", sub))
+    layouts.append((".pcd files", [{"pcd": p} for p in top if p.lower().endswith(".pcd")]))
+    if unmatched:
+        warnings.warn(f"{input_dir}: skipped {len(unmatched)} colour/depth file(s) without a partner of the same "
+                      f"name: {_names(unmatched, input_dir)}", UserWarning, stacklevel=2)
+    used = [(name, frames) for name, frames in layouts if frames]
+    if not used:
         raise FileNotFoundError(f"no frames in {input_dir!r}: expected NNNNNN-color.png + NNNNNN-depth.png, "
-                                "rgb/ + depth/ subfolders, or *.pcd files")
-    return frames
+                                "rgb/ + depth/ subfolders, or *.pcd files"
+                                + (f" (unmatched: {_names(unmatched, input_dir)})" if unmatched else ""))
+    if len(used) > 1:
+        warnings.warn(f"{input_dir}: reading its {used[0][0]}; ignoring its "
+                      + ", ".join(f"{len(frames)} {name}" for name, frames in used[1:]), UserWarning, stacklevel=2)
+    return used[0][1]
 
 
 # ------------------------------------------------------------------ model
@@ -234,9 +202,7 @@ def segment_frame(model, frame: Frame, *, device: str = "cpu",
     h, w = frame.bgr.shape[:2]
     bgr, xyz = frame.bgr, frame.xyz
     if input_size is not None and tuple(input_size) != (h, w):
-        # XYZ is metric, so resizing keeps it valid; nearest avoids mixing depths across edges
-        bgr = cv2.resize(bgr, (input_size[1], input_size[0]), interpolation=cv2.INTER_AREA)
-        xyz = cv2.resize(xyz, (input_size[1], input_size[0]), interpolation=cv2.INTER_NEAREST)
+        bgr, xyz = resize_rgbd(bgr, xyz, tuple(input_size))  # as the mapper resizes training samples
     inp = {"image": torch.from_numpy(np.ascontiguousarray(bgr.transpose(2, 0, 1))).to(device),
            "xyz": torch.from_numpy(np.ascontiguousarray(xyz.transpose(2, 0, 1))).to(device),
            "height": h, "width": w}
@@ -275,20 +241,20 @@ def instances_json(label_map: np.ndarray, scores: dict) -> List[dict]:
 
 
 def write_outputs(output_dir: str, frame: Frame, result: dict) -> dict:
-    """Write the four files of a frame; returns their paths."""
+    """Write the four files of a frame, each atomically (OutputWriteError names a file that
+    could not be written); returns their paths."""
     from msm_plugin.utils.visualize import confidence_heatmap, overlay
 
-    os.makedirs(output_dir, exist_ok=True)
+    check_writable_dir(output_dir)
     label = result["label_map"]
     if label.max(initial=0) > 65535:
         raise ValueError(f"{frame.name}: more than 65535 objects do not fit a uint16 label PNG")
     paths = {k: os.path.join(output_dir, f"{frame.name}-{k}.{ext}")
              for k, ext in (("label", "png"), ("overlay", "png"), ("confidence", "png"), ("instances", "json"))}
-    cv2.imwrite(paths["label"], label.astype(np.uint16))
-    cv2.imwrite(paths["overlay"], overlay(label, frame.bgr))
-    cv2.imwrite(paths["confidence"], confidence_heatmap(result["confidence"]))
-    with open(paths["instances"], "w") as fh:
-        json.dump(instances_json(label, result["scores"]), fh)
+    write_image(paths["label"], label.astype(np.uint16))
+    write_image(paths["overlay"], overlay(label, frame.bgr))
+    write_image(paths["confidence"], confidence_heatmap(result["confidence"]))
+    write_json(paths["instances"], instances_json(label, result["scores"]))
     return paths
 
 
@@ -300,7 +266,7 @@ def argument_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", help="checkpoint (.pth)")
     src = p.add_argument_group("input (one of)")
     src.add_argument("--color", help="colour PNG (with --depth)")
-    src.add_argument("--depth", help="uint16 depth PNG in millimetres")
+    src.add_argument("--depth", help="depth image: uint16 millimetres (PNG) or float32 metres (TIFF)")
     src.add_argument("--pcd", help="organised .pcd point cloud (metres)")
     src.add_argument("--input-dir", help="folder of frames")
     cam = p.add_argument_group("camera (for depth PNGs)")
@@ -315,6 +281,9 @@ def argument_parser() -> argparse.ArgumentParser:
     p.add_argument("--score-threshold", type=float, help="keep instances scoring above it (config default)")
     p.add_argument("--input-size", type=int, nargs=2, metavar=("H", "W"),
                    help="resize frames to this size for the model (default: the config's demo.input_size)")
+    p.add_argument("--allow-missing-depth", action="store_true",
+                   help="segment a frame without any valid depth from colour alone (refused by default)")
+    p.add_argument("--debug", action="store_true", help="show the traceback of an error")
     return p
 
 
@@ -338,27 +307,51 @@ def run(args: argparse.Namespace) -> List[dict]:
         for key in ("color", "depth", "pcd"):
             if job.get(key) and not os.path.isfile(job[key]):
                 raise FileNotFoundError(f"{key} file not found: {job[key]!r}")
+    check_writable_dir(args.output)
+
+    def load(job):
+        return load_frame(camera=camera if "pcd" not in job else None, allow_missing_depth=args.allow_missing_depth,
+                          **job)
+
+    first = load(jobs[0])  # a bad frame, depth or camera fails before the model is built
     model, size = build_predictor(args)
     if args.input_size:
         size = tuple(args.input_size)
     from tqdm import tqdm
 
     written = []
-    for job in tqdm(jobs, desc="msm-segment", disable=len(jobs) < 2):
-        frame = load_frame(camera=camera if "pcd" not in job else None, **job)
+    for k, job in enumerate(tqdm(jobs, desc="msm-segment", disable=len(jobs) < 2)):
+        frame = first if k == 0 else load(job)
+        if not (frame.xyz[..., 2] > 0).any():
+            logger.warning("msm-segment: %s has no valid depth; its result is from colour alone "
+                           "(--allow-missing-depth)", frame.name)
         result = segment_frame(model, frame, device=args.device, input_size=size)
         written.append(write_outputs(args.output, frame, result))
     return written
 
 
+def _one_line(e: BaseException) -> str:
+    text = " ".join(line.strip() for line in str(e).splitlines() if line.strip())
+    return text or type(e).__name__
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"msm-segment: warning: {_one_line(message)}", file=sys.stderr)
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = argument_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    try:
-        written = run(args)
-    except (FileNotFoundError, ValueError, RuntimeError) as e:
-        print(f"msm-segment: error: {e}", file=sys.stderr)
-        return 2
+    with warnings.catch_warnings():
+        if not args.debug:  # one line per warning, without the source location
+            warnings.showwarning = _show_warning
+        try:
+            written = run(args)
+        except (OSError, ValueError, RuntimeError) as e:  # a user's input or environment; --debug for the traceback
+            if args.debug:
+                raise
+            print(f"msm-segment: error: {_one_line(e)}", file=sys.stderr)
+            return 2
     print(f"msm-segment: wrote {len(written)} frame(s) to {args.output}")
     return 0
 

@@ -2,9 +2,9 @@
 from .color import chromatic_jitter
 from .crop import crop_resize, square_box_around, zoom_in_crop
 from .depth import ellipse_dropout, gamma_depth_noise, gaussian_process_noise
-from .geometry import depth_to_xyz, resize_sample
+from .geometry import depth_to_xyz, resize_rgbd, resize_sample
 
 __all__ = [
     "chromatic_jitter", "crop_resize", "square_box_around", "zoom_in_crop", "ellipse_dropout",
-    "gamma_depth_noise", "gaussian_process_noise", "depth_to_xyz", "resize_sample",
+    "gamma_depth_noise", "gaussian_process_noise", "depth_to_xyz", "resize_rgbd", "resize_sample",
 ]

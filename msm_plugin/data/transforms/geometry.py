@@ -21,10 +21,19 @@ def depth_to_xyz(depth_m: np.ndarray, camera: Mapping[str, float]) -> np.ndarray
     return np.stack([x, y, z], axis=-1)
 
 
-def resize_sample(image: np.ndarray, xyz: np.ndarray, label: np.ndarray, size: Tuple[int, int]):
-    """Resize (H, W, 3) image (bilinear), (H, W, 3) xyz and (H, W) label (nearest) to size (h, w)."""
+def resize_rgbd(image: np.ndarray, xyz: np.ndarray, size: Tuple[int, int]):
+    """Resize (H, W, 3) image (bilinear) and (H, W, 3) xyz (nearest) to size (h, w).
+
+    XYZ is metric, so resizing keeps it valid; nearest avoids mixing depths across edges."""
     h, w = size
     img = cv2.resize(image, (w, h), interpolation=cv2.INTER_LINEAR)
     x = cv2.resize(xyz, (w, h), interpolation=cv2.INTER_NEAREST)
+    return img, x
+
+
+def resize_sample(image: np.ndarray, xyz: np.ndarray, label: np.ndarray, size: Tuple[int, int]):
+    """Resize (H, W, 3) image (bilinear), (H, W, 3) xyz and (H, W) label (nearest) to size (h, w)."""
+    h, w = size
+    img, x = resize_rgbd(image, xyz, size)
     lab = cv2.resize(label.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST).astype(label.dtype)
     return img, x, lab
