@@ -214,6 +214,44 @@ def test_check_dataset_tool(roots, tmp_path):
     shutil.copytree(roots["ocid"], bad_root / "OCID-dataset")
     target = bad_root / "OCID-dataset" / label.relative_to(roots["ocid"])
     cv2.imwrite(str(target), np.zeros((5, 5), np.uint8))
+    noisy = next(p for p in sorted((bad_root / "OCID-dataset").rglob("label/*.png")) if p != target)
+    cv2.imwrite(str(noisy), (np.arange(H * W).reshape(H, W) % 400 + 3).astype(np.uint16))  # 400 ids of noise
     r = subprocess.run([sys.executable, str(REPO / "tools" / "check_dataset.py"), "ocid", "--root", str(bad_root)],
                        capture_output=True, text=True, env=env, timeout=120)
-    assert r.returncode == 1 and "1 bad" in r.stdout and target.name in r.stdout
+    assert r.returncode == 1 and "2 bad" in r.stdout and target.name in r.stdout
+    assert f"{noisy.name}' has 400 object ids, more than max_instances=255" in r.stdout
+
+
+def _check_dataset(*args):
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    return subprocess.run([sys.executable, str(REPO / "tools" / "check_dataset.py"), *args],
+                          capture_output=True, text=True, env=env, timeout=120)
+
+
+def test_check_dataset_refuses_an_empty_dataset(tmp_path):
+    (tmp_path / "OCID-dataset").mkdir()
+    r = _check_dataset("ocid", "--root", str(tmp_path))
+    assert r.returncode == 2, r.stdout + r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "'ocid' has no samples" in lines[0] and "OCID-dataset" in lines[0], r.stderr
+
+
+def test_coco_annotation_without_image_id_names_file_index_and_key(tmp_path):
+    js = {"images": [{"id": 1, "file_name": "a.png", "height": 4, "width": 4}],
+          "annotations": [{"id": 7, "image_id": 1, "segmentation": [[0, 0, 2, 0, 2, 2]]},
+                          {"id": 8, "segmentation": [[0, 0, 2, 0, 2, 2]]}]}
+    ann = tmp_path / "UOAIS-Sim" / "annotations"
+    ann.mkdir(parents=True)
+    (ann / "coco_anns_uoais_sim_train.json").write_text(json.dumps(js))
+    msg = r"coco_anns_uoais_sim_train.json.*annotations\[1\] \(id 8\) lacks 'image_id'"
+    from msm_plugin.data.datasets import load_coco_json
+
+    with pytest.raises(ValueError, match=msg):
+        load_coco_json(str(ann / "coco_anns_uoais_sim_train.json"), str(tmp_path))
+    r = _check_dataset("uoais_sim_train", "--root", str(tmp_path))
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    import re
+
+    assert re.search(msg, r.stderr) and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    r = _check_dataset("uoais_sim_train", "--root", str(tmp_path), "--debug")
+    assert r.returncode != 0 and "Traceback" in r.stderr

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from msm_plugin import build_dataset_mapper
-from msm_plugin.data import RGBDDatasetMapper, contiguous_labels
+from msm_plugin.data import DataFileError, RGBDDatasetMapper, contiguous_labels
 from msm_plugin.data.synthetic import generate_dataset
 from msm_plugin.data.datasets import load_tabletop
 from msm_plugin.data.transforms import (chromatic_jitter, depth_to_xyz, ellipse_dropout,
@@ -135,3 +135,25 @@ def test_mapper_zoom_in_and_resize(tod_dicts):
     assert out["instances"]["masks"].shape[0] >= 1
     r = RGBDDatasetMapper(is_train=False, image_size=(24, 32))(tod_dicts[0])
     assert r["image"].shape == (3, 24, 32) and r["instances"]["masks"].shape[1:] == (24, 32)
+
+
+def test_label_noise_fails_fast_naming_the_file(tod_dicts, tmp_path):
+    """A label map of noise (one id per pixel group) would cost one pass per id; the mapper
+    refuses it before any per-id work, naming the file and the config key."""
+    noise = (np.arange(H * W).reshape(H, W) % 300 + 2).astype(np.uint16)  # 300 ids (+ the table, id 1)
+    path = tmp_path / "noise.png"
+    cv2.imwrite(str(path), noise)
+    d = {**tod_dicts[0], "label_file_name": str(path)}
+    with pytest.raises(DataFileError, match=r"noise.png.*300 object ids.*max_instances=255.*mapper.max_instances"):
+        RGBDDatasetMapper(is_train=False)(d)
+    with pytest.raises(DataFileError, match="max_instances=100"):
+        build_dataset_mapper("RGBDDatasetMapper", is_train=False, max_instances=100)(d)
+    out = RGBDDatasetMapper(is_train=False, max_instances=0)(d)  # 0: no limit
+    assert out["instances"]["masks"].shape[0] == 300
+    ok = RGBDDatasetMapper(is_train=False, max_instances=300)(d)  # the table (id 1) is background, not counted
+    assert ok["instances"]["masks"].shape[0] == 300
+
+
+def test_mapper_checks_the_dataset_camera(tod_dicts):
+    with pytest.raises(DataFileError, match=r"depth_00002.png.*camera fx = 0"):
+        RGBDDatasetMapper(is_train=False)({**tod_dicts[0], "camera": {**tod_dicts[0]["camera"], "fx": 0}})

@@ -1,30 +1,40 @@
 #!/usr/bin/env python
 """Validate every sample of a registered dataset: readable files, matching sizes, uint16 depth,
-labels. Prints a summary and exits 1 if any sample is bad.
+labels (at most --max-instances object ids each). Prints a summary and exits 1 if any sample
+is bad, 2 on an error (no sample at all, an unreadable index file; --debug for the traceback).
 
     python tools/check_dataset.py ocid --root /data/datasets
 """
 import argparse
 import os
 import sys
+import traceback
 from collections import Counter
 
 import numpy as np
 from tqdm import tqdm
 
-from msm_plugin.data import DatasetCatalog, RGBDDatasetMapper, register_all_builtin
+from msm_plugin.data import DatasetCatalog, MetadataCatalog, RGBDDatasetMapper, register_all_builtin
+from msm_plugin.data.datasets.builtin import datasets_root
 
 
-def check(name: str, limit: int = 0) -> int:
+def check(name: str, limit: int = 0, *, max_instances: int = 255, debug: bool = False) -> int:
     dicts = DatasetCatalog.get(name)
+    if not dicts:
+        meta = MetadataCatalog.get(name)
+        folder = meta.get("root") or meta.get("json_file") or os.path.join(datasets_root(), meta.get("root_folder", ""))
+        raise ValueError(f"dataset {name!r} has no samples in {folder!r}: check --root (or $MSM_DATASETS) and the "
+                         "folder layout (datasets/README.md)")
     if limit:
         dicts = dicts[:limit]
-    mapper = RGBDDatasetMapper(is_train=False)
+    mapper = RGBDDatasetMapper(is_train=False, max_instances=max_instances)
     bad, counts, missing_depth = [], Counter(), []
     for d in tqdm(dicts, desc=f"checking {name}"):
         try:
             out = mapper(d)
         except Exception as e:  # report every bad sample, not just the first
+            if debug:
+                traceback.print_exc()
             bad.append((d.get("file_name"), f"{type(e).__name__}: {e}"))
             continue
         counts[int(out["instances"]["masks"].shape[0])] += 1
@@ -47,6 +57,9 @@ def main(argv=None) -> int:
     p.add_argument("name", help="a registered dataset name, e.g. tabletop_train, ocid, osd")
     p.add_argument("--root", help="datasets root (default $MSM_DATASETS or ./datasets)")
     p.add_argument("--limit", type=int, default=0, help="check only the first N samples")
+    p.add_argument("--max-instances", type=int, default=255,
+                   help="flag label maps with more object ids than this (label noise; 0: no limit)")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
     a = p.parse_args(argv)
     if a.root:
         os.environ["MSM_DATASETS"] = a.root
@@ -54,8 +67,10 @@ def main(argv=None) -> int:
     if a.name not in DatasetCatalog:
         p.error(f"unknown dataset {a.name!r}; registered: {', '.join(DatasetCatalog.list())}")
     try:
-        return check(a.name, a.limit)
-    except (FileNotFoundError, ValueError) as e:
+        return check(a.name, a.limit, max_instances=a.max_instances, debug=a.debug)
+    except (OSError, ValueError) as e:
+        if a.debug:
+            raise
         print(f"error: {e}", file=sys.stderr)
         return 2
 

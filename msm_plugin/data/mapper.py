@@ -14,8 +14,9 @@ import numpy as np
 import torch
 
 from ..registry import DATASET_MAPPER_REGISTRY
+from .camera import check_intrinsics
 from .io import DataFileError, read_depth_mm, read_image_bgr, read_label
-from .pcd import read_pcd
+from .pcd import read_pcd_xyz
 from .transforms import (chromatic_jitter, depth_to_xyz, ellipse_dropout, gamma_depth_noise,
                          gaussian_process_noise, resize_sample, zoom_in_crop)
 
@@ -71,6 +72,8 @@ class RGBDDatasetMapper:
             and resize it to ``crop_size`` (the zoom-in model's training input).
         image_size: optional (h, w) to resize every sample to (before cropping).
         min_instance_pixels: drop instances smaller than this after resizing / cropping.
+        max_instances: a label map with more object ids than this raises DataFileError (label
+            noise, or a colour / depth image given as labels); 0 or None: no limit.
         seed: seed of the mapper's own Generator, used when __call__ gets no ``rng``.
     Output: image (3, H, W) uint8 BGR; xyz (3, H, W) float32 metres, 0 where depth is missing;
         instances {"masks": (N, H, W) bool, "classes": (N,) long of 1}; label (H, W) int64.
@@ -89,6 +92,7 @@ class RGBDDatasetMapper:
         crop_pad_range: Tuple[float, float] = (0.05, 0.5),
         image_size: Optional[Tuple[int, int]] = None,
         min_instance_pixels: int = 1,
+        max_instances: Optional[int] = 255,
         seed: int = 0,
     ):
         def flag(v):
@@ -104,6 +108,7 @@ class RGBDDatasetMapper:
         self.crop_pad_range = tuple(crop_pad_range)
         self.image_size = tuple(image_size) if image_size is not None else None
         self.min_instance_pixels = int(min_instance_pixels)
+        self.max_instances = int(max_instances) if max_instances else None
         self.seed = seed
         self._rng = np.random.default_rng(seed)
 
@@ -114,14 +119,15 @@ class RGBDDatasetMapper:
             raise DataFileError(f"dataset dict has no file_name: {d}")
         image = read_image_bgr(name)
         if d.get("pcd_file_name"):
-            xyz = read_pcd(d["pcd_file_name"]).xyz
-            xyz = np.where(np.isnan(xyz).any(axis=-1, keepdims=True), 0.0, xyz).astype(np.float32)
+            xyz, _ = read_pcd_xyz(d["pcd_file_name"])
             src = d["pcd_file_name"]
         elif d.get("depth_file_name"):
             camera = d.get("camera")
             if not camera:
                 raise DataFileError(f"{d['depth_file_name']!r}: the dataset dict has no 'camera' intrinsics for depth -> XYZ")
-            xyz = depth_to_xyz(read_depth_mm(d["depth_file_name"]).astype(np.float32) / 1000.0, camera)
+            depth = read_depth_mm(d["depth_file_name"])
+            check_intrinsics(camera, d["depth_file_name"], height=depth.shape[0], width=depth.shape[1])
+            xyz = depth_to_xyz(depth.astype(np.float32) / 1000.0, camera)
             src = d["depth_file_name"]
         else:
             raise DataFileError(f"{name!r}: the dataset dict has neither pcd_file_name nor depth_file_name")
@@ -140,10 +146,25 @@ class RGBDDatasetMapper:
             raise DataFileError(f"{name!r} is {image.shape[:2]}, the dataset dict says {(d['height'], d['width'])}")
         return image, xyz, label
 
+    def check_instance_count(self, label: np.ndarray, background_labels: Sequence[int], where: str) -> None:
+        """Raise DataFileError naming ``where`` when ``label`` has more than ``max_instances`` object ids
+        (checked before any per-id work: label noise with 10,000 ids would take minutes and gigabytes)."""
+        if self.max_instances is None:
+            return
+        ids = np.unique(label)
+        n = int(((ids != 0) & ~np.isin(ids, list(background_labels))).sum())
+        if n > self.max_instances:
+            raise DataFileError(
+                f"label file {where!r} has {n} object ids, more than max_instances={self.max_instances} (tabletop "
+                "scenes have tens): label noise, or not a label map? Fix the labels, or raise the mapper's "
+                "max_instances in the config (e.g. dataloader.train.mapper.max_instances)")
+
     def __call__(self, dataset_dict: dict, rng: Optional[np.random.Generator] = None) -> dict:
         rng = self._rng if rng is None else rng
         image, xyz, label = self.read(dataset_dict)
-        label = contiguous_labels(label, dataset_dict.get("background_labels", ()))
+        background = dataset_dict.get("background_labels", ())
+        self.check_instance_count(label, background, dataset_dict.get("label_file_name") or dataset_dict["file_name"])
+        label = contiguous_labels(label, background)
         if self.image_size is not None:
             image, xyz, label = resize_sample(image, xyz, label, self.image_size)
         if self.zoom_in:

@@ -23,11 +23,21 @@ def load_coco_json(json_file: str, image_root: str) -> List[dict]:
     for key in ("images", "annotations"):
         if key not in data:
             raise ValueError(f"COCO json {json_file!r} lacks the {key!r} field")
+
+    def need(entry, kind: str, index: int, keys) -> None:
+        if not isinstance(entry, dict):
+            raise ValueError(f"COCO json {json_file!r}: {kind}[{index}] is not an object")
+        for key in keys:
+            if key not in entry:
+                raise ValueError(f"COCO json {json_file!r}: {kind}[{index}] (id {entry.get('id')}) lacks {key!r}")
+
     per_image: dict = {}
-    for ann in data["annotations"]:
+    for k, ann in enumerate(data["annotations"]):
+        need(ann, "annotations", k, ("image_id",))
         per_image.setdefault(ann["image_id"], []).append(ann)
     dicts = []
-    for img in data["images"]:
+    for k, img in enumerate(data["images"]):
+        need(img, "images", k, ("id", "file_name", "height", "width"))
         anns = []
         for a in per_image.get(img["id"], []):
             seg = a.get("visible_mask", a.get("segmentation"))
@@ -41,7 +51,11 @@ def load_coco_json(json_file: str, image_root: str) -> List[dict]:
         if depth:
             d["depth_file_name"] = os.path.join(image_root, depth)
         if img.get("camera"):
-            d["camera"] = {k: float(img["camera"][k]) for k in ("fx", "fy", "cx", "cy")}
+            try:
+                d["camera"] = {key: float(img["camera"][key]) for key in ("fx", "fy", "cx", "cy")}
+            except (KeyError, TypeError, ValueError):
+                raise ValueError(f"COCO json {json_file!r}: images[{k}] (id {img['id']}) camera {img['camera']} needs "
+                                 "numbers fx, fy, cx, cy") from None
         dicts.append(d)
     return dicts
 
