@@ -269,8 +269,8 @@ def argument_parser() -> argparse.ArgumentParser:
     src.add_argument("--depth", help="depth image: uint16 millimetres (PNG) or float32 metres (TIFF)")
     src.add_argument("--pcd", help="organised .pcd point cloud (metres)")
     src.add_argument("--input-dir", help="folder of frames")
-    cam = p.add_argument_group("camera (for depth PNGs)")
-    cam.add_argument("--camera", help="JSON with fx, fy, x_offset (cx), y_offset (cy)")
+    cam = p.add_argument_group("camera (for depth images)")
+    cam.add_argument("--camera", help="JSON with fx, fy, x_offset (cx), y_offset (cy)[, img_width, img_height]")
     for k in ("fx", "fy", "cx", "cy"):
         cam.add_argument(f"--{k}", type=float)
     p.add_argument("--output", required=True, help="output folder")
