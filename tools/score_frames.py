@@ -34,11 +34,12 @@ from msm_plugin.baselines import PlaneComponents
 from msm_plugin.data.io import read_label
 from msm_plugin.evaluation import METRIC_KEYS, uois_metrics
 from msm_plugin.geometry import filter_label_map_off_table
-from msm_plugin.tools.demo import build_predictor, find_frames, load_frame, segment_frame
+from msm_plugin.tools.demo import build_predictor, build_table_refiner, find_frames, load_frame, segment_frame
 from msm_plugin.utils.visualize import overlay, side_by_side
 
 METHODS = ("baseline", "model")
 FILTERED = "model+table"
+REFINED = "model+refine"  # the model refined with the table plane (msm-segment with demo.table_refine)
 COLUMNS = {"overlap_p": "Ov P", "overlap_r": "Ov R", "overlap_f": "Ov F", "boundary_p": "Bd P",
            "boundary_r": "Bd R", "boundary_f": "Bd F", "percent_75": "%75", "miou": "mIoU"}
 
@@ -189,12 +190,16 @@ def run(args: argparse.Namespace) -> dict:
         if any("pcd" not in j for j in jobs) else None
     baseline = PlaneComponents(min_height=args.min_height, neighbour_gap=args.neighbour_gap,
                                min_area=args.min_area, seed=args.seed)
-    model = size = None
+    model = size = refiner = None
     if "model" in methods:
         ns = argparse.Namespace(config_file=args.config_file, weights=args.weights, device=args.device,
                                 score_threshold=args.score_threshold, refine=False, refine_config_file=None,
                                 refine_weights=None)
         model, size = build_predictor(ns)
+        ns.no_table_refine = args.no_table_refine
+        refiner = build_table_refiner(ns)
+        if refiner is not None:  # msm-segment's result, beside the model's own masks
+            methods.insert(methods.index("model") + 1, REFINED)
         if args.input_size:
             size = tuple(args.input_size)
     filter_kw = dict(min_above=args.filter_min_above, min_fraction_on_table=args.filter_min_fraction,
@@ -224,6 +229,10 @@ def run(args: argparse.Namespace) -> dict:
             result = segment_frame(model, frame, device=args.device, input_size=size)
             labels["model"] = result["label_map"]
             times["model"] = time.perf_counter() - t0
+            if refiner is not None:
+                t0 = time.perf_counter()
+                labels[REFINED], _ = refiner(result["label_map"], frame.xyz, result["scores"])
+                times[REFINED] = times["model"] + time.perf_counter() - t0
             if FILTERED in methods:
                 t0 = time.perf_counter()
                 labels[FILTERED], _ = filter_label_map_off_table(result["label_map"], result["scores"], frame.xyz,
@@ -246,7 +255,8 @@ def run(args: argparse.Namespace) -> dict:
                      "model": None if model is None else {"config_file": args.config_file or "model_zoo default",
                                                           "weights": args.weights or "model_zoo default",
                                                           "input_size": list(size) if size else None},
-                     "table_filter": filter_kw if args.table_filter else None},
+                     "table_filter": filter_kw if args.table_filter else None,
+                     "table_refine": None if refiner is None else vars(refiner).copy() | {"components": vars(refiner.components)}},
         "frames": frames, "mean": mean, "unlabelled": unlabelled,
     }
     _atomic_write(os.path.join(args.output, "scores.json"), json.dumps(report, indent=1).encode())
@@ -268,6 +278,9 @@ def argument_parser() -> argparse.ArgumentParser:
                    help="resize frames to this size for the model (default: the config's demo.input_size)")
     g.add_argument("--score-threshold", type=float, help="keep instances scoring above it (config default)")
     g.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    g.add_argument("--no-table-refine", action="store_true",
+                   help="do not score the model's masks refined with the table plane (model+refine, what "
+                        "msm-segment writes when the config's demo.table_refine says so)")
     f = p.add_argument_group("table filter (model+table)")
     f.add_argument("--table-filter", action="store_true", help="also score the model with masks off the table dropped")
     f.add_argument("--filter-min-above", type=float, default=0.01, help="metres above the table plane")

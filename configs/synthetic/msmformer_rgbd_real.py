@@ -16,13 +16,14 @@ model decides which pixels form which object, the depth decides where an object 
 """
 from msm_plugin.config import LazyCall as L
 from msm_plugin.data.datasets.synthetic_cached import synthetic_tabletop_dicts
+from msm_plugin.geometry.table_refine import TableRefiner
 from msm_plugin.model_zoo import MAIN_JOB_WEIGHTS
 
 from .msmformer_rgbd import dataloader, lr_multiplier, model, optimizer, train
 
 HEIGHT, WIDTH = 240, 320
 TRAIN_SCENES, TEST_SCENES = 320, 20  # x 5 views each
-ITERS = 1000
+ITERS = 1600
 
 _SCENES = dict(generator="pybullet", height=HEIGHT, width=WIDTH, num_workers=2)
 dataloader.train.dataset = L(synthetic_tabletop_dicts)(split="train", num_scenes=TRAIN_SCENES, seed=0, **_SCENES)
@@ -41,4 +42,7 @@ train.max_iter = ITERS
 train.checkpointer = dict(period=100, max_to_keep=2)
 optimizer.lr = 3e-4  # fine-tuning: 1e-3 is the main job's rate from random weights
 
-demo = dict(input_size=[HEIGHT, WIDTH])
+# msm-segment: the frame at the training size, the masks refined with the table plane at
+# full resolution (msm-segment --no-table-refine keeps the model's own). Physical settings
+# (1 cm over the table, 1.5 cm between neighbouring points), not tuned on any frame.
+demo = dict(input_size=[HEIGHT, WIDTH], table_refine=L(TableRefiner)(min_support=0.3, min_share=0.2))

@@ -195,10 +195,27 @@ def build_predictor(args: argparse.Namespace):
     return model, size
 
 
+def build_table_refiner(args: argparse.Namespace):
+    """The TableRefiner of the config's ``demo.table_refine`` (the shipped model has one), or
+    None: with ``--no-table-refine``, or when the config has none."""
+    if getattr(args, "no_table_refine", False):
+        return None
+    from msm_plugin.config import LazyConfig, instantiate
+
+    config = args.config_file or DEFAULT_CONFIG
+    if not os.path.isfile(config):
+        return None
+    demo = LazyConfig.load(config, keys=["demo"]).get("demo", None) or {}
+    spec = demo.get("table_refine", None)
+    return instantiate(spec) if spec else None
+
+
 def segment_frame(model, frame: Frame, *, device: str = "cpu",
-                  input_size: Optional[Tuple[int, int]] = None) -> dict:
+                  input_size: Optional[Tuple[int, int]] = None, refiner=None) -> dict:
     """Run the model on one frame; outputs at the frame's size: {"label_map" (H, W) int64
-    numpy, "confidence" (H, W) float32, "scores": {id: score}}."""
+    numpy, "confidence" (H, W) float32, "scores": {id: score}}. With a ``refiner``
+    (msm_plugin.geometry.TableRefiner) the label map is refined with the frame's table plane
+    at full resolution, and the model's own is kept as "model_label_map"."""
     h, w = frame.bgr.shape[:2]
     bgr, xyz = frame.bgr, frame.xyz
     if input_size is not None and tuple(input_size) != (h, w):
@@ -221,7 +238,11 @@ def segment_frame(model, frame: Frame, *, device: str = "cpu",
     conf = np.zeros((h, w), np.float32) if conf is None else conf.detach().cpu().float().numpy()
     if conf.shape != (h, w):
         conf = cv2.resize(conf, (w, h), interpolation=cv2.INTER_LINEAR)
-    return {"label_map": label, "confidence": conf, "scores": scores}
+    result = {"label_map": label, "confidence": conf, "scores": scores}
+    if refiner is not None:
+        result["model_label_map"] = label
+        result["label_map"], result["scores"] = refiner(label, frame.xyz, scores)
+    return result
 
 
 def instances_json(label_map: np.ndarray, scores: dict) -> List[dict]:
@@ -281,6 +302,9 @@ def argument_parser() -> argparse.ArgumentParser:
     p.add_argument("--score-threshold", type=float, help="keep instances scoring above it (config default)")
     p.add_argument("--input-size", type=int, nargs=2, metavar=("H", "W"),
                    help="resize frames to this size for the model (default: the config's demo.input_size)")
+    p.add_argument("--no-table-refine", action="store_true",
+                   help="keep the model's masks as they are (default: refine them with the table plane "
+                        "when the config's demo.table_refine says so, as the shipped model's does)")
     p.add_argument("--allow-missing-depth", action="store_true",
                    help="segment a frame without any valid depth from colour alone (refused by default)")
     p.add_argument("--debug", action="store_true", help="show the traceback of an error")
@@ -315,6 +339,7 @@ def run(args: argparse.Namespace) -> List[dict]:
 
     first = load(jobs[0])  # a bad frame, depth or camera fails before the model is built
     model, size = build_predictor(args)
+    refiner = build_table_refiner(args)
     if args.input_size:
         size = tuple(args.input_size)
     from tqdm import tqdm
@@ -325,7 +350,7 @@ def run(args: argparse.Namespace) -> List[dict]:
         if not (frame.xyz[..., 2] > 0).any():
             logger.warning("msm-segment: %s has no valid depth; its result is from colour alone "
                            "(--allow-missing-depth)", frame.name)
-        result = segment_frame(model, frame, device=args.device, input_size=size)
+        result = segment_frame(model, frame, device=args.device, input_size=size, refiner=refiner)
         written.append(write_outputs(args.output, frame, result))
     return written
 

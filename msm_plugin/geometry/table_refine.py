@@ -1,0 +1,165 @@
+"""Test-time refinement of a model's instances with the table plane: the model decides which
+pixels form which object, the depth decides where an object ends.
+
+A model trained on synthetic scenes gets the *identity* of objects right more often than
+their *outline* on a real frame (outlines come out blurred by the model's input size, and
+masks spill onto the table), and it puts masks where a real frame differs most from its
+training data (missing depth at the border, walls, the table's edge). The depth of a real
+frame, on the other hand, marks an object's extent sharply wherever it stands on the table.
+:class:`TableRefiner` combines the two:
+
+1. fit the table plane (RANSAC, :func:`fit_table_plane`); without a plane the label map is
+   returned as it is;
+2. the *support* of the frame: valid points higher than ``min_height`` above the plane and
+   over the table, split into 3-D connected components (:class:`PlaneComponents`) (as the
+   classical baseline does: an object's lowest ``min_height`` counts as table);
+3. a model instance with too little support among its valid pixels (on the table top, the
+   floor, a wall, the missing-depth border) is dropped;
+4. every support component goes to the kept instances that cover it: to one instance whole,
+   split between several by their masks (touching objects that depth alone merges; a pixel
+   no mask covers goes to the nearest covered one), or, covered by none, it becomes an object
+   of its own (one the model missed);
+5. an instance that received several large components apart in 3-D (objects the model
+   merged) is split into one object per component;
+6. an instance keeps the pixels of its own mask that are not support but lie inside the
+   convex hull of its support pixels (a bowl's inside, parts whose depth is missing).
+"""
+from __future__ import annotations
+
+from typing import Dict, Optional, Tuple
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from msm_plugin.baselines.plane_components import PlaneComponents
+
+__all__ = ["TableRefiner"]
+
+
+def _hull_mask(mask: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the filled convex hull of the True pixels of ``mask``."""
+    ys, xs = np.nonzero(mask)
+    out = np.zeros(mask.shape, dtype=np.uint8)
+    if len(ys) >= 3:
+        hull = cv2.convexHull(np.stack([xs, ys], 1).astype(np.int32))
+        cv2.fillConvexPoly(out, hull, 1)
+    out[ys, xs] = 1
+    return out.astype(bool)
+
+
+class TableRefiner:
+    """Refine a predicted label map with the table plane of the frame's depth (see the module).
+
+    Args:
+        min_support: an instance is kept when at least this fraction of its valid pixels is
+            support (higher than ``min_height`` over the table).
+        min_share: an instance takes part in a support component when its mask covers at
+            least this fraction of the component, or when at least half of the instance's
+            support lies in it (a small object touching a large one).
+        split_share: an instance is split (step 5) when each of its components holds at
+            least this fraction of its support pixels (and the components' minimum area).
+        add_missed: support components no kept instance covers become objects of their own.
+        min_height, neighbour_gap, min_area, plane_threshold, seed: the plane and component
+            settings (:class:`PlaneComponents`; ``min_area`` in pixels of a 640 x 480 frame).
+    """
+
+    def __init__(self, *, min_support: float = 0.3, min_share: float = 0.2, split_share: float = 0.2,
+                 add_missed: bool = True,
+                 min_height: float = 0.01, neighbour_gap: float = 0.015, min_area: int = 300,
+                 plane_threshold: float = 0.01, seed: int = 0):
+        if not 0.0 <= min_support <= 1.0 or not 0.0 < min_share <= 1.0:
+            raise ValueError(f"TableRefiner: need 0 <= min_support <= 1 and 0 < min_share <= 1, got "
+                             f"{min_support}, {min_share}")
+        self.min_support = float(min_support)
+        self.min_share = float(min_share)
+        self.split_share = float(split_share)
+        self.add_missed = bool(add_missed)
+        self.components = PlaneComponents(min_height=min_height, neighbour_gap=neighbour_gap, min_area=min_area,
+                                          plane_threshold=plane_threshold, seed=seed)
+
+    def __call__(self, label_map: np.ndarray, xyz: np.ndarray,
+                 scores: Optional[Dict[int, float]] = None) -> Tuple[np.ndarray, Dict[int, float]]:
+        """label_map: (H, W) int ids (0 background, 1..N by decreasing confidence); xyz: (H, W, 3)
+        metres at the same size; scores: id -> score. Returns the refined (H, W) int64 label map
+        (kept instances first, in their order, then the added ones) and its id -> score (0.0 for
+        an object added from depth alone; a split-off part keeps its instance's score)."""
+        label_map = np.asarray(label_map)
+        if label_map.shape != xyz.shape[:2]:
+            raise ValueError(f"TableRefiner: label map {label_map.shape} and xyz {xyz.shape[:2]} differ in size")
+        scores = dict(scores or {})
+        try:
+            plane = self.components.fit_plane(xyz)
+        except ValueError:  # no plane in the frame (too few valid points): nothing to refine with
+            return label_map.astype(np.int64), scores
+        comps = self.components.components(xyz, self.components.object_mask(xyz, plane))
+        support = comps > 0  # components under the minimum area are no support either
+        valid = np.isfinite(xyz).all(-1) & (xyz[..., 2] > 0)
+        h, w = label_map.shape
+        min_pixels = self.components.min_pixels(h, w)
+        label_map = label_map.astype(np.int64)
+
+        ids = [int(i) for i in np.unique(label_map) if i > 0]
+        kept = []
+        for i in ids:
+            m = label_map == i
+            n_valid = int((m & valid).sum())
+            if n_valid and (m & support).sum() >= self.min_support * n_valid:
+                kept.append(i)
+
+        out = np.zeros((h, w), dtype=np.int64)
+        owner = np.where(np.isin(label_map, kept), label_map, 0)
+        own_support = np.bincount(owner[support], minlength=max(ids, default=0) + 1)
+        boxes = ndimage.find_objects(comps)  # per component: its bounding-box slices
+        added, taken = [], {i: [] for i in kept}  # taken: instance -> the components it got
+        for c, box in enumerate(boxes, start=1):
+            comp = comps[box] == c
+            size = int(comp.sum())
+            counts = np.bincount(owner[box][comp], minlength=len(own_support))
+            counts[0] = 0
+            takers = [int(i) for i in np.nonzero(counts)[0]
+                      if counts[i] >= self.min_share * size or counts[i] >= 0.5 * own_support[i]]
+            if not takers:
+                if self.add_missed:
+                    added.append(((box, comp), 0.0))
+                continue
+            for i in takers:
+                taken[i].append(c)
+            if len(takers) == 1:
+                out[box][comp] = takers[0]
+                continue
+            # split between the instances whose masks cover it; the rest to the nearest covered pixel
+            own_box = owner[box]
+            mine = comp & np.isin(own_box, takers)
+            _, (iy, ix) = ndimage.distance_transform_edt(~mine, return_indices=True)
+            out[box][comp] = own_box[iy[comp], ix[comp]]
+        for i, box in enumerate(ndimage.find_objects(out), start=1):
+            if box is None or i not in taken:  # the inside of an object's support hull that its mask claims
+                continue
+            own = out[box] == i
+            extra = (label_map[box] == i) & (out[box] == 0) & ~support[box] & _hull_mask(own)
+            out[box][extra] = i
+        for i in kept:  # one instance over components apart in 3-D: the objects it merged
+            if len(taken[i]) < 2:
+                continue
+            parts = [(c, int(((out[boxes[c - 1]] == i) & (comps[boxes[c - 1]] == c)).sum())) for c in taken[i]]
+            total = sum(n for _, n in parts)
+            large = sorted((n, c) for c, n in parts if n >= max(min_pixels, self.split_share * total))
+            for _, c in large[:-1]:  # the largest part keeps the instance
+                box = boxes[c - 1]
+                part = (out[box] == i) & (comps[box] == c)
+                out[box][part] = 0
+                added.append(((box, part), float(scores.get(i, 0.0))))
+
+        # renumber: the kept instances in their order, then the added objects
+        new_scores: Dict[int, float] = {}
+        lookup = np.zeros(max(ids, default=0) + 1, dtype=np.int64)
+        for i in kept:
+            if i in taken and (out == i).any():
+                lookup[i] = len(new_scores) + 1
+                new_scores[len(new_scores) + 1] = float(scores.get(i, 0.0))
+        refined = lookup[out]
+        for (box, part), score in added:
+            new_scores[len(new_scores) + 1] = score
+            refined[box][part] = len(new_scores)
+        return refined, new_scores
