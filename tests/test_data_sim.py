@@ -288,3 +288,19 @@ def test_stl_reader_and_vertex_clustering(tmp_path):
     assert np.all(v.min(0) >= full.reshape(-1, 3).min(0) - 1e-6)
     assert np.all(v.max(0) <= full.reshape(-1, 3).max(0) + 1e-6)
     assert np.abs((v.max(0) - v.min(0)) - (full.reshape(-1, 3).max(0) - full.reshape(-1, 3).min(0))).max() < cell
+
+
+def test_cli_generator_options(tmp_path, capsys):
+    from shared_data import load_file_module
+
+    tool = load_file_module(Path(__file__).resolve().parents[1] / "tools" / "make_synthetic_tabletop.py", "mst")
+    out = tmp_path / "osd"
+    assert tool.main(["--out", str(out), "--format", "osd", "--scenes", "1", "--height", "60", "--width", "80",
+                      "--generator", "pybullet", "--objects", "1", "2", "--camera", "kinect"]) == 0
+    assert "wrote 1 images" in capsys.readouterr().out
+    depth = (out / "disparity" / "learn0.png")
+    assert not depth.exists()  # 1 scene: 0 learn, 1 test
+    import cv2
+
+    d = cv2.imread(str(out / "disparity" / "test0.png"), cv2.IMREAD_UNCHANGED)
+    assert d.shape == (60, 80) and (d[:, -1] == 0).all()  # Kinect's 8 invalid columns at 640: 1 at 80

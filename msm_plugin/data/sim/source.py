@@ -78,9 +78,10 @@ class PhysicsSource:
 
     def pose(self, rng: np.random.Generator, scene: PhysicsScene, *, distance_range=None,
              elevation_deg=None) -> CameraPose:
-        kw = {}
-        if distance_range is not None:
-            kw["distance_range"] = (max(0.4, distance_range[0]), distance_range[1])
+        lo, hi = distance_range if distance_range is not None else (0.4, 1.5)
+        # no closer than the camera sees (Kinect v1: from about 0.45 m)
+        lo = max(lo, scene.camera.min_depth + 0.2)
+        kw = {"distance_range": (lo, max(hi, lo + 0.3))}
         if elevation_deg is not None:
             kw["elevation_deg"] = elevation_deg
         # any yaw over the front half of the table; walls and furniture stand at the back
