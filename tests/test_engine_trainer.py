@@ -16,6 +16,7 @@ from msm_plugin.engine import (
     PeriodicCheckpointer,
     PeriodicWriter,
     SimpleTrainer,
+    do_train,
 )
 from msm_plugin.solver import WarmupParamScheduler
 from msm_plugin.utils import seed_all_rng
@@ -176,12 +177,11 @@ def test_periodic_checkpointer_keeps_last_n(tmp_path):
 
 
 def _run_do_train(output_dir, *overrides, resume=False):
-    train_net = _load("engine_train_net", ROOT / "tools" / "train_net.py")
     cfg = LazyConfig.load(str(TINY_CONFIG))
     cfg = LazyConfig.apply_overrides(cfg, [f"train.output_dir={output_dir}", *overrides])
     seed_all_rng(cfg.train.seed)
     model = instantiate(cfg.model).to(cfg.train.device)
-    train_net.do_train(cfg, model, resume=resume)
+    do_train(cfg, model, resume=resume)
     return model
 
 

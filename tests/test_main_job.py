@@ -1,7 +1,6 @@
 """The main job (configs/synthetic): configs instantiate; a few-iteration run with tiny
 overrides writes a checkpoint, the metrics JSON and overlay PNGs; the cached synthetic sets
 are generated once, atomically, and keyed by their parameters."""
-import importlib.util
 import json
 import os
 import subprocess
@@ -14,6 +13,7 @@ import torch
 
 from msm_plugin.config import LazyConfig, instantiate
 from msm_plugin.data.datasets import synthetic_cached
+from msm_plugin.engine import check_backbone_fits, do_pretrain
 from msm_plugin.data.datasets.synthetic_cached import synthetic_cache_dir, synthetic_tabletop_dicts
 
 torch.set_num_threads(2)
@@ -85,15 +85,7 @@ def test_the_main_job_writes_checkpoint_metrics_and_overlays(tmp_path):
     assert len(cached) == 2 and cached[0].startswith("test_") and cached[1].startswith("train_")
 
 
-def _train_net():
-    spec = importlib.util.spec_from_file_location("main_job_train_net", ROOT / "tools" / "train_net.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_stage_1_is_not_trained_again_and_must_fit_stage_2(tmp_path):
-    train_net = _train_net()
     cfg = LazyConfig.apply_overrides(LazyConfig.load(str(CONFIGS / "msmformer_rgbd.py")),
                                      [f"train.output_dir={tmp_path}", *TINY_MODEL])
     model = instantiate(cfg.model)
@@ -102,15 +94,15 @@ def test_stage_1_is_not_trained_again_and_must_fit_stage_2(tmp_path):
     # a stage-1 checkpoint of another backbone width is there already: reused, then refused
     other = LazyConfig.apply_overrides(LazyConfig.load(str(CONFIGS / "ucn_rgbd.py")), [*TINY_MODEL[:1], "model.backbone.width=8"])
     torch.save({"model": instantiate(other.model).state_dict()}, final)
-    assert train_net.do_pretrain(cfg) == str(final)
+    assert do_pretrain(cfg) == str(final)
     with pytest.raises(ValueError, match="does not fit stage 2's backbone: missing \\[\\], wrong shape \\['backbone.fcn"):
-        train_net._check_backbone_fits(str(final), model)
+        check_backbone_fits(str(final), model)
     torch.save({"model": {k: v for k, v in model.state_dict().items() if k.startswith("backbone.")}}, final)
-    train_net._check_backbone_fits(str(final), model)  # fits
+    check_backbone_fits(str(final), model)  # fits
     cfg.train.pretrain.config_file = str(CONFIGS / "msmformer_rgbd.py")  # has a pretrain of its own
     final.unlink()
     with pytest.raises(ValueError, match="has a train.pretrain of its own"):
-        train_net.do_pretrain(cfg)
+        do_pretrain(cfg)
 
 
 def test_cache_is_keyed_by_parameters_and_reused(tmp_path, monkeypatch):

@@ -1,5 +1,5 @@
 """tools/train_net.py: the command line, CPU DDP on gloo, evaluation during and after training."""
-import importlib.util
+import ast
 import json
 import logging
 import os
@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from msm_plugin.config import LazyConfig, instantiate
+from msm_plugin.engine import do_test, do_train
 from msm_plugin.utils import seed_all_rng, setup_logger
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -19,13 +20,6 @@ TRAIN_NET = ROOT / "tools" / "train_net.py"
 TINY = ROOT / "tests" / "configs" / "engine_tiny.py"
 TINY_EVAL = ROOT / "tests" / "configs" / "engine_tiny_eval.py"
 torch.set_num_threads(1)
-
-
-def _load_train_net():
-    spec = importlib.util.spec_from_file_location("engine_train_net", TRAIN_NET)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _env():
@@ -87,11 +81,10 @@ def _cfg(path, out_dir, *overrides):
 
 
 def test_periodic_and_final_evaluation_reach_metrics_json(tmp_path):
-    train_net = _load_train_net()
     cfg = _cfg(TINY_EVAL, tmp_path, "train.max_iter=12")
     seed_all_rng(0)
     model = instantiate(cfg.model)
-    train_net.do_train(cfg, model, resume=False)
+    do_train(cfg, model, resume=False)
     rows = [json.loads(line) for line in (tmp_path / "metrics.json").read_text().splitlines()]
     evaluated = [r["iteration"] for r in rows if "toy/mse" in r]
     assert evaluated == [4, 9, 12]  # every 5 iterations, then after training
@@ -99,28 +92,26 @@ def test_periodic_and_final_evaluation_reach_metrics_json(tmp_path):
     assert model.training
 
 
-def test_eval_only_loads_weights(tmp_path, clean_loggers):
-    train_net = _load_train_net()
+def test_eval_only_loads_weights(tmp_path):
     cfg = _cfg(TINY_EVAL, tmp_path / "train", "train.max_iter=8", "train.eval_period=0")
     seed_all_rng(0)
     model = instantiate(cfg.model)
-    train_net.do_train(cfg, model, resume=False)
-    expected = train_net.do_test(cfg, model)["toy"]["mse"]
+    do_train(cfg, model, resume=False)
+    expected = do_test(cfg, model)["toy"]["mse"]
 
-    args = train_net.default_argument_parser().parse_args(
-        ["--config-file", str(TINY_EVAL), "--eval-only", "--weights", str(tmp_path / "train" / "model_final.pth"),
-         f"train.output_dir={tmp_path / 'eval'}", "train.seed=7"]
-    )
-    results = train_net.main(args)
-    assert results["toy"]["mse"] == pytest.approx(expected, rel=1e-6)
-    assert (tmp_path / "eval" / "log.txt").is_file()
+    cmd = [sys.executable, str(TRAIN_NET), "--config-file", str(TINY_EVAL), "--eval-only",
+           "--weights", str(tmp_path / "train" / "model_final.pth"), f"train.output_dir={tmp_path / 'eval'}", "train.seed=7"]
+    run = subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=120, cwd=tmp_path)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    log = (tmp_path / "eval" / "log.txt").read_text()
+    results = ast.literal_eval(re.search(r"Results on toy: (\{.*\})", log).group(1))
+    assert results["mse"] == pytest.approx(expected, rel=1e-6)
     assert "model_final.pth" in (tmp_path / "eval" / "config.yaml").read_text()
 
 
 def test_do_test_without_test_set_returns_empty(tmp_path):
-    train_net = _load_train_net()
     cfg = _cfg(TINY, tmp_path)
-    assert train_net.do_test(cfg, instantiate(cfg.model)) == {}
+    assert do_test(cfg, instantiate(cfg.model)) == {}
 
 
 def test_bad_override_names_the_key(tmp_path):

@@ -1,8 +1,10 @@
-"""Training engine: trainer, hooks, distributed launch and script defaults."""
+"""Training engine: trainer, hooks, distributed launch, script defaults and the training stages."""
 from .defaults import create_ddp_model, default_argument_parser, default_setup, default_writers
 from .hooks import EvalHook, IterationTimer, LRScheduler, PeriodicCheckpointer, PeriodicWriter
 from .launch import launch
+from .pretrain import check_backbone_fits, do_pretrain
 from .train_loop import HookBase, SimpleTrainer, TrainerBase
+from .train_stages import do_test, do_train, parameter_fingerprint, unwrap_model
 
 __all__ = [
     "create_ddp_model",
@@ -18,4 +20,10 @@ __all__ = [
     "HookBase",
     "SimpleTrainer",
     "TrainerBase",
+    "check_backbone_fits",
+    "do_pretrain",
+    "do_test",
+    "do_train",
+    "parameter_fingerprint",
+    "unwrap_model",
 ]
