@@ -7,6 +7,8 @@ from omegaconf import DictConfig
 
 from msm_plugin.config import LazyCall as L
 from msm_plugin.config import LazyConfig, instantiate
+from msm_plugin.config.lazy import ConfigOverrideError
+from msm_plugin.utils.errors import UserFacingError
 
 
 def _write(path, text):
@@ -91,8 +93,12 @@ def test_save_reload_round_trip(config_tree, tmp_path):
         ("train.max_iter=7", "max_iter", 7),
         ("train.sizes=[3,4,5]", "sizes", [3, 4, 5]),
         ("train.output_dir=null", "output_dir", None),
-        ("train.device=true", "device", True),
+        ("train.device=true", "device", "true"),  # a string key keeps the text
+        ("train.output_dir=2024", "output_dir", "2024"),
         ("train.lr=0.5", "lr", 0.5),
+        ("train.lr=1", "lr", 1.0),  # an int where a float is expected
+        ("train.max_iter=1e4", "max_iter", 10000),  # an integral float for an int
+        ("+train.flag=true", "flag", True),
     ],
 )
 def test_override_types(config_tree, override, key, expected):
@@ -119,6 +125,35 @@ def test_unknown_key_names_it_and_suggests(config_tree):
     assert "train.max_iters" in str(e.value) and "train.max_iter" in str(e.value)
     LazyConfig.apply_overrides(cfg, ["+train.new_key=3"])
     assert cfg.train.new_key == 3
+
+
+@pytest.mark.parametrize(
+    "override, expected",
+    [
+        ("train.max_iter=abc", "train.max_iter=abc: expected an integer (the config has 5), got the string 'abc'"),
+        ("train.lr=abc", "train.lr=abc: expected a number (the config has 0.0001), got the string 'abc'"),
+        ("train.sizes=3", "train.sizes=3: expected a list"),
+        ("train.max_iter=[1,2]", "train.max_iter=[1,2]: expected an integer"),
+        ("train.flag=1", "train.flag=1: expected a bool (true or false) (the config has True), got the int 1"),
+        ("train.opts=two", "train.opts=two: expected a mapping"),
+        ("train.alias=abc", "train.alias=abc: expected an integer (the config has 5)"),  # ${train.max_iter}
+    ],
+)
+def test_a_wrong_typed_override_names_key_value_and_type(config_tree, override, expected):
+    cfg = LazyConfig.apply_overrides(LazyConfig.load(str(config_tree)), [
+        "+train.flag=true", "+train.opts={a: 1}", "+train.alias=${train.max_iter}", "+train.none=null"])
+    with pytest.raises(ConfigOverrideError) as e:
+        LazyConfig.apply_overrides(cfg, [override])
+    assert expected in str(e.value)
+    assert isinstance(e.value, TypeError) and isinstance(e.value, UserFacingError)
+
+
+def test_null_interpolations_and_none_keys_are_accepted(config_tree):
+    cfg = LazyConfig.apply_overrides(LazyConfig.load(str(config_tree)), ["+train.none=null", "+train.alias=${train.max_iter}"])
+    cfg = LazyConfig.apply_overrides(cfg, [
+        "train.max_iter=null", "train.none=abc", "train.alias=7", "train.lr=${train.alias}", "linear._target_=torch.nn.Identity"])
+    assert cfg.train.max_iter is None and cfg.train.none == "abc" and cfg.train.lr == 7
+    assert cfg.linear._target_ == "torch.nn.Identity"
 
 
 def test_bad_override_form(config_tree):

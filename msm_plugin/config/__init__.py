@@ -1,5 +1,5 @@
 """Python-file configs in the LazyConfig style: record calls now, make them later."""
 from .instantiate import instantiate, locate
-from .lazy import LazyCall, LazyConfig
+from .lazy import ConfigKeyError, ConfigOverrideError, LazyCall, LazyConfig
 
-__all__ = ["LazyCall", "LazyConfig", "instantiate", "locate"]
+__all__ = ["ConfigKeyError", "ConfigOverrideError", "LazyCall", "LazyConfig", "instantiate", "locate"]

@@ -12,9 +12,10 @@ from typing import Any, Iterable, List, Optional
 import yaml
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from ..utils.errors import UserFacingError
 from .instantiate import _target_name
 
-__all__ = ["LazyCall", "LazyConfig"]
+__all__ = ["ConfigKeyError", "ConfigOverrideError", "LazyCall", "LazyConfig"]
 
 # Config files are executed as modules of this fake package, so relative imports between
 # them can be recognised and resolved to files instead of Python packages.
@@ -147,9 +148,14 @@ class LazyConfig:
         container = LazyConfig.to_container(cfg)
         text = yaml.safe_dump(container, default_flow_style=None, sort_keys=False, width=100)
         tmp = f"{filename}.tmp{os.getpid()}"
-        with open(tmp, "w") as f:
-            f.write(text)
-        os.replace(tmp, filename)
+        try:
+            with open(tmp, "w") as f:
+                f.write(text)
+            os.replace(tmp, filename)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+            raise
 
     @staticmethod
     def to_container(cfg: Any) -> Any:
@@ -164,20 +170,37 @@ class LazyConfig:
         ``cpu`` is a string, ``1e-4`` a float, ``[1,2]`` a list, ``null`` None).
 
         Overriding a key that does not exist is an error naming it; ``+a.b=value`` adds it.
+        The value must suit the key's current one (``ConfigOverrideError`` otherwise): a
+        number for a number (an int is taken as a float, an integral float as an int), a
+        bool (true/false) for a bool, a list for a list, a mapping for a mapping. A string
+        key takes anything (numbers are kept as the text given); ``null`` and ``${...}``
+        interpolations are always accepted, and so is any value for a key that is None now.
         """
         for override in overrides:
             if "=" not in override:
-                raise ValueError(f"Override {override!r} is not of the form key=value.")
-            key, value = override.split("=", 1)
+                raise ConfigOverrideError(f"Override {override!r} is not of the form key=value.")
+            key, text = override.split("=", 1)
             key = key.strip()
             add = key.startswith("+")
             if add:
                 key = key[1:]
-            value = _parse_value(value)
+            value = _parse_value(text)
             if not add:
-                _check_key_exists(cfg, key)
+                node = _check_key_exists(cfg, key)
+                value = _check_value_type(cfg, key, node, text, value)
             OmegaConf.update(cfg, key, value, merge=False, force_add=add)
         return cfg
+
+
+class ConfigKeyError(UserFacingError, KeyError):
+    """An override names a key the config does not have."""
+
+    def __str__(self) -> str:  # KeyError's str() would quote the whole message
+        return Exception.__str__(self)
+
+
+class ConfigOverrideError(UserFacingError, ValueError, TypeError):
+    """An override is malformed, or its value does not suit the key's current value."""
 
 
 def _parse_value(text: str) -> Any:
@@ -208,7 +231,8 @@ def _all_keys(node: Any, prefix: str = "") -> List[str]:
     return out
 
 
-def _check_key_exists(cfg: DictConfig, key: str) -> None:
+def _check_key_exists(cfg: DictConfig, key: str) -> Any:
+    """The node of ``key`` (a container or a value node); raises ConfigKeyError if absent."""
     node: Any = cfg
     for part in key.split("."):
         if isinstance(node, DictConfig) and part in node:
@@ -219,10 +243,77 @@ def _check_key_exists(cfg: DictConfig, key: str) -> None:
             known = _all_keys(cfg)
             close = difflib.get_close_matches(key, known, n=3, cutoff=0.6)
             hint = f" Did you mean: {', '.join(close)}?" if close else ""
-            raise KeyError(
+            raise ConfigKeyError(
                 f"Override key {key!r} does not exist in the config.{hint} "
                 f"(Use +{key}=... to add a new key.)"
             )
+    return node
+
+
+def _describe(value: Any) -> str:
+    if isinstance(value, str):
+        return f"the string {value!r}"
+    if isinstance(value, (list, ListConfig)):
+        return f"the list {value!r}" if isinstance(value, list) else "a list"
+    if isinstance(value, (dict, DictConfig)):
+        return "a mapping"
+    return f"the {type(value).__name__} {value!r}"
+
+
+def _current_value(cfg: DictConfig, key: str, node: Any) -> Any:
+    """The key's value now, interpolations resolved where they can be (raw otherwise)."""
+    if isinstance(node, (DictConfig, ListConfig)):
+        if node._is_none() or node._is_missing():
+            return None
+        if not node._is_interpolation():
+            return node
+    else:
+        raw = node._value()
+        if not (isinstance(raw, str) and "${" in raw):
+            return None if raw == "???" else raw
+    try:
+        return OmegaConf.select(cfg, key, throw_on_resolution_failure=True)
+    except Exception:  # noqa: BLE001 - an interpolation that cannot be resolved yet: no check
+        return None
+
+
+def _check_value_type(cfg: DictConfig, key: str, node: Any, text: str, value: Any) -> Any:
+    """``value`` (parsed from ``text``), converted to suit the key's current value, or raise."""
+    if value is None or (isinstance(value, str) and "${" in value):
+        return value
+    current = _current_value(cfg, key, node)
+    if current is None:
+        return value
+    expected = None
+    if isinstance(current, bool):
+        if isinstance(value, bool):
+            return value
+        expected = "a bool (true or false)"
+    elif isinstance(current, (int, float)):
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            if isinstance(current, float):
+                return float(value)
+            # train.max_iter=1e4 parses as a float: keep an int key an int
+            return int(value) if isinstance(value, float) and value.is_integer() else value
+        expected = "a number" if isinstance(current, float) else "an integer"
+    elif isinstance(current, str):
+        # a string key: numbers and bools stay the text given (train.output_dir=2024)
+        return text.strip() if isinstance(value, (bool, int, float)) else value
+    elif isinstance(current, (list, tuple, ListConfig)):
+        if isinstance(value, (list, str)):
+            return value
+        expected = "a list, e.g. [1,2]"
+    elif isinstance(current, (dict, DictConfig)):
+        if isinstance(value, dict):
+            return value
+        expected = "a mapping, e.g. {a: 1}, or null"
+    else:  # a callable or another object (e.g. a _target_): any value may replace it
+        return value
+    now = "a list" if isinstance(current, (list, ListConfig)) else (
+        "a mapping" if isinstance(current, (dict, DictConfig)) else repr(current))
+    raise ConfigOverrideError(
+        f"Override {key}={text}: expected {expected} (the config has {now}), got {_describe(value)}."
+    )
 
 
 def _serialisable(obj: Any) -> Any:

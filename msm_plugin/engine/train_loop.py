@@ -11,6 +11,7 @@ from torch import nn
 
 from ..utils import comm
 from ..utils.env import seed_all_rng
+from ..utils.errors import UserFacingError
 from ..utils.events import EventStorage, get_event_storage
 
 logger = logging.getLogger(__name__)
@@ -79,6 +80,9 @@ class TrainerBase:
                     self.run_step()
                     self.after_step()
                 self.iter = max(start_iter, max_iter)  # after_train sees iter == max_iter
+            except UserFacingError as e:  # e.g. a full disk: the message says what to do
+                logger.error(f"Training stopped at iteration {self.iter}: {e.headline()}")
+                raise
             except Exception:
                 logger.exception("Exception during training:")
                 raise
