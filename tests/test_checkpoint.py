@@ -143,10 +143,10 @@ def test_checkpoint_files_get_the_usual_mode(tmp_path):
     import os
     import stat
 
-    from msm_plugin.checkpoint.checkpointer import _atomic_write
+    from msm_plugin.checkpoint.atomic import atomic_write
 
     path = tmp_path / "x.pth"
-    _atomic_write(str(path), lambda f: f.write(b"abc"))
+    atomic_write(str(path), lambda f: f.write(b"abc"))
     umask = os.umask(0)
     os.umask(umask)
     assert stat.S_IMODE(os.stat(path).st_mode) == 0o666 & ~umask

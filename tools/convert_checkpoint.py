@@ -10,7 +10,9 @@
 SRC: an MSMFormer detectron2 checkpoint (first stage or zoom-in, RGB-D or RGB), a UCN
 backbone checkpoint, or one of ours. The model built from CONFIG (after the KEY=VALUE
 overrides) defines the keys and shapes every tensor must fit; on any mismatch the tool lists
-the problems, writes nothing and exits with status 1. DST holds {"model": state_dict,
+the problems, writes nothing and exits with status 1. An unreadable SRC (truncated, or holding
+pickled objects that weights_only loading refuses) or a bad override exits with status 2 and a
+one-line message (``--debug`` shows the traceback). DST holds {"model": state_dict,
 "__meta__": {"converted_from", ...}} and loads with ``train_net.py --weights DST``.
 """
 import argparse
@@ -19,6 +21,7 @@ import sys
 import msm_plugin  # noqa: F401 - registers the built-in components
 from msm_plugin.checkpoint import CheckpointMismatchError, convert_checkpoint, load_checkpoint_file, save_converted
 from msm_plugin.config import LazyConfig, instantiate
+from msm_plugin.utils.errors import report_user_errors
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -37,12 +40,19 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="read SRC with torch.load(weights_only=False): only for files you trust",
     )
+    parser.add_argument("--debug", action="store_true", help="show the Python traceback of an error in the input")
     parser.add_argument("opts", nargs="*", metavar="KEY=VALUE", help="config overrides, e.g. model.transformer_decoder.num_layers=9")
     return parser
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_intermixed_args(argv)
+    # an unreadable or refused SRC, a missing file or a bad override: one line, status 2
+    with report_user_errors("convert_checkpoint.py", debug=args.debug):
+        return convert(args)
+
+
+def convert(args: argparse.Namespace) -> int:
     cfg = LazyConfig.apply_overrides(LazyConfig.load(args.config_file), args.opts)
     if "model" not in cfg:
         print(f"convert_checkpoint: {args.config_file} has no 'model'", file=sys.stderr)

@@ -7,8 +7,9 @@
     python tools/train_net.py --config-file ... --num-gpus 2   # 2 GPUs, or 2 gloo CPU workers
 
 The config provides ``model``, ``dataloader.train``, ``dataloader.test`` (name -> loader),
-``dataloader.evaluator``, ``optimizer``, ``lr_multiplier`` and ``train``. The stages
-(``do_train``, ``do_test``, ``do_pretrain``) live in ``msm_plugin.engine``.
+``dataloader.evaluator``, ``optimizer``, ``lr_multiplier`` and ``train``; the stages live in
+msm_plugin.engine. A mistake in the input stops it with status 2 and one line saying what
+to do (``--debug`` shows the traceback).
 """
 import logging
 from typing import Any
@@ -20,14 +21,16 @@ import msm_plugin.modeling  # noqa: F401
 from msm_plugin.checkpoint import Checkpointer
 from msm_plugin.config import LazyConfig, instantiate
 from msm_plugin.engine import (
-    check_backbone_fits,
+    check_eval_weights,
+    check_output_dir,
     default_argument_parser,
     default_setup,
-    do_pretrain,
     do_test,
     do_train,
     launch,
+    pretrain_if_needed,
 )
+from msm_plugin.utils.errors import report_user_errors
 
 logger = logging.getLogger("msm_plugin.train_net")
 
@@ -37,36 +40,38 @@ def main(args) -> Any:
     cfg = LazyConfig.apply_overrides(cfg, args.opts or [])
     if args.weights is not None:
         cfg.train.init_checkpoint = args.weights
+    if args.weights_non_strict:
+        cfg.train.init_strict = False
+    if args.eval_only:
+        check_eval_weights(cfg)
+    else:
+        check_output_dir(cfg.train.output_dir, resume=args.resume)
     default_setup(cfg, args)
 
     model = instantiate(cfg.model)
     model.to(cfg.train.device)
     logger.info(f"Model:\n{model}")
     if args.eval_only:
-        Checkpointer(model).load(cfg.train.init_checkpoint)
+        Checkpointer(model, strict=cfg.train.get("init_strict", True)).load(cfg.train.init_checkpoint)
         return do_test(cfg, model)
-    if cfg.train.get("pretrain", None):
-        if cfg.train.get("init_checkpoint", ""):
-            logger.info(f"train.init_checkpoint={cfg.train.init_checkpoint} is set: skipping stage 1 (train.pretrain)")
-        else:
-            cfg.train.init_checkpoint = do_pretrain(cfg, resume=args.resume)
-            check_backbone_fits(cfg.train.init_checkpoint, model)
-    do_train(cfg, model, resume=args.resume)
+    from_stage_1 = pretrain_if_needed(cfg, model, resume=args.resume)  # a two-stage config
+    do_train(cfg, model, resume=args.resume, init_backbone_only=from_stage_1)
     return None
+
+
+def run(args) -> Any:
+    """``main`` in each worker; a mistake in the input is reported in one line (status 2)."""
+    with report_user_errors("train_net.py", debug=args.debug):
+        return main(args)
 
 
 def invoke_main() -> None:
     args = default_argument_parser().parse_args()
     if not args.config_file:
         raise SystemExit("train_net.py: --config-file is required")
-    launch(
-        main,
-        args.num_gpus,
-        num_machines=args.num_machines,
-        machine_rank=args.machine_rank,
-        dist_url=args.dist_url,
-        args=(args,),
-    )
+    with report_user_errors("train_net.py", debug=args.debug):  # workers that stopped on one
+        launch(run, args.num_gpus, num_machines=args.num_machines, machine_rank=args.machine_rank,
+               dist_url=args.dist_url, args=(args,))
 
 
 if __name__ == "__main__":

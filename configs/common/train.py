@@ -4,6 +4,9 @@ import torch
 train = dict(
     output_dir="./output",
     init_checkpoint="",
+    # True: init_checkpoint must fit the model tensor for tensor. False (--weights-non-strict):
+    # load the tensors that fit, leave the rest at initialisation (fine-tuning with a new head).
+    init_strict=True,
     # About one epoch of the Tabletop Object Dataset (40k scenes x 7 views) at batch 4.
     max_iter=71000,
     # Mixed precision: float16 with a GradScaler on CUDA, bfloat16 autocast on CPU.

@@ -1,5 +1,12 @@
-"""Checkpointing: atomic, fvcore-based; strict conversion of the published checkpoints."""
-from .checkpointer import Checkpointer, load_checkpoint_file
+"""Checkpointing: atomic, fvcore-based, strict; strict conversion of the published checkpoints."""
+from .atomic import NoSpaceLeftError, atomic_write, remove_stale_temporaries
+from .checkpointer import (
+    Checkpointer,
+    CheckpointReadError,
+    UnsafeCheckpointError,
+    list_checkpoints,
+    load_checkpoint_file,
+)
 from .convert import (
     CheckpointMismatchError,
     Conversion,
@@ -7,17 +14,27 @@ from .convert import (
     convert_published_state_dict,
     detect_layout,
     extract_state_dict,
+    rename_to_ours,
     save_converted,
 )
+from .fitting_config import config_that_fits
 
 __all__ = [
     "Checkpointer",
+    "CheckpointReadError",
+    "UnsafeCheckpointError",
+    "NoSpaceLeftError",
+    "atomic_write",
+    "list_checkpoints",
     "load_checkpoint_file",
+    "remove_stale_temporaries",
     "CheckpointMismatchError",
     "Conversion",
+    "config_that_fits",
     "convert_checkpoint",
     "convert_published_state_dict",
     "detect_layout",
     "extract_state_dict",
+    "rename_to_ours",
     "save_converted",
 ]

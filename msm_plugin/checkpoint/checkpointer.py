@@ -1,9 +1,10 @@
-"""fvcore's Checkpointer with atomic writes, plain state_dict loading and explicit weights_only."""
+"""fvcore's Checkpointer with atomic writes, strict loading, explicit weights_only, clear
+errors for unreadable files, and a resume that skips an unreadable last checkpoint."""
 import logging
 import os
 import pickle
-import tempfile
-from typing import Any, Dict, List, Optional
+import re
+from typing import Any, Dict, List, Mapping, Optional
 
 import torch
 from fvcore.common.checkpoint import Checkpointer as _FvcoreCheckpointer
@@ -11,30 +12,52 @@ from fvcore.common.checkpoint import _IncompatibleKeys
 from torch import nn
 
 from ..utils import comm
-from .convert import convert_checkpoint, detect_layout
+from ..utils.errors import UserFacingError
+from .atomic import atomic_write
+from .convert import CheckpointMismatchError, convert_checkpoint, rename_to_ours
+from .fitting_config import config_that_fits
+
+__all__ = ["Checkpointer", "CheckpointReadError", "UnsafeCheckpointError", "list_checkpoints", "load_checkpoint_file"]
+
+# what PeriodicCheckpointer writes: <prefix>_<iteration:07d>.pth and <prefix>_final.pth
+_CHECKPOINT_NAME = re.compile(r"^.+_(\d{7}|final)\.pth$")
+_GLOBAL = re.compile(r"(?:unsupported GLOBAL|Unsupported global: GLOBAL) ([\w.]+)")
 
 
-def _atomic_write(path: str, write_fn) -> None:
-    """Write ``path`` through ``write_fn(file)`` into a temporary file, then rename it.
+class CheckpointReadError(UserFacingError, ValueError):
+    """A checkpoint file cannot be read: truncated, corrupted, or not a checkpoint."""
 
-    A crash half-way leaves the previous ``path`` intact (os.replace is atomic on POSIX).
-    """
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write_fn(f)
-            f.flush()
-            os.fsync(f.fileno())
-        # mkstemp creates the file as 0600; give it the mode a plain open() would.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+
+class UnsafeCheckpointError(CheckpointReadError, pickle.UnpicklingError):
+    """A checkpoint holds pickled Python objects that ``weights_only`` loading refuses."""
+
+
+def _first_line(e: BaseException) -> str:
+    text = " ".join(str(e).split("\n\n")[0].split()) or type(e).__name__
+    return text if len(text) <= 160 else text[:157] + "..."
+
+
+def _unreadable(filename: str, e: BaseException) -> CheckpointReadError:
+    size = os.path.getsize(filename) if os.path.isfile(filename) else 0
+    if isinstance(e, (PermissionError, IsADirectoryError)):
+        return CheckpointReadError(f"{filename}: cannot be read ({_first_line(e)})")
+    reason = "the file is empty" if size == 0 else f"{size} bytes; {type(e).__name__}: {_first_line(e)}"
+    return CheckpointReadError(
+        f"{filename}: not a readable PyTorch checkpoint ({reason}): the file is truncated or corrupted "
+        "(e.g. a copy or a write that was cut short); use another checkpoint or copy it again"
+    )
+
+
+def _refused_pickle(filename: str, e: pickle.UnpicklingError) -> CheckpointReadError:
+    found = _GLOBAL.search(str(e))
+    if found is None:  # not a forbidden object: the pickle itself is broken
+        parts = [p for p in str(e).split("\n\n") if p.strip()]
+        return _unreadable(filename, pickle.UnpicklingError(parts[1] if len(parts) > 1 else str(e)))
+    return UnsafeCheckpointError(
+        f"{filename}: holds a pickled Python object ({found.group(1)}) that weights_only loading refuses, "
+        "so nothing was loaded (a checkpoint of tensors never needs one); if you trust the file, load it "
+        "with weights_only=False (tools/convert_checkpoint.py --unsafe-pickle)"
+    )
 
 
 def load_checkpoint_file(filename: str, *, weights_only: bool = True) -> Dict[str, Any]:
@@ -43,27 +66,36 @@ def load_checkpoint_file(filename: str, *, weights_only: bool = True) -> Dict[st
     Args:
         filename: a .pth/.pt file (torch.load) or a .pkl pickle (only with weights_only=False).
         weights_only: passed to ``torch.load`` (see ``Checkpointer``).
+
+    Raises:
+        FileNotFoundError: no such file.
+        CheckpointReadError: the file is truncated, corrupted or not a checkpoint;
+            ``UnsafeCheckpointError`` when ``weights_only`` refuses a pickled object.
     """
+    if "://" not in filename and not os.path.exists(filename):
+        raise FileNotFoundError(f"Checkpoint {filename} not found")
     if filename.endswith(".pkl"):
         if weights_only:
-            raise ValueError(
+            raise UnsafeCheckpointError(
                 f"{filename}: .pkl checkpoints are Python pickles; load them only if you "
                 "trust the file, with Checkpointer(..., weights_only=False)"
             )
-        with open(filename, "rb") as f:
-            data = pickle.load(f, encoding="latin1")
+        try:
+            with open(filename, "rb") as f:
+                data = pickle.load(f, encoding="latin1")
+        except Exception as e:  # noqa: BLE001 - whatever a broken pickle raises
+            raise _unreadable(filename, e) from e
     else:
         try:
             data = torch.load(filename, map_location="cpu", weights_only=weights_only)
         except pickle.UnpicklingError as e:
             if not weights_only:
-                raise
-            raise pickle.UnpicklingError(
-                f"{filename}: cannot be read with weights_only=True ({e}). If you trust "
-                "the file, load it with Checkpointer(..., weights_only=False)."
-            ) from e
+                raise _unreadable(filename, e) from e
+            raise _refused_pickle(filename, e) from e
+        except Exception as e:  # noqa: BLE001 - RuntimeError, OSError, EOFError, KeyError ... from a broken file
+            raise _unreadable(filename, e) from e
     if not isinstance(data, dict):
-        raise ValueError(f"{filename}: expected a dict checkpoint, got {type(data).__name__}")
+        raise CheckpointReadError(f"{filename}: expected a dict checkpoint, got {type(data).__name__}")
     if "model" in data:
         return data
     for key in ("state_dict", "blobs"):  # other common layouts
@@ -72,7 +104,17 @@ def load_checkpoint_file(filename: str, *, weights_only: bool = True) -> Dict[st
             return {"model": data[key], **rest}
     if all(isinstance(k, str) for k in data):  # a plain state_dict
         return {"model": data}
-    raise ValueError(f"{filename}: no 'model' or state_dict found (keys: {list(data)[:10]})")
+    raise CheckpointReadError(f"{filename}: no 'model' or state_dict found (keys: {list(data)[:10]})")
+
+
+def list_checkpoints(folder: str) -> List[str]:
+    """The checkpoints ``PeriodicCheckpointer`` wrote in ``folder`` (``*_NNNNNNN.pth``,
+    ``*_final.pth``), newest first."""
+    if not folder or not os.path.isdir(folder):
+        return []
+    paths = [os.path.join(folder, n) for n in os.listdir(folder) if _CHECKPOINT_NAME.match(n)]
+    paths = [p for p in paths if os.path.isfile(p)]
+    return sorted(paths, key=lambda p: (os.stat(p).st_mtime_ns, os.path.basename(p)), reverse=True)
 
 
 class Checkpointer(_FvcoreCheckpointer):
@@ -85,6 +127,11 @@ class Checkpointer(_FvcoreCheckpointer):
         weights_only: passed to ``torch.load``. True (default) refuses pickled Python
             objects other than tensors and containers; set False only for trusted files
             that need it (e.g. pickles of numpy arrays).
+        strict: True (default): a checkpoint must fit the model tensor for tensor, or
+            ``CheckpointMismatchError`` lists what does not and nothing is loaded (a file
+            converted with ``--backbone-only`` fits when its backbone does). False loads
+            the tensors that fit and leaves the rest at initialisation (fine-tuning with a
+            new head), with a warning.
         checkpointables: objects with ``state_dict()``/``load_state_dict()``, saved by name.
     """
 
@@ -95,12 +142,15 @@ class Checkpointer(_FvcoreCheckpointer):
         *,
         save_to_disk: bool = None,
         weights_only: bool = True,
+        strict: bool = True,
         **checkpointables: Any,
     ):
         if save_to_disk is None:
             save_to_disk = comm.is_main_process()
         super().__init__(model, save_dir, save_to_disk=save_to_disk, **checkpointables)
         self.weights_only = weights_only
+        self.strict = strict
+        self._backbone_only = False
         self.logger = logging.getLogger(__name__)
 
     def save(self, name: str, **kwargs: Any) -> None:
@@ -109,6 +159,9 @@ class Checkpointer(_FvcoreCheckpointer):
         Args:
             name: file name without extension.
             kwargs: extra data stored in the checkpoint (e.g. ``iteration``).
+
+        Raises:
+            NoSpaceLeftError: the disk is full; the previous checkpoints are unchanged.
         """
         if not self.save_dir or not self.save_to_disk:
             return
@@ -120,19 +173,63 @@ class Checkpointer(_FvcoreCheckpointer):
         basename = f"{name}.pth"
         save_file = os.path.join(self.save_dir, basename)
         self.logger.info(f"Saving checkpoint to {save_file}")
-        _atomic_write(save_file, lambda f: torch.save(data, f))
+        atomic_write(save_file, lambda f: torch.save(data, f), if_no_space=self._if_no_space())
         self.tag_last_checkpoint(basename)
 
-    def load(self, path: str, checkpointables: Optional[List[str]] = None) -> Dict[str, Any]:
-        """Load ``path`` (a file or URL; "" loads nothing). Returns the unconsumed extra data."""
+    def _if_no_space(self) -> str:
+        if self.has_checkpoint():
+            return (f"the last checkpoint, {self.get_checkpoint_file()}, is intact: free some space "
+                    "(or move the output folder), then resume from it with --resume")
+        return "no checkpoint of this run was written yet: free some space or use another output folder"
+
+    def load(
+        self, path: str, checkpointables: Optional[List[str]] = None, *, backbone_only: bool = False
+    ) -> Dict[str, Any]:
+        """Load ``path`` (a file or URL; "" loads nothing). Returns the unconsumed extra data.
+
+        ``backbone_only`` takes only the model's ``backbone.*`` tensors from it (strictly)
+        and leaves the rest of the model at initialisation.
+        """
         if path and "://" not in path and not os.path.isfile(path):
             raise FileNotFoundError(f"Checkpoint {path} not found")
         self._loading = path
-        return super().load(path, checkpointables=checkpointables)
+        self._backbone_only = backbone_only
+        try:
+            return super().load(path, checkpointables=checkpointables)
+        finally:
+            self._backbone_only = False
+
+    def resume_or_load(self, path: str, *, resume: bool = True, backbone_only: bool = False) -> Dict[str, Any]:
+        """With ``resume`` and a last checkpoint in ``save_dir``: load it with every
+        checkpointable; an unreadable one (cut short by a kill or a full disk) is named in the
+        log and the newest readable checkpoint there is used instead. Otherwise load the
+        model from ``path`` (``backbone_only``: see ``load``)."""
+        if not (resume and self.has_checkpoint()):
+            return self.load(path, checkpointables=[], backbone_only=backbone_only)
+        last = self.get_checkpoint_file()
+        others = [p for p in list_checkpoints(self.save_dir) if os.path.abspath(p) != os.path.abspath(last)]
+        broken = []
+        for candidate in [last, *others]:
+            try:
+                extra = self.load(candidate)
+            except CheckpointReadError as e:
+                self.logger.warning(f"Cannot resume from {e.headline()}")
+                broken.append(candidate)
+                continue
+            if broken:
+                self.logger.warning(
+                    f"Resumed from {candidate}, the newest intact checkpoint in {self.save_dir}, "
+                    f"instead of the unreadable {', '.join(broken)}"
+                )
+            return extra
+        raise CheckpointReadError(
+            f"Cannot resume: no intact checkpoint in {self.save_dir} ({', '.join(broken)} cannot be read, "
+            "see above); restore a copy, or remove them to train from the start"
+        )
 
     def tag_last_checkpoint(self, last_filename_basename: str) -> None:
         path = os.path.join(self.save_dir, "last_checkpoint")
-        _atomic_write(path, lambda f: f.write(last_filename_basename.encode()))
+        atomic_write(path, lambda f: f.write(last_filename_basename.encode()), if_no_space=self._if_no_space())
 
     def has_checkpoint(self) -> bool:
         """Whether ``last_checkpoint`` names a file that exists."""
@@ -144,21 +241,59 @@ class Checkpointer(_FvcoreCheckpointer):
         return load_checkpoint_file(filename, weights_only=self.weights_only)
 
     def _load_model(self, checkpoint: Dict[str, Any]):
-        """Load ``checkpoint["model"]``. The authors' published layouts (MSMFormer's
-        ``pretrained_backbone.*``, UCN's ``fcn.*``) are converted on the fly, strictly:
-        a mismatch raises ``CheckpointMismatchError`` and nothing is loaded."""
-        layout = detect_layout(checkpoint["model"])
-        if layout == "ours":
-            return super()._load_model(checkpoint)
+        """Load ``checkpoint["model"]``, strictly unless ``strict=False``. The authors'
+        published layouts (MSMFormer's ``pretrained_backbone.*``, UCN's ``fcn.*``) are
+        converted on the fly. A mismatch raises ``CheckpointMismatchError`` naming, when it
+        can be told, the config the checkpoint fits; nothing is loaded then."""
         source = getattr(self, "_loading", "")
-        conversion = convert_checkpoint(checkpoint.pop("model"), self.model, source=source)
-        self.logger.info(
-            f"Converting the published {layout!r} checkpoint {source} on the fly "
-            f"({len(conversion.state_dict)} tensors, strict)"
-        )
+        meta = checkpoint.get("__meta__")
+        if not self.strict:
+            return self._load_model_non_strict(checkpoint, source)
+        # a file converted with --backbone-only says so: its backbone must fit, the rest stays
+        backbone_only = self._backbone_only or (isinstance(meta, Mapping) and bool(meta.get("backbone_only")))
+        try:
+            conversion = convert_checkpoint(checkpoint["model"], self.model, backbone_only=backbone_only, source=source)
+        except CheckpointMismatchError as e:
+            fits = config_that_fits(source, checkpoint["model"], meta)
+            if fits:
+                e.add_hint(f"It fits the model of {fits}: use that config (--config-file {fits}).")
+            raise
+        checkpoint.pop("model")
+        if conversion.layout != "ours":
+            self.logger.info(
+                f"Converting the published {conversion.layout!r} checkpoint {source} on the fly "
+                f"({len(conversion.state_dict)} tensors, strict)"
+            )
+            self._drop_published_state(checkpoint)
+        if conversion.left_at_init:
+            self.logger.info(
+                f"{source}: backbone only ({len(conversion.state_dict)} tensors); "
+                f"{len(conversion.left_at_init)} other model tensors stay at initialisation"
+            )
+        self.model.load_state_dict(conversion.state_dict, strict=not conversion.left_at_init)
+        return _IncompatibleKeys(missing_keys=[], unexpected_keys=[], incorrect_shapes=[])
+
+    def _drop_published_state(self, checkpoint: Dict[str, Any]) -> None:
         # their optimizer/scheduler state belongs to another model: never restored
         for key in [k for k in checkpoint if k in self.checkpointables]:
             self.logger.info(f"Not loading {key!r} from the published checkpoint")
             checkpoint.pop(key)
-        self.model.load_state_dict(conversion.state_dict, strict=True)
-        return _IncompatibleKeys(missing_keys=[], unexpected_keys=[], incorrect_shapes=[])
+
+    def _load_model_non_strict(self, checkpoint: Dict[str, Any], source: str):
+        layout, checkpoint["model"] = rename_to_ours(checkpoint["model"])
+        if layout != "ours":
+            self._drop_published_state(checkpoint)
+        return super()._load_model(checkpoint)  # fvcore: skips other shapes, loads the rest
+
+    def _log_incompatible_keys(self, incompatible: _IncompatibleKeys) -> None:
+        shapes, missing, unexpected = incompatible.incorrect_shapes, incompatible.missing_keys, incompatible.unexpected_keys
+        if not (shapes or missing or unexpected):
+            return
+        source = getattr(self, "_loading", "")
+        self.logger.warning(
+            f"Loaded {source} non-strictly: {len(shapes)} tensors of another shape and {len(missing)} "
+            f"missing ones stay at initialisation, {len(unexpected)} unexpected ones are not used"
+        )
+        lines = [f"  shape {k}: {tuple(a)} in the checkpoint vs {tuple(b)} in the model" for k, a, b in shapes]
+        lines += [f"  missing {k}" for k in missing] + [f"  unexpected {k}" for k in unexpected]
+        self.logger.info("Not loaded:\n" + "\n".join(lines))

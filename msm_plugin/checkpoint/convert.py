@@ -23,6 +23,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..utils.errors import UserFacingError
+from .atomic import atomic_write
+
 __all__ = [
     "LAYOUTS",
     "CheckpointMismatchError",
@@ -31,6 +34,7 @@ __all__ = [
     "convert_published_state_dict",
     "detect_layout",
     "extract_state_dict",
+    "rename_to_ours",
     "save_converted",
 ]
 
@@ -43,7 +47,7 @@ _DDP = "module."
 _LAYER_KEY = re.compile(r"sem_seg_head\.predictor\.transformer_ffn_layers\.(\d+)\.")
 
 
-class CheckpointMismatchError(ValueError):
+class CheckpointMismatchError(UserFacingError, ValueError):
     """The checkpoint does not fit the model; nothing was loaded or written.
 
     Attributes:
@@ -73,13 +77,22 @@ class CheckpointMismatchError(ValueError):
         self.hints = list(hints)
         super().__init__(self._message())
 
-    def _message(self) -> str:
+    def add_hint(self, hint: str) -> "CheckpointMismatchError":
+        """Append a line suggesting a fix (e.g. from the caller, who knows the command line)."""
+        self.hints.append(hint)
+        self.args = (self._message(),)
+        return self
+
+    def _summary(self) -> str:
         where = f" {self.source}" if self.source else ""
-        lines = [
+        return (
             f"Checkpoint{where} (layout {self.layout!r}) does not fit the model; nothing was loaded. "
             f"{len(self.missing)} missing, {len(self.unexpected)} unexpected, "
             f"{len(self.shape_mismatches)} shape mismatches."
-        ]
+        )
+
+    def _listing(self) -> List[str]:
+        lines = []
         if self.missing:
             lines.append(f"In the model but not in the checkpoint ({len(self.missing)}):")
             lines += [f"  {k}" for k in self.missing]
@@ -89,8 +102,25 @@ class CheckpointMismatchError(ValueError):
         if self.shape_mismatches:
             lines.append(f"Shape mismatches ({len(self.shape_mismatches)}): key: checkpoint vs model")
             lines += [f"  {k}: {tuple(a)} vs {tuple(b)}" for k, a, b in self.shape_mismatches]
-        lines += self.hints
-        return "\n".join(lines)
+        return lines
+
+    def _message(self) -> str:
+        return "\n".join([self._summary(), *self._listing(), *self.hints])
+
+    def headline(self) -> str:
+        """The summary, the first mismatch and the hints, on one line (the keys are in ``details``)."""
+        first = ""
+        if self.shape_mismatches:
+            k, a, b = self.shape_mismatches[0]
+            first = f" First shape mismatch: {k}: {tuple(a)} in the checkpoint vs {tuple(b)} in the model."
+        elif self.missing:
+            first = f" First missing: {self.missing[0]}."
+        elif self.unexpected:
+            first = f" First unexpected: {self.unexpected[0]}."
+        return " ".join([self._summary()[:-1] + " (listed above)." + first, *self.hints])
+
+    def details(self) -> str:
+        return "\n".join(self._listing())
 
 
 @dataclass
@@ -150,6 +180,13 @@ def _rename(key: str, layout: str) -> str:
     if layout == "ucn":
         return _BACKBONE + key
     return key
+
+
+def rename_to_ours(state_dict: Mapping[str, Any]) -> Tuple[str, Dict[str, Any]]:
+    """(layout, ``state_dict`` with our key names), without checking it against a model."""
+    flat = _strip_ddp_prefix(state_dict)
+    layout = detect_layout(flat)
+    return layout, {_rename(k, layout): v for k, v in flat.items()}
 
 
 def _as_tensor(key: str, value: Any, source: str) -> torch.Tensor:
@@ -275,8 +312,6 @@ def save_converted(conversion: Conversion, path: str, *, source: str = "", confi
     "config") and, for a backbone-only conversion, the keys left at initialisation. The
     file loads with ``Checkpointer`` (``weights_only=True``) and ``--weights``.
     """
-    from .checkpointer import _atomic_write
-
     meta = {
         "converted_from": str(source),
         "layout": conversion.layout,
@@ -287,4 +322,4 @@ def save_converted(conversion: Conversion, path: str, *, source: str = "", confi
         "filled": list(conversion.filled),
     }
     data = {"model": conversion.state_dict, "__meta__": meta}
-    _atomic_write(path, lambda f: torch.save(data, f))
+    atomic_write(path, lambda f: torch.save(data, f))

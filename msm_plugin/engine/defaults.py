@@ -43,6 +43,16 @@ def default_argument_parser(epilog: Optional[str] = None) -> argparse.ArgumentPa
     parser.add_argument("--eval-only", action="store_true", help="only evaluate train.init_checkpoint")
     parser.add_argument("--weights", default=None, metavar="PATH", help="shorthand for train.init_checkpoint=PATH")
     parser.add_argument(
+        "--weights-non-strict",
+        action="store_true",
+        help="load the initial weights even where they do not fit the model (fine-tuning with a new "
+        "head): the tensors that fit are loaded, the others stay at initialisation; shorthand for "
+        "train.init_strict=False. Without it a checkpoint must fit exactly.",
+    )
+    parser.add_argument(
+        "--debug", action="store_true", help="show the Python traceback of an error in the input (config, files)"
+    )
+    parser.add_argument(
         "--num-gpus", type=int, default=1,
         help="workers per machine; on a machine without GPUs, CPU workers on the gloo backend",
     )

@@ -9,9 +9,11 @@ from torch import nn
 from ..checkpoint import load_checkpoint_file
 from ..config import LazyConfig, instantiate
 from ..utils import comm
+from ..utils.errors import UserInputError
+from .run_checks import check_output_dir
 from .train_stages import do_train, unwrap_model
 
-__all__ = ["check_backbone_fits", "do_pretrain"]
+__all__ = ["check_backbone_fits", "do_pretrain", "pretrain_if_needed"]
 
 logger = logging.getLogger("msm_plugin.train_net")
 
@@ -23,7 +25,7 @@ def check_backbone_fits(checkpoint: str, model: nn.Module) -> None:
     missing = sorted(k for k in wanted if k not in saved)
     wrong = sorted(k for k in wanted if k in saved and tuple(saved[k].shape) != tuple(wanted[k]))
     if missing or wrong:
-        raise ValueError(
+        raise UserInputError(
             f"Stage 1 checkpoint {checkpoint} does not fit stage 2's backbone: "
             f"missing {missing[:5]}{'...' if len(missing) > 5 else ''}, "
             f"wrong shape {wrong[:5]}{'...' if len(wrong) > 5 else ''}; remove "
@@ -41,17 +43,17 @@ def do_pretrain(cfg: Any, resume: bool = False) -> Optional[str]:
     ``dataloader.train`` and ``train.device`` (so command-line overrides of the backbone
     or the training data apply to both stages, and the weights always fit); ``max_iter``
     and then ``overrides`` are applied after that (e.g. a batch size of its own). It trains
-    unless its ``model_final.pth`` exists (``resume`` resumes an interrupted stage 1) and is
-    not evaluated.
+    unless its ``model_final.pth`` exists (``resume`` resumes an interrupted stage 1; without
+    it, an interrupted stage 1 is refused rather than overwritten) and is not evaluated.
     """
     pre = cfg.train.get("pretrain", None)
     if not pre:
         return None
     if not pre.get("config_file"):
-        raise KeyError("train.pretrain is set but has no config_file")
+        raise UserInputError("train.pretrain is set but has no config_file: set train.pretrain.config_file")
     pre_cfg = LazyConfig.load(pre.config_file)
     if pre_cfg.train.get("pretrain", None):
-        raise ValueError(f"train.pretrain.config_file={pre.config_file} has a train.pretrain of its own")
+        raise UserInputError(f"train.pretrain.config_file={pre.config_file} has a train.pretrain of its own")
     pre_cfg.model.backbone = cfg.model.backbone
     pre_cfg.dataloader.train = cfg.dataloader.train
     pre_cfg.dataloader.test = {}  # not evaluated: `--eval-only` on its config does that
@@ -64,6 +66,7 @@ def do_pretrain(cfg: Any, resume: bool = False) -> Optional[str]:
     if os.path.isfile(final):
         logger.info(f"Stage 1 ({pre.config_file}): {final} exists, not training it again")
         return final
+    check_output_dir(pre_cfg.train.output_dir, resume=resume)  # an interrupted stage 1
     logger.info(f"Stage 1: training {pre.config_file} into {pre_cfg.train.output_dir}")
     if comm.is_main_process():
         os.makedirs(pre_cfg.train.output_dir, exist_ok=True)
@@ -74,3 +77,17 @@ def do_pretrain(cfg: Any, resume: bool = False) -> Optional[str]:
     comm.synchronize()  # rank 0 wrote model_final.pth
     logger.info(f"Stage 1 done: stage 2 starts from {final}")
     return final
+
+
+def pretrain_if_needed(cfg: Any, model: nn.Module, *, resume: bool = False) -> bool:
+    """For a two-stage config without ``train.init_checkpoint`` (``--weights`` skips stage 1):
+    run ``do_pretrain``, check that its checkpoint fits ``model``'s backbone and set
+    ``train.init_checkpoint`` to it. Returns whether stage 2 starts from stage 1's backbone."""
+    if not cfg.train.get("pretrain", None):
+        return False
+    if cfg.train.get("init_checkpoint", ""):
+        logger.info(f"train.init_checkpoint={cfg.train.init_checkpoint} is set: skipping stage 1 (train.pretrain)")
+        return False
+    cfg.train.init_checkpoint = do_pretrain(cfg, resume=resume)
+    check_backbone_fits(cfg.train.init_checkpoint, model)
+    return True

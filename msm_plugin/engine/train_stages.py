@@ -7,7 +7,7 @@ from typing import Any, Dict
 import torch
 from torch import nn
 
-from ..checkpoint import Checkpointer
+from ..checkpoint import CheckpointMismatchError, Checkpointer, remove_stale_temporaries
 from ..config import instantiate
 from ..utils import comm
 from .defaults import create_ddp_model, default_writers
@@ -57,9 +57,16 @@ def parameter_fingerprint(model: nn.Module) -> str:
     return digest.hexdigest()[:16]
 
 
-def do_train(cfg: Any, model: nn.Module, resume: bool = False) -> None:
+def do_train(cfg: Any, model: nn.Module, resume: bool = False, *, init_backbone_only: bool = False) -> None:
     """Train ``model`` (already on its device) as ``cfg`` says; resume from the last checkpoint
-    in ``cfg.train.output_dir`` when ``resume`` is set and one exists."""
+    in ``cfg.train.output_dir`` when ``resume`` is set and one exists (an unreadable one is
+    skipped for the newest intact one), or else start from ``cfg.train.init_checkpoint``.
+
+    That checkpoint must fit the model exactly unless ``cfg.train.init_strict`` is False
+    (then the tensors that fit are loaded); ``init_backbone_only`` takes only its backbone
+    (strictly), as stage 2 of a two-stage config does. Temporaries that a killed checkpoint
+    write left in the output folder are removed first.
+    """
     model.train()
     cfg.optimizer.params.model = model
     optimizer = instantiate(cfg.optimizer)
@@ -76,7 +83,12 @@ def do_train(cfg: Any, model: nn.Module, resume: bool = False) -> None:
         clip_grad_norm=clip.get("max_norm") if clip.get("enabled", False) else None,
         seed=seed if seed is not None and seed >= 0 else None,
     )
+    if comm.is_main_process():
+        remove_stale_temporaries(cfg.train.output_dir)
     checkpointer = Checkpointer(model, cfg.train.output_dir, trainer=trainer, optimizer=optimizer)
+    resuming = resume and checkpointer.has_checkpoint()
+    # a run's own checkpoints always fit: train.init_strict relaxes only the initial weights
+    checkpointer.strict = resuming or bool(cfg.train.get("init_strict", True))
     ckpt_cfg = cfg.train.get("checkpointer", {})
     trainer.register_hooks(
         [
@@ -98,8 +110,17 @@ def do_train(cfg: Any, model: nn.Module, resume: bool = False) -> None:
             else None,
         ]
     )
-    checkpointer.resume_or_load(cfg.train.init_checkpoint, resume=resume)
-    start_iter = trainer.iter + 1 if resume and checkpointer.has_checkpoint() else 0
+    try:
+        checkpointer.resume_or_load(cfg.train.init_checkpoint, resume=resume, backbone_only=init_backbone_only)
+    except CheckpointMismatchError as e:
+        if resuming:
+            e.add_hint(f"The checkpoints in train.output_dir={cfg.train.output_dir} belong to a run of another "
+                       "model: resume with that run's config, or give a new train.output_dir.")
+        else:
+            e.add_hint("To fine-tune from it with a new head, load only the tensors that fit: "
+                       "--weights-non-strict (train.init_strict=False).")
+        raise
+    start_iter = trainer.iter + 1 if resuming else 0
     trainer.train(start_iter, cfg.train.max_iter)
 
     if comm.get_world_size() > 1:
