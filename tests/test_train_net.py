@@ -1,7 +1,6 @@
 """tools/train_net.py: the command line, CPU DDP on gloo, evaluation during and after training."""
 import ast
 import json
-import logging
 import os
 import re
 import subprocess
@@ -13,7 +12,7 @@ import torch
 
 from msm_plugin.config import LazyConfig, instantiate
 from msm_plugin.engine import do_test, do_train
-from msm_plugin.utils import seed_all_rng, setup_logger
+from msm_plugin.utils import seed_all_rng
 
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN_NET = ROOT / "tools" / "train_net.py"
@@ -29,24 +28,13 @@ def _env():
     return env
 
 
-@pytest.fixture
-def clean_loggers():
-    yield
-    for name in ("msm_plugin", "fvcore"):
-        logger = logging.getLogger(name)
-        for h in list(logger.handlers):
-            h.close()
-            logger.removeHandler(h)
-    setup_logger.cache_clear()
-
-
 def test_help_lists_every_flag():
     out = subprocess.run(
         [sys.executable, str(TRAIN_NET), "--help"], capture_output=True, text=True, env=_env(), timeout=120
     )
     assert out.returncode == 0, out.stderr
     for flag in ["--config-file", "--resume", "--eval-only", "--num-gpus", "--num-machines",
-                 "--machine-rank", "--dist-url", "--weights", "KEY=VALUE"]:
+                 "--machine-rank", "--dist-url", "--weights", "--weights-non-strict", "--debug", "KEY=VALUE"]:
         assert flag in out.stdout, flag
 
 

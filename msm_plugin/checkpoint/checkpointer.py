@@ -286,7 +286,9 @@ class Checkpointer(_FvcoreCheckpointer):
         return super()._load_model(checkpoint)  # fvcore: skips other shapes, loads the rest
 
     def _log_incompatible_keys(self, incompatible: _IncompatibleKeys) -> None:
-        shapes, missing, unexpected = incompatible.incorrect_shapes, incompatible.missing_keys, incompatible.unexpected_keys
+        shapes, unexpected = incompatible.incorrect_shapes, incompatible.unexpected_keys
+        reshaped = {k for k, _, _ in shapes}  # fvcore drops them before loading: not "missing" too
+        missing = [k for k in incompatible.missing_keys if k not in reshaped]
         if not (shapes or missing or unexpected):
             return
         source = getattr(self, "_loading", "")
