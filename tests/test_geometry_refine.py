@@ -5,9 +5,10 @@ import pytest
 from msm_plugin.geometry.table_refine import TableRefiner
 from tests.box_scene import make_scene
 
-# two boxes apart, and two boxes touching (depth alone merges them)
+# two boxes apart, and two boxes touching (depth alone merges them; of different heights, so
+# that depth steps along their common border: flush boxes with coplanar faces look like one)
 APART = ((-0.12, 0.0, 0.05, 0.04, 0.08), (0.12, 0.05, 0.04, 0.06, 0.05))
-TOUCHING = ((-0.05, 0.0, 0.05, 0.05, 0.08), (0.05, 0.0, 0.05, 0.05, 0.08))
+TOUCHING = ((-0.05, 0.0, 0.05, 0.05, 0.08), (0.05, 0.0, 0.05, 0.05, 0.05))
 
 
 def _refiner():
@@ -105,3 +106,16 @@ def test_bad_arguments_are_named():
     s = make_scene(boxes=APART)
     with pytest.raises(ValueError, match="differ in size"):
         _refiner()(s.label[:10], s.xyz, {})
+
+
+def test_a_mask_split_along_a_smooth_surface_is_joined_again():
+    s = make_scene(boxes=APART)
+    pred = s.label.copy()
+    ys, xs = np.nonzero(s.label == 1)
+    cut = (s.label == 1) & (np.arange(pred.shape[1])[None, :] > xs.mean())
+    pred[cut] = 3  # the model cut box 1 in two along a printed pattern: no depth edge between
+    out, scores = _refiner()(pred, s.xyz, {1: 0.9, 2: 0.8, 3: 0.7})
+    assert sorted(np.unique(out)) == [0, 1, 2]
+    assert _is_box(out, s, 1) and _is_box(out, s, 2)
+    split = TableRefiner(min_edge_share=0.0)(pred, s.xyz, {1: 0.9, 2: 0.8, 3: 0.7})[0]
+    assert len(np.unique(split)) == 4  # without the depth-edge test the cut stays

@@ -18,7 +18,12 @@ frame, on the other hand, marks an object's extent sharply wherever it stands on
 4. every support component goes to the kept instances that cover it: to one instance whole,
    split between several by their masks (touching objects that depth alone merges; a pixel
    no mask covers goes to the nearest covered one), or, covered by none, it becomes an object
-   of its own (one the model missed);
+   of its own (one the model missed). Two masks keep their split of a component only where
+   the depth steps between them (touching objects meet at an occluding edge; a model that
+   cuts one object along a printed pattern cuts a smooth surface): the share of neighbouring
+   pixel pairs across their border that lie more than ``edge_factor`` times the component's
+   median neighbour spacing apart in 3-D must reach ``min_edge_share``, else the two are one
+   object;
 5. an instance that received several large components apart in 3-D (objects the model
    merged) is split into one object per component;
 6. an instance keeps the pixels of its own mask that are not support but lie inside the
@@ -59,13 +64,17 @@ class TableRefiner:
             support lies in it (a small object touching a large one).
         split_share: an instance is split (step 5) when each of its components holds at
             least this fraction of its support pixels (and the components' minimum area).
+        edge_factor, min_edge_share: two masks split a support component only where at least
+            ``min_edge_share`` of the pixel pairs across their border are more than
+            ``edge_factor`` times the component's median neighbour spacing apart (a depth
+            edge, not a smooth surface; the spacing follows the resolution and the distance).
         add_missed: support components no kept instance covers become objects of their own.
         min_height, neighbour_gap, min_area, plane_threshold, seed: the plane and component
             settings (:class:`PlaneComponents`; ``min_area`` in pixels of a 640 x 480 frame).
     """
 
     def __init__(self, *, min_support: float = 0.3, min_share: float = 0.2, split_share: float = 0.2,
-                 add_missed: bool = True,
+                 edge_factor: float = 3.0, min_edge_share: float = 0.25, add_missed: bool = True,
                  min_height: float = 0.01, neighbour_gap: float = 0.015, min_area: int = 300,
                  plane_threshold: float = 0.01, seed: int = 0):
         if not 0.0 <= min_support <= 1.0 or not 0.0 < min_share <= 1.0:
@@ -74,9 +83,54 @@ class TableRefiner:
         self.min_support = float(min_support)
         self.min_share = float(min_share)
         self.split_share = float(split_share)
+        self.edge_factor = float(edge_factor)
+        self.min_edge_share = float(min_edge_share)
         self.add_missed = bool(add_missed)
         self.components = PlaneComponents(min_height=min_height, neighbour_gap=neighbour_gap, min_area=min_area,
                                           plane_threshold=plane_threshold, seed=seed)
+
+    def _join_smooth(self, split: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+        """(h, w) ids of one component split between masks: the masks whose common border
+        crosses no depth edge joined (each group takes the id of its largest member)."""
+        ids = [int(i) for i in np.unique(split) if i > 0]
+        pairs = {}  # a * (max id + 1) + b -> (pixel pairs across the a|b border, those across a depth edge)
+        shifts = (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
+                  ((slice(None, -1), slice(None)), (slice(1, None), slice(None))))
+        inside = [np.linalg.norm(xyz[a][(split[a] > 0) & (split[a] == split[b])] -
+                                 xyz[b][(split[a] > 0) & (split[a] == split[b])], axis=-1) for a, b in shifts]
+        spacing = float(np.median(np.concatenate(inside))) if sum(len(d) for d in inside) else 0.0
+        for a_sl, b_sl in shifts:
+            la, lb = split[a_sl], split[b_sl]
+            border = (la > 0) & (lb > 0) & (la != lb)
+            if not border.any():
+                continue
+            step = np.linalg.norm(xyz[a_sl][border] - xyz[b_sl][border], axis=-1) > self.edge_factor * spacing
+            lo, hi = np.minimum(la[border], lb[border]), np.maximum(la[border], lb[border])
+            key = lo * (max(ids) + 1) + hi
+            for kval in np.unique(key):
+                sel = key == kval
+                n, e = pairs.get(int(kval), (0, 0))
+                pairs[int(kval)] = (n + int(sel.sum()), e + int(step[sel].sum()))
+        parent = {i: i for i in ids}
+
+        def find(i):
+            while parent[i] != i:
+                i = parent[i]
+            return i
+
+        for kval, (n, e) in pairs.items():
+            if e < self.min_edge_share * n:
+                a, b = divmod(kval, max(ids) + 1)
+                parent[find(a)] = find(b)
+        sizes = {i: int((split == i).sum()) for i in ids}
+        groups = {}
+        for i in ids:
+            groups.setdefault(find(i), []).append(i)
+        out = split.copy()
+        for members in groups.values():
+            keep = max(members, key=lambda i: (sizes[i], -i))
+            out[np.isin(split, members)] = keep
+        return out
 
     def __call__(self, label_map: np.ndarray, xyz: np.ndarray,
                  scores: Optional[Dict[int, float]] = None) -> Tuple[np.ndarray, Dict[int, float]]:
@@ -132,7 +186,8 @@ class TableRefiner:
             own_box = owner[box]
             mine = comp & np.isin(own_box, takers)
             _, (iy, ix) = ndimage.distance_transform_edt(~mine, return_indices=True)
-            out[box][comp] = own_box[iy[comp], ix[comp]]
+            split = np.where(comp, own_box[iy, ix], 0)
+            out[box][comp] = self._join_smooth(split, xyz[box])[comp]
         for i, box in enumerate(ndimage.find_objects(out), start=1):
             if box is None or i not in taken:  # the inside of an object's support hull that its mask claims
                 continue
