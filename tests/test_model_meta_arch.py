@@ -22,7 +22,6 @@ def tiny_model(decoder="MSDecoder", **kw):
             dim_feedforward=32, num_layers=2, mask_dim=16,
         ),
         criterion=SetCriterion(matcher=HungarianMatcher(num_points=128), num_points=128),
-        num_queries=NUM_QUERIES,
         **kw,
     )
 
@@ -166,7 +165,7 @@ def test_nan_and_inf_in_xyz_count_as_missing_depth():
     bad["xyz"][0, 10, 10] = float("inf")
     zero = dict(inp, xyz=inp["xyz"].clone())
     zero["xyz"][:, :5, :5] = 0
-    zero["xyz"][0, 10, 10] = 0
+    zero["xyz"][:, 10, 10] = 0  # one non-finite coordinate: the whole point is missing
     with torch.no_grad():
         a, b = model.raw_outputs([bad]), model.raw_outputs([zero])
     assert torch.isfinite(a["pred_masks"]).all()
@@ -191,6 +190,14 @@ def test_bad_inputs_get_clear_errors(change, error, match):
     change(inp)
     with pytest.raises(error, match=match):
         model([inp])
+
+
+def test_the_query_count_is_the_decoders():
+    assert tiny_model().num_queries == NUM_QUERIES
+    # configs that still list model.num_queries load when it agrees with the decoder's
+    assert tiny_model(num_queries=NUM_QUERIES).num_queries == NUM_QUERIES
+    with pytest.raises(ValueError, match="transformer_decoder.num_queries"):
+        tiny_model(num_queries=NUM_QUERIES + 1)
 
 
 def test_bad_constructor_arguments():

@@ -4,15 +4,12 @@ import torch.nn.functional as F
 from msm_plugin.modeling.zoom_in import (
     crop_and_resize,
     filter_crop_labels,
-    filter_labels_by_depth,
-    label_map_to_masks,
     pad_boxes,
     paste_crop_labels,
     paste_order,
-    renumber_labels,
-    resize_nearest,
     tight_boxes,
 )
+from msm_plugin.structures import filter_labels_by_depth, label_map_to_masks, renumber_labels, resize_nearest
 
 
 def test_tight_and_padded_boxes_exact():

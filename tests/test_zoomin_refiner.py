@@ -2,8 +2,9 @@ import pytest
 import torch
 from torch import nn
 
-from msm_plugin.modeling.zoom_in import ZoomInRefiner, label_map_to_masks
+from msm_plugin.modeling.zoom_in import ZoomInRefiner
 from msm_plugin.registry import build_meta_arch
+from msm_plugin.structures import label_map_to_masks
 
 # Object k is painted with grey level 40 * k + 20; the fake second stage decodes it back.
 def paint(label: torch.Tensor) -> torch.Tensor:

@@ -9,7 +9,8 @@ from .catalog import DatasetCatalog, Metadata, MetadataCatalog
 from .datasets import (BUILTIN_NAMES, register_all_builtin, register_coco_instances, register_ocid,
                        register_osd, register_tabletop)
 from .io import DataFileError, read_depth_mm, read_image_bgr, read_label
-from .mapper import RGBDDatasetMapper, contiguous_labels
+from ..structures import contiguous_labels
+from .mapper import RGBDDatasetMapper
 from .pcd import PCDError, PointCloud, read_pcd, write_pcd
 from .transforms import depth_to_xyz
 

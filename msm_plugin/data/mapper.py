@@ -14,29 +14,18 @@ import numpy as np
 import torch
 
 from ..registry import DATASET_MAPPER_REGISTRY
+from ..structures import clean_xyz, contiguous_labels, label_map_to_masks, masks_to_label_map
 from .io import DataFileError, read_depth_mm, read_image_bgr, read_label
 from .pcd import read_pcd
 from .transforms import (chromatic_jitter, depth_to_xyz, ellipse_dropout, gamma_depth_noise,
                          gaussian_process_noise, resize_sample, zoom_in_crop)
 
 
-def contiguous_labels(label: np.ndarray, background_labels: Sequence[int] = ()) -> np.ndarray:
-    """(H, W) ids -> int64 with ``background_labels`` and 0 as 0, the other ids renumbered 1..N
-    in increasing order of their original id."""
-    lab = np.asarray(label, dtype=np.int64)
-    ids = np.unique(lab)
-    lut_ids = ids[(ids != 0) & ~np.isin(ids, list(background_labels))]
-    out = np.zeros_like(lab)
-    for new, old in enumerate(lut_ids, start=1):
-        out[lab == old] = new
-    return out
-
-
 def labels_from_annotations(annotations: Sequence[dict], height: int, width: int, where: str) -> np.ndarray:
     """Paint COCO-format annotations (RLE or polygons) into an (H, W) int64 map, ids 1..N in order."""
     from pycocotools import mask as mask_utils
 
-    label = np.zeros((height, width), dtype=np.int64)
+    masks = []
     for k, ann in enumerate(annotations, start=1):
         seg = ann["segmentation"]
         try:
@@ -53,8 +42,9 @@ def labels_from_annotations(annotations: Sequence[dict], height: int, width: int
             raise DataFileError(f"{where}: annotation {k} has an unreadable segmentation ({e})") from None
         if m.shape != (height, width):
             raise DataFileError(f"{where}: annotation {k} mask is {m.shape}, image is {(height, width)}")
-        label[m] = k
-    return label
+        masks.append(m)
+    masks = np.stack(masks) if masks else np.zeros((0, height, width), dtype=bool)
+    return masks_to_label_map(torch.from_numpy(masks)).numpy()  # a later annotation wins an overlap
 
 
 @DATASET_MAPPER_REGISTRY.register()
@@ -114,8 +104,7 @@ class RGBDDatasetMapper:
             raise DataFileError(f"dataset dict has no file_name: {d}")
         image = read_image_bgr(name)
         if d.get("pcd_file_name"):
-            xyz = read_pcd(d["pcd_file_name"]).xyz
-            xyz = np.where(np.isnan(xyz).any(axis=-1, keepdims=True), 0.0, xyz).astype(np.float32)
+            xyz = read_pcd(d["pcd_file_name"]).xyz.astype(np.float32)
             src = d["pcd_file_name"]
         elif d.get("depth_file_name"):
             camera = d.get("camera")
@@ -125,6 +114,7 @@ class RGBDDatasetMapper:
             src = d["depth_file_name"]
         else:
             raise DataFileError(f"{name!r}: the dataset dict has neither pcd_file_name nor depth_file_name")
+        xyz = clean_xyz(xyz, channel_dim=-1)  # missing depth (NaN in a .pcd) as 0
         if d.get("label_file_name"):
             label = read_label(d["label_file_name"])
             lsrc = d["label_file_name"]
@@ -161,15 +151,14 @@ class RGBDDatasetMapper:
             ids, counts = np.unique(label, return_counts=True)
             small = ids[(ids > 0) & (counts < self.min_instance_pixels)]
             label = np.where(np.isin(label, small), 0, label)
-        label = contiguous_labels(label)
-        n = int(label.max(initial=0))
-        masks = label[None] == np.arange(1, n + 1)[:, None, None]
+        label = torch.from_numpy(contiguous_labels(label))
+        masks = label_map_to_masks(label)
         h, w = label.shape
         return {
             "image": torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1))),
             "xyz": torch.from_numpy(np.ascontiguousarray(xyz.transpose(2, 0, 1), dtype=np.float32)),
-            "instances": {"masks": torch.from_numpy(masks), "classes": torch.ones(n, dtype=torch.long)},
-            "label": torch.from_numpy(label.astype(np.int64)),
+            "instances": {"masks": masks, "classes": torch.ones(masks.shape[0], dtype=torch.long)},
+            "label": label,
             "height": h,
             "width": w,
             "file_name": dataset_dict["file_name"],

@@ -7,6 +7,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from msm_plugin.registry import META_ARCH_REGISTRY
+from msm_plugin.structures import ImageBatch, batch_inputs, masks_to_label_map, pad_to
 
 from .mask_head import MaskFormerHead
 
@@ -18,11 +19,12 @@ class MSMFormer(nn.Module):
     """Mean Shift Mask Transformer for unseen object instance segmentation.
 
     Input: ``list[dict]`` as in docs/CONTRACTS.md: "image" (3, H, W) uint8 BGR, "xyz"
-    (3, H, W) float metres (RGB-D models; NaN/inf, i.e. missing depth, is set to 0),
-    optional "height"/"width" (output size), "instances" when training.
+    (3, H, W) float metres (RGB-D models; a point with a NaN/inf coordinate, i.e. missing
+    depth, is set to 0), optional "height"/"width" (output size), "instances" when training.
 
-    Preprocessing: ``(image - pixel_mean) / pixel_std`` per BGR channel, then zero-padding
-    of image and xyz at the bottom/right to a multiple of ``size_divisibility``.
+    Preprocessing (``msm_plugin.structures.batch_inputs``): ``(image - pixel_mean) /
+    pixel_std`` per BGR channel, then zero-padding of image and xyz at the bottom/right to a
+    multiple of ``size_divisibility``.
 
     Output: training: dict of weighted scalar losses; inference: per image
     {"instances": {"masks" (N, h, w) bool, "scores" (N,)} sorted by score,
@@ -50,7 +52,8 @@ class MSMFormer(nn.Module):
             taken by more confident kept masks are under this fraction of its area
             (Mask2Former's panoptic rule; 0 = keep all, as published).
         topk: candidates taken from the flattened (query, class) probabilities.
-        num_queries: the decoder's query count (checked against its output).
+        num_queries: optional, for configs that list it: must equal the decoder's
+            ``num_queries`` (the model's query count is the decoder's; see ``num_queries``).
         channels_last: feed the backbone channels_last (NHWC) tensors: faster convolutions
             (oneDNN on CPU, tensor cores on CUDA); outputs equal up to float rounding.
         freeze_backbone: train the decoder only (after UCN pre-training): the backbone's
@@ -72,7 +75,7 @@ class MSMFormer(nn.Module):
         score_threshold: float = 0.7,
         overlap_threshold: float = 0.0,
         topk: int = 20,
-        num_queries: int = 100,
+        num_queries: Optional[int] = None,
         channels_last: bool = False,
         freeze_backbone: bool = False,
     ):
@@ -82,6 +85,13 @@ class MSMFormer(nn.Module):
         if len(pixel_mean) != 3 or len(pixel_std) != 3:
             raise ValueError(f"MSMFormer: pixel_mean/pixel_std need 3 values, got {pixel_mean}, {pixel_std}")
         self.backbone = backbone
+        decoder_queries = getattr(transformer_decoder, "num_queries", None)
+        if num_queries is not None and decoder_queries is not None and num_queries != decoder_queries:
+            raise ValueError(
+                f"MSMFormer: num_queries={num_queries} but the transformer decoder has "
+                f"num_queries={decoder_queries}; set model.transformer_decoder.num_queries only"
+            )
+        # sem_seg_head.{pixel_decoder, predictor}: the module names of the published checkpoints
         self.sem_seg_head = MaskFormerHead(pixel_decoder=pixel_decoder, predictor=transformer_decoder)
         self.criterion = criterion
         self.input_format = input_format
@@ -91,7 +101,6 @@ class MSMFormer(nn.Module):
             raise ValueError(f"MSMFormer: overlap_threshold must be in [0, 1], got {overlap_threshold!r}")
         self.overlap_threshold = overlap_threshold
         self.topk = topk
-        self.num_queries = num_queries
         self.channels_last = channels_last
         self.freeze_backbone = freeze_backbone
         if freeze_backbone:
@@ -99,6 +108,11 @@ class MSMFormer(nn.Module):
         # not saved in checkpoints (the published ones have no such keys)
         self.register_buffer("pixel_mean", torch.tensor(pixel_mean, dtype=torch.float32).view(3, 1, 1), False)
         self.register_buffer("pixel_std", torch.tensor(pixel_std, dtype=torch.float32).view(3, 1, 1), False)
+
+    @property
+    def num_queries(self) -> int:
+        """The decoder's query count Q."""
+        return self.sem_seg_head.predictor.num_queries
 
     @property
     def device(self) -> torch.device:
@@ -111,61 +125,19 @@ class MSMFormer(nn.Module):
         return self
 
     # ---------------------------------------------------------------- preprocessing
-    def _check_inputs(self, batched_inputs: List[dict]) -> None:
-        if not isinstance(batched_inputs, (list, tuple)) or len(batched_inputs) == 0:
-            raise ValueError("MSMFormer: expected a non-empty list of input dicts")
-        for i, d in enumerate(batched_inputs):
-            image = d.get("image") if isinstance(d, dict) else None
-            if not isinstance(image, torch.Tensor):
-                raise ValueError(f"MSMFormer: input {i} has no 'image' tensor (keys: {sorted(d) if isinstance(d, dict) else type(d)})")
-            if image.dtype != torch.uint8:
-                raise TypeError(f"MSMFormer: input {i} 'image' must be uint8 BGR, got {image.dtype}")
-            if image.dim() != 3 or image.shape[0] != 3:
-                raise ValueError(f"MSMFormer: input {i} 'image' must be (3, H, W), got shape {tuple(image.shape)}")
-            if self.input_format != "rgbd":
-                continue
-            xyz = d.get("xyz")
-            if xyz is None:
-                raise ValueError(f"MSMFormer(input_format='rgbd'): input {i} has no 'xyz' (keys: {sorted(d)})")
-            if not isinstance(xyz, torch.Tensor) or not xyz.is_floating_point():
-                raise TypeError(
-                    f"MSMFormer: input {i} 'xyz' must be a float tensor in metres, got "
-                    f"{xyz.dtype if isinstance(xyz, torch.Tensor) else type(xyz)}"
-                )
-            if xyz.dim() != 3 or xyz.shape[0] != 3:
-                raise ValueError(f"MSMFormer: input {i} 'xyz' must be (3, H, W), got shape {tuple(xyz.shape)}")
-            if xyz.shape[-2:] != image.shape[-2:]:
-                raise ValueError(
-                    f"MSMFormer: input {i} 'image' {tuple(image.shape[-2:])} and 'xyz' "
-                    f"{tuple(xyz.shape[-2:])} differ in size"
-                )
-
-    def _padded_size(self, sizes: List[Tuple[int, int]]) -> Tuple[int, int]:
-        h = max(s[0] for s in sizes)
-        w = max(s[1] for s in sizes)
-        d = self.size_divisibility
-        if d > 1:
-            h, w = (h + d - 1) // d * d, (w + d - 1) // d * d
-        return h, w
-
-    def preprocess(self, batched_inputs: List[dict]) -> Tuple[torch.Tensor, Optional[torch.Tensor], List[Tuple[int, int]]]:
-        """Normalise and zero-pad. Returns image (B, 3, Hp, Wp) float, xyz (B, 3, Hp, Wp)
-        or None, and the unpadded (H, W) of each input."""
-        self._check_inputs(batched_inputs)
-        sizes = [tuple(d["image"].shape[-2:]) for d in batched_inputs]
-        hp, wp = self._padded_size(sizes)
-        b = len(batched_inputs)
-        images = torch.zeros((b, 3, hp, wp), dtype=torch.float32, device=self.device)
-        xyz = torch.zeros_like(images) if self.input_format == "rgbd" else None
-        for i, d in enumerate(batched_inputs):
-            h, w = sizes[i]
-            # RGB model: the published weights expect RGB-ordered ImageNet statistics applied
-            # to BGR channels (the authors' loaders do this); the config keeps that quirk.
-            images[i, :, :h, :w] = (d["image"].to(self.device, torch.float32) - self.pixel_mean) / self.pixel_std
-            if xyz is not None:
-                p = d["xyz"].to(self.device, torch.float32)
-                xyz[i, :, :h, :w] = torch.where(torch.isfinite(p), p, torch.zeros_like(p))
-        return images, xyz, sizes
+    def preprocess(self, batched_inputs: List[dict]) -> ImageBatch:
+        """Check, normalise and zero-pad (msm_plugin.structures.batch_inputs). Returns image
+        (B, 3, Hp, Wp) float, xyz (B, 3, Hp, Wp) or None, and the unpadded (H, W) of each input."""
+        # RGB model: the published weights expect RGB-ordered ImageNet statistics applied
+        # to BGR channels (the authors' loaders do this); the config keeps that quirk.
+        return batch_inputs(
+            batched_inputs,
+            pixel_mean=self.pixel_mean,
+            pixel_std=self.pixel_std,
+            size_divisibility=self.size_divisibility,
+            use_xyz=self.input_format == "rgbd",
+            where="MSMFormer",
+        )
 
     # ---------------------------------------------------------------- forward
     def raw_outputs(self, batched_inputs: List[dict]) -> Dict[str, object]:
@@ -187,11 +159,6 @@ class MSMFormer(nn.Module):
         """See the class docstring for inputs and outputs."""
         images, xyz, sizes = self.preprocess(batched_inputs)
         outputs = self._decode(images, xyz)
-        if outputs["pred_logits"].shape[1] != self.num_queries:
-            raise ValueError(
-                f"MSMFormer: num_queries={self.num_queries} but the decoder returned "
-                f"{outputs['pred_logits'].shape[1]} queries"
-            )
         if self.training:
             targets = self._prepare_targets(batched_inputs, tuple(images.shape[-2:]))
             return self.criterion(outputs, targets)
@@ -220,8 +187,7 @@ class MSMFormer(nn.Module):
                     f"(N, H, W) with N = len(classes) = {classes.shape[0]} and (H, W) = image size "
                     f"{tuple(d['image'].shape[-2:])}"
                 )
-            padded_masks = torch.zeros((masks.shape[0],) + padded, dtype=torch.bool, device=self.device)
-            padded_masks[:, : masks.shape[1], : masks.shape[2]] = masks.to(self.device).bool()
+            padded_masks = pad_to(masks.to(self.device).bool(), padded)
             targets.append({"labels": classes.to(self.device, torch.int64), "masks": padded_masks})
         return targets
 
@@ -278,18 +244,24 @@ class MSMFormer(nn.Module):
             kept = torch.tensor(kept, dtype=torch.long, device=masks.device)
             scores, masks, m = scores[kept], masks[kept], m[kept]
 
-        h, w = out_size
-        label_map = torch.zeros((h, w), dtype=torch.int64, device=m.device)
-        confidence = torch.zeros((h, w), dtype=torch.float32, device=m.device)
-        # paint the least confident first so the most confident mask wins each pixel
-        for j in range(masks.shape[0] - 1, -1, -1):
-            mj = masks[j]
-            label_map[mj] = j + 1
-            sim = F.relu(m[j]) * mj
-            peak = sim.max()
-            confidence[mj] = (sim / peak)[mj] if peak > 0 else 0.0
+        # masks are in score order: the most confident mask wins each pixel
+        label_map = masks_to_label_map(masks, first_wins=True)
         return {
             "instances": {"masks": masks, "scores": scores},
             "label_map": label_map,
-            "confidence": confidence.clamp_(0.0, 1.0),
+            "confidence": self._confidence(m, masks, label_map),
         }
+
+    @staticmethod
+    def _confidence(mask_logits: torch.Tensor, masks: torch.Tensor, label_map: torch.Tensor) -> torch.Tensor:
+        """(H, W) in [0, 1]: ReLU(mask logit) / its maximum inside the mask, read from the
+        mask that owns the pixel (``label_map``, ids 1..N into ``masks``); 0 on background."""
+        if masks.shape[0] == 0:
+            return torch.zeros(label_map.shape, dtype=torch.float32, device=label_map.device)
+        sim = F.relu(mask_logits) * masks  # (N, H, W)
+        peak = sim.amax(dim=(1, 2), keepdim=True)
+        sim = torch.where(peak > 0, sim / peak, torch.zeros((), dtype=sim.dtype, device=sim.device))
+        owner = (label_map - 1).clamp(min=0)[None]
+        confidence = sim.gather(0, owner)[0]
+        confidence = torch.where(label_map > 0, confidence, torch.zeros((), dtype=sim.dtype, device=sim.device))
+        return confidence.clamp_(0.0, 1.0)

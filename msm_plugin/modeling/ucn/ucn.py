@@ -7,13 +7,16 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from msm_plugin.modeling.zoom_in.label_ops import (
+from msm_plugin.registry import META_ARCH_REGISTRY
+from msm_plugin.structures import (
+    batch_inputs,
     filter_labels_by_depth,
     label_map_to_masks,
+    masks_to_label_map,
+    pad_to,
     renumber_labels,
+    resize_nearest,
 )
-from msm_plugin.modeling.zoom_in.geometry import resize_nearest
-from msm_plugin.registry import META_ARCH_REGISTRY
 
 from .embedding_loss import EmbeddingLoss, sample_pixels_per_cluster
 from .mean_shift import vmf_mean_shift
@@ -24,9 +27,10 @@ class UCN(nn.Module):
     """Embedding backbone + EmbeddingLoss (training) / vMF mean shift (inference).
 
     Input: the model input dicts of docs/CONTRACTS.md ("image" (3, H, W) uint8 BGR, "xyz"
-    (3, H, W) metres, training "instances" {"masks": (N, H, W) bool}). The image is fed as
-    BGR / 255 - pixel_mean / 255 (no std), like MSMFormer RGB-D; images of a batch are
-    zero-padded (bottom, right) to a common size.
+    (3, H, W) metres, training "instances" {"masks": (N, H, W) bool}). Preprocessing is
+    MSMFormer's (``msm_plugin.structures.batch_inputs``): (BGR - pixel_mean) / pixel_std,
+    XYZ with missing depth as 0, images of a batch zero-padded (bottom, right) to a common
+    size.
 
     Training returns {"loss_intra", "loss_inter"}: clusters are the instances (1..N, a later
     mask wins an overlap) and the background (0, every pixel of no instance, table included),
@@ -44,6 +48,7 @@ class UCN(nn.Module):
         embedding_key: which backbone output to use; None when it returns exactly one.
         criterion: the loss; EmbeddingLoss() with the published settings when None.
         pixel_mean: BGR mean in 0..255 units.
+        pixel_std: BGR std in 0..255 units (255: the published "/ 255, no std").
         max_pixels_per_cluster: training pixel sampling per cluster (1000), None for all.
         kappa, num_seeds, max_iters, epsilon: mean shift settings (20, 100, 10, 0.04).
         max_pixels: mean shift runs its iterations on at most this many random pixels per
@@ -60,6 +65,7 @@ class UCN(nn.Module):
         embedding_key: Optional[str] = None,
         criterion: Optional[nn.Module] = None,
         pixel_mean: Sequence[float] = (102.9801, 115.9465, 122.7717),
+        pixel_std: Sequence[float] = (255.0, 255.0, 255.0),
         max_pixels_per_cluster: Optional[int] = 1000,
         kappa: float = 20.0,
         num_seeds: int = 100,
@@ -75,6 +81,9 @@ class UCN(nn.Module):
         self.criterion = criterion if criterion is not None else EmbeddingLoss()
         self.register_buffer(
             "pixel_mean", torch.tensor(pixel_mean, dtype=torch.float32).view(3, 1, 1), False
+        )
+        self.register_buffer(
+            "pixel_std", torch.tensor(pixel_std, dtype=torch.float32).view(3, 1, 1), False
         )
         self.max_pixels_per_cluster = max_pixels_per_cluster
         self.kappa = kappa
@@ -101,29 +110,9 @@ class UCN(nn.Module):
         ]
 
     def _batch(self, batched_inputs):
-        if not batched_inputs:
-            raise ValueError("UCN: got an empty batch")
-        for i, x in enumerate(batched_inputs):
-            if x["image"].dim() != 3 or x["image"].shape[0] != 3:
-                raise ValueError(f"UCN input {i}: 'image' must be (3, H, W), got {tuple(x['image'].shape)}")
-            if "xyz" in x and x["xyz"].shape != x["image"].shape:
-                raise ValueError(
-                    f"UCN input {i}: 'xyz' {tuple(x['xyz'].shape)} must match 'image' {tuple(x['image'].shape)}"
-                )
-        sizes = [tuple(x["image"].shape[-2:]) for x in batched_inputs]
-        height = max(s[0] for s in sizes)
-        width = max(s[1] for s in sizes)
-        has_xyz = ["xyz" in x for x in batched_inputs]
-        if any(has_xyz) and not all(has_xyz):
-            raise ValueError("UCN: some inputs of the batch have 'xyz' and some do not")
-        images = torch.zeros((len(sizes), 3, height, width), device=self.device)
-        xyz = torch.zeros_like(images) if all(has_xyz) else None
-        for i, (x, (h, w)) in enumerate(zip(batched_inputs, sizes)):
-            image = x["image"].to(self.device).float()
-            images[i, :, :h, :w] = image / 255.0 - self.pixel_mean / 255.0
-            if xyz is not None:
-                xyz[i, :, :h, :w] = x["xyz"].to(self.device).float()
-        return images, xyz, sizes
+        return batch_inputs(
+            batched_inputs, pixel_mean=self.pixel_mean, pixel_std=self.pixel_std, use_xyz=None, where="UCN"
+        )
 
     def _embed(self, images: Tensor, xyz: Optional[Tensor]) -> Tensor:
         features = self.backbone(images, xyz)
@@ -143,7 +132,7 @@ class UCN(nn.Module):
         return embeddings
 
     def _training_labels(self, batched_inputs, size) -> Tensor:
-        labels = torch.full((len(batched_inputs),) + tuple(size), -1, dtype=torch.long, device=self.device)
+        labels = []
         for i, x in enumerate(batched_inputs):
             if "instances" not in x:
                 raise KeyError(f"UCN training input {i} has no 'instances'")
@@ -154,13 +143,11 @@ class UCN(nn.Module):
                     f"UCN training input {i}: instance masks {tuple(masks.shape)} do not match "
                     f"the image size {(h, w)}"
                 )
-            label = torch.zeros((h, w), dtype=torch.long, device=self.device)
-            for k, mask in enumerate(masks, start=1):
-                label[mask] = k
+            label = masks_to_label_map(masks)  # a later mask wins an overlap
             if self.max_pixels_per_cluster is not None:
                 label = sample_pixels_per_cluster(label, self.max_pixels_per_cluster)
-            labels[i, :h, :w] = label
-        return labels
+            labels.append(pad_to(label, tuple(size), value=-1))  # -1: padding, ignored
+        return torch.stack(labels)
 
     def _inference_single(self, embedding: Tensor, item: Dict[str, Any]) -> Dict[str, Any]:
         d, h, w = embedding.shape

@@ -118,11 +118,3 @@ def crop_and_resize(
     bottom = gather(y_hi, x_lo) * (1 - wx) + gather(y_hi, x_hi) * wx
     out = top * (1 - wy) + bottom * wy
     return out.permute(1, 0, 2, 3).contiguous()
-
-
-def resize_nearest(labels: Tensor, *, height: int, width: int) -> Tensor:
-    """Nearest resize of one (h, w) map to (height, width), source index floor(i * h / height)."""
-    h, w = labels.shape[-2:]
-    rows = (torch.arange(height, device=labels.device) * h) // height
-    cols = (torch.arange(width, device=labels.device) * w) // width
-    return labels[..., rows[:, None], cols[None, :]]

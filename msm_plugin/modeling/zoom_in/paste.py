@@ -4,8 +4,7 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from .geometry import resize_nearest
-from .label_ops import renumber_labels
+from msm_plugin.structures import renumber_labels, resize_nearest
 
 
 def filter_crop_labels(

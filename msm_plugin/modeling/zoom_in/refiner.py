@@ -6,9 +6,16 @@ import torch
 from torch import Tensor, nn
 
 from msm_plugin.registry import META_ARCH_REGISTRY
+from msm_plugin.structures import (
+    check_inputs,
+    clean_xyz,
+    filter_labels_by_depth,
+    label_map_to_masks,
+    renumber_labels,
+    resize_nearest,
+)
 
-from .geometry import crop_and_resize, pad_boxes, resize_nearest, tight_boxes
-from .label_ops import filter_labels_by_depth, label_map_to_masks, renumber_labels
+from .geometry import crop_and_resize, pad_boxes, tight_boxes
 from .paste import filter_crop_labels, paste_crop_labels, paste_order
 
 
@@ -19,7 +26,9 @@ class ZoomInRefiner(nn.Module):
     Both stages are any models that obey the inference contract of docs/CONTRACTS.md:
     ``model(list of {"image": (3, H, W) uint8 BGR, "xyz": (3, H, W), "height", "width"})``
     returns a list of ``{"instances", "label_map": (H, W) int64, "confidence"}``. Only
-    ``label_map`` of either stage is used.
+    ``label_map`` of either stage is used. Inputs are checked by
+    ``msm_plugin.structures.check_inputs`` (XYZ optional, for all inputs or none) and XYZ is
+    cleaned by ``clean_xyz`` (missing depth as 0) before cropping.
 
     Per image: the first-stage label map goes through the depth filter (when XYZ is given and
     ``depth_filter_threshold`` is set); each remaining object gets its tight box padded by
@@ -78,6 +87,7 @@ class ZoomInRefiner(nn.Module):
             raise RuntimeError(
                 "ZoomInRefiner is inference-only; train the first and second stages separately"
             )
+        check_inputs(batched_inputs, use_xyz=None, where="ZoomInRefiner")
         with torch.no_grad():
             outputs = self.first_stage(batched_inputs)
             crops = [self._make_crops(x, o) for x, o in zip(batched_inputs, outputs)]
@@ -100,11 +110,9 @@ class ZoomInRefiner(nn.Module):
             raise KeyError("ZoomInRefiner: the first stage's output has no 'label_map'")
         label_map = output["label_map"]
         device = label_map.device
-        image = inputs["image"].to(device)
-        if image.dim() != 3 or image.shape[0] != 3:
-            raise ValueError(f"ZoomInRefiner: 'image' must be (3, H, W), got {tuple(image.shape)}")
+        image = inputs["image"].to(device)  # (3, H, W) uint8, checked in forward
         xyz = inputs.get("xyz")
-        xyz = xyz.to(device).float() if xyz is not None else None
+        xyz = clean_xyz(xyz.to(device).float()) if xyz is not None else None
         height, width = image.shape[-2:]
         out_size = tuple(label_map.shape[-2:])
         if out_size != (height, width):
@@ -115,9 +123,7 @@ class ZoomInRefiner(nn.Module):
         masks = label_map_to_masks(label_map)
         boxes = pad_boxes(tight_boxes(masks), padding=self.padding, height=height, width=width)
         size = self.crop_size
-        rgb = crop_and_resize(image, boxes, size=size, mode="bilinear")
-        if image.dtype == torch.uint8:
-            rgb = rgb.round().clamp(0, 255).to(torch.uint8)
+        rgb = crop_and_resize(image, boxes, size=size, mode="bilinear").round().clamp(0, 255).to(torch.uint8)
         ids = torch.arange(1, masks.shape[0] + 1, device=device).view(-1, 1, 1)
         crop_masks = crop_and_resize(label_map[None], boxes, size=size, mode="nearest")[:, 0] == ids
         crop_xyz = crop_and_resize(xyz, boxes, size=size, mode="bilinear") if xyz is not None else None
