@@ -56,6 +56,25 @@ def test_synthetic_configs_instantiate_with_the_same_budget(name, arch, decoder)
     assert "synthetic_test" in cfg.dataloader.test
 
 
+def test_the_full_size_config_is_the_published_model_on_the_synthetic_scenes():
+    from omegaconf import OmegaConf
+
+    full = LazyConfig.load(str(CONFIGS / "msmformer_rgbd_full.py"))
+    published = LazyConfig.load(str(ROOT / "configs" / "tabletop" / "msmformer_rgbd.py"))
+    assert OmegaConf.to_container(full.model, resolve=True) == OmegaConf.to_container(published.model, resolve=True)
+    assert full.optimizer.lr == published.optimizer.lr and full.train.max_iter == published.train.max_iter
+    assert full.train.pretrain.max_iter == 200000 and os.path.isfile(full.train.pretrain.config_file)
+    assert full.dataloader.train.dataset.height == 480 and full.demo.input_size == [480, 640]
+    # the test set follows the training set's size and camera
+    full = LazyConfig.apply_overrides(full, ["dataloader.train.dataset.height=240", "dataloader.train.dataset.width=320"])
+    test_set = full.dataloader.test.synthetic_test.dataset
+    assert (test_set.height, test_set.width, test_set.focal_scale) == (240, 320, 1.0)
+    # the main job is that config made smaller
+    main = LazyConfig.load(str(CONFIGS / "msmformer_rgbd.py"))
+    assert main.dataloader.test.synthetic_test.dataset.height == main.dataloader.train.dataset.height == 96
+    assert main.demo.input_size == [96, 128] and main.train.pretrain.overrides == []
+
+
 def test_the_main_job_writes_checkpoint_metrics_and_overlays(tmp_path):
     env = dict(os.environ, MSM_DATASETS=str(tmp_path / "datasets"), OMP_NUM_THREADS="2")
     out = tmp_path / "out"

@@ -53,6 +53,24 @@ def test_one_override_swaps_in_the_masked_decoder():
     assert LazyConfig.load(str(CONFIGS / "msmformer_rgbd.py")).model.transformer_decoder.name == "MSDecoder"
 
 
+def test_shared_values_are_stated_once():
+    cfg = LazyConfig.load(str(CONFIGS / "msmformer_rgbd.py"))
+    cfg = LazyConfig.apply_overrides(cfg, ["model.backbone.embedding_dim=32", "model.backbone.out_feature=emb",
+                                           "model.pixel_decoder.mask_dim=128", "model.criterion.num_points=99",
+                                           "model.criterion.class_weight=3.0"])
+    m = cfg.model
+    assert m.pixel_decoder.in_channels == m.transformer_decoder.in_channels == 32
+    assert m.pixel_decoder.in_feature == "emb" and m.transformer_decoder.mask_dim == 128
+    assert m.criterion.num_classes == m.transformer_decoder.num_classes
+    assert m.criterion.matcher.num_points == 99 and m.criterion.matcher.cost_class == 3.0
+    assert "num_queries" not in m  # the decoder's
+    ucn = LazyConfig.apply_overrides(LazyConfig.load(str(CONFIGS / "ucn_rgbd.py")), ["model.backbone.out_feature=emb"])
+    assert ucn.model.embedding_key == "emb"
+    # the RGB model's decoder reads the deformable pixel decoder's maps
+    rgb = LazyConfig.apply_overrides(LazyConfig.load(str(CONFIGS / "msmformer_rgb.py")), ["model.pixel_decoder.conv_dim=32"])
+    assert rgb.model.transformer_decoder.in_channels == 32 and rgb.model.transformer_decoder.mask_dim == 256
+
+
 @pytest.mark.skipif(not PARITY.is_dir(), reason="../shared/parity is absent")
 @pytest.mark.parametrize("name", [n for n, c in sorted(CASES.items()) if c[2]])
 def test_published_key_layout_loads_strictly(name):

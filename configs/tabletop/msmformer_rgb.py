@@ -18,7 +18,8 @@ model.pixel_decoder = L(build_pixel_decoder)(
     transformer_enc_layers=6,
     common_stride=4,
 )
-model.transformer_decoder.in_channels = 64
+# the decoder reads the pixel decoder's multi-scale maps (conv_dim channels)
+model.transformer_decoder.in_channels = "${..pixel_decoder.conv_dim}"
 model.transformer_decoder.num_layers = 9
 model.transformer_decoder.num_feature_levels = 3
 model.input_format = "rgb"

@@ -14,36 +14,45 @@ from ..common.schedule import lr_multiplier
 from ..common.train import train
 from .data import dataloader
 
-NUM_POINTS = 12544  # points per mask for the matching cost and the mask losses
-
+# Each shared value is written once; the others follow it by interpolation (inside
+# model.pixel_decoder, "${..backbone.embedding_dim}" reads model.backbone.embedding_dim), so
+# one override, e.g. model.backbone.embedding_dim=32, changes them all.
 model = L(MSMFormer)(
     backbone=L(build_backbone)(name="UCNRGBDBackbone", fusion="add", embedding_dim=64, width=64, out_feature="res_embed"),
-    pixel_decoder=L(build_pixel_decoder)(name="SimplePixelDecoder", in_feature="res_embed", in_channels=64, mask_dim=256),
+    pixel_decoder=L(build_pixel_decoder)(
+        name="SimplePixelDecoder",
+        in_feature="${..backbone.out_feature}",
+        in_channels="${..backbone.embedding_dim}",
+        mask_dim=256,
+    ),
     transformer_decoder=L(build_transformer_decoder)(
         name="MSDecoder",
-        in_channels=64,
+        # the cross-attention memory is the pixel decoder's input (one scale)
+        in_channels="${..pixel_decoder.in_channels}",
         num_classes=2,
         hidden_dim=256,
-        num_queries=100,
+        num_queries=100,  # MSMFormer's query count is the decoder's
         nheads=8,
         dim_feedforward=2048,
         num_layers=6,
-        mask_dim=256,
+        mask_dim="${..pixel_decoder.mask_dim}",
         num_feature_levels=1,
         # hypersphere attention: "sdpa" (fused, default), "chunked" (online softmax) or "reference"
         attention_impl="sdpa",
     ),
     criterion=L(SetCriterion)(
-        num_classes=2,
+        num_classes="${..transformer_decoder.num_classes}",
         # one_to_one Hungarian matching as the paper describes; many_to_one=True is the
         # authors' code (targets repeated so that every query is matched to some object).
-        matcher=L(HungarianMatcher)(cost_class=2.0, cost_mask=5.0, cost_dice=5.0, num_points=NUM_POINTS,
+        # The matching costs are the loss weights, on the same sampled points (Mask2Former).
+        matcher=L(HungarianMatcher)(cost_class="${..class_weight}", cost_mask="${..mask_weight}",
+                                    cost_dice="${..dice_weight}", num_points="${..num_points}",
                                     many_to_one=False),
         class_weight=2.0,
         mask_weight=5.0,
         dice_weight=5.0,
         eos_coef=0.1,
-        num_points=NUM_POINTS,
+        num_points=12544,  # points per mask for the matching cost and the mask losses
         oversample_ratio=3.0,
         importance_sample_ratio=0.75,
     ),
@@ -54,5 +63,4 @@ model = L(MSMFormer)(
     size_divisibility=32,
     score_threshold=0.7,
     topk=20,
-    num_queries=100,
 )

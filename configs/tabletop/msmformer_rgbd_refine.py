@@ -12,12 +12,12 @@ For OSD use model.depth_filter_threshold=0.8.
 from msm_plugin.config import LazyCall as L
 
 from .msmformer_rgbd import dataloader, lr_multiplier, optimizer, train
-from .msmformer_rgbd import model as first_stage_model
-from .msmformer_rgbd_zoomin import model as second_stage_model
+from .msmformer_rgbd import model as _first_stage_model
+from .msmformer_rgbd_zoomin import model as _second_stage_model
 
 model = L("msm_plugin.modeling.zoom_in.ZoomInRefiner")(
-    first_stage=L("msm_plugin.checkpoint.pretrained.with_weights")(model=first_stage_model, weights=""),
-    second_stage=L("msm_plugin.checkpoint.pretrained.with_weights")(model=second_stage_model, weights=""),
+    first_stage=L("msm_plugin.checkpoint.pretrained.with_weights")(model=_first_stage_model, weights=""),
+    second_stage=L("msm_plugin.checkpoint.pretrained.with_weights")(model=_second_stage_model, weights=""),
     crop_size=224,
     padding=0.25,
     overlap_threshold=0.5,

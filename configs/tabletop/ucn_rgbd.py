@@ -19,7 +19,7 @@ from .msmformer_rgbd import model as _msmformer
 model = L(UCN)(
     # The very backbone of MSMFormer RGB-D, which UCN pre-trains.
     backbone=_msmformer.backbone,
-    embedding_key="res_embed",
+    embedding_key="${.backbone.out_feature}",
     criterion=L(EmbeddingLoss)(alpha=0.02, delta=0.5, lambda_intra=10.0, lambda_inter=10.0),
     max_pixels_per_cluster=1000,
     kappa=20.0,

@@ -25,7 +25,6 @@ model:
   size_divisibility: 32
   score_threshold: 0.5
   topk: 20
-  num_queries: 20
   overlap_threshold: 0.5
 demo:
   input_size: [96, 128]
