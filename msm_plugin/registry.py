@@ -2,7 +2,10 @@
 
 A config picks a component by name::
 
-    model.sem_seg_head.predictor = LazyCall(build_transformer_decoder)(name="MSDecoder", hidden_dim=256)
+    model.transformer_decoder = LazyCall(build_transformer_decoder)(name="MSDecoder", hidden_dim=256)
+
+(the config key is MSMFormer's argument ``transformer_decoder``; the built module sits at
+``sem_seg_head.predictor``, the name in the published checkpoints.)
 
 A user registers their own component from their own module, without editing ours::
 

@@ -11,7 +11,7 @@ from msm_plugin.modeling.pixel_decoder import (
     SimplePixelDecoder,
     multi_scale_deformable_attention,
 )
-from msm_plugin.modeling.pixel_decoder.msdeform_attn import MSDeformAttnEncoder
+from msm_plugin.modeling.pixel_decoder.deformable_pixel_decoder import MSDeformAttnEncoder
 from msm_plugin.registry import PIXEL_DECODER_REGISTRY, build_pixel_decoder
 from shared_data import fake_state_dict, published_shapes
 

@@ -3,7 +3,7 @@ import importlib
 from collections import abc
 from typing import Any
 
-from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig
 
 
 def locate(name: str) -> Any:
@@ -79,9 +79,3 @@ def _call(items: dict) -> Any:
     except TypeError as e:
         raise TypeError(f"Error instantiating {name} with arguments {sorted(kwargs)}: {e}") from e
 
-
-def to_container(cfg: Any) -> Any:
-    """A plain-Python copy of a (possibly omegaconf) tree, interpolations resolved."""
-    if isinstance(cfg, (DictConfig, ListConfig)):
-        return OmegaConf.to_container(cfg, resolve=True)
-    return cfg

@@ -52,12 +52,6 @@ def trivial_batch_collator(batch):
     return batch
 
 
-def sample_index(seed: int, global_index: int, num_items: int) -> int:
-    """Dataset item of global sample ``global_index``: a seeded permutation per epoch."""
-    epoch, pos = divmod(int(global_index), num_items)
-    return int(np.random.default_rng([seed, epoch, 0x5EED]).permutation(num_items)[pos])
-
-
 def map_sample(mapper: Callable, d: dict, seed: int, global_index: int) -> dict:
     """Apply ``mapper`` with randomness fixed by (seed, global_index)."""
     rng = np.random.default_rng([seed, int(global_index)])

@@ -15,7 +15,7 @@ from pycocotools.cocoeval import COCOeval
 
 from msm_plugin.registry import EVALUATOR_REGISTRY
 
-from ._dist import all_gather, is_main_process
+from ..utils.comm import all_gather, is_main_process
 from .evaluator import DatasetEvaluator
 from .uois import _as_label_map
 

@@ -10,7 +10,7 @@ from typing import Iterable, Iterator, Sequence, Union
 import torch
 from tqdm import tqdm
 
-from ._dist import get_world_size, is_main_process
+from ..utils.comm import get_world_size, is_main_process
 
 __all__ = ["DatasetEvaluator", "DatasetEvaluators", "inference_context", "inference_on_dataset"]
 

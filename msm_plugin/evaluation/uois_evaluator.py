@@ -11,7 +11,7 @@ import numpy as np
 
 from msm_plugin.registry import EVALUATOR_REGISTRY
 
-from ._dist import all_gather, is_main_process
+from ..utils.comm import all_gather, is_main_process
 from .evaluator import DatasetEvaluator
 from .uois import METRIC_KEYS, uois_metrics
 

@@ -1,18 +1,18 @@
 """Distributed helpers that also work in a single process without torch.distributed."""
 import os
-from typing import Any, Dict, List
+from typing import Any, Dict, List, Optional
 
 import torch
 import torch.distributed as dist
 
 _LOCAL_RANK = None  # set by engine.launch; falls back to $LOCAL_RANK (torchrun)
-_LOCAL_WORLD_SIZE = None
 
 
-def set_local_rank(local_rank: int, local_world_size: int) -> None:
-    """Record this process' rank and process count on its machine (called by ``launch``)."""
-    global _LOCAL_RANK, _LOCAL_WORLD_SIZE
-    _LOCAL_RANK, _LOCAL_WORLD_SIZE = local_rank, local_world_size
+def set_local_rank(local_rank: int, local_world_size: Optional[int] = None) -> None:
+    """Record this process' rank on its machine (called by ``launch``; ``local_world_size``,
+    the process count on the machine, is accepted and not used)."""
+    global _LOCAL_RANK
+    _LOCAL_RANK = local_rank
 
 
 def is_dist_initialized() -> bool:
@@ -34,14 +34,6 @@ def get_local_rank() -> int:
     if _LOCAL_RANK is not None:
         return _LOCAL_RANK
     return int(os.environ.get("LOCAL_RANK", get_rank()))
-
-
-def get_local_size() -> int:
-    if not is_dist_initialized():
-        return 1
-    if _LOCAL_WORLD_SIZE is not None:
-        return _LOCAL_WORLD_SIZE
-    return int(os.environ.get("LOCAL_WORLD_SIZE", get_world_size()))
 
 
 def is_main_process() -> bool:

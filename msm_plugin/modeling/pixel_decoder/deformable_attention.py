@@ -10,7 +10,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from .ms_deform_attn_function import multi_scale_deformable_attention
+from .deformable_attention_op import multi_scale_deformable_attention
 
 __all__ = ["MSDeformAttn"]
 

@@ -1,7 +1,7 @@
 """Mask2Former's multi-scale deformable-attention pixel decoder (the RGB model's).
 
 A 6-layer deformable-attention encoder over res3-res5, then one FPN level over res2,
-then a 1x1 conv to the mask features. Pure PyTorch (see ms_deform_attn_function.py).
+then a 1x1 conv to the mask features. Pure PyTorch (see deformable_attention_op.py).
 Attribute names follow the published checkpoints: ``input_proj.<i>.{0,1}`` (res5 first),
 ``transformer.level_embed``, ``transformer.encoder.layers.<i>.*``, ``adapter_1``,
 ``layer_1``, ``mask_features``.
@@ -18,7 +18,7 @@ from ...registry import PIXEL_DECODER_REGISTRY
 from ..layers import Conv2d
 from ..position_encoding import PositionEmbeddingSine
 from ..shape_spec import ShapeSpec
-from .ms_deform_attn import MSDeformAttn
+from .deformable_attention import MSDeformAttn
 
 __all__ = [
     "MSDeformAttnEncoderLayer",

@@ -8,7 +8,7 @@ from .ms_decoder import MSDecoder
 class MaskedDecoder(MSDecoder):
     """Masked-attention decoder: ``MSDecoder`` with standard scaled dot-product attention
     (cross and self) and no L2 norms. Same layer order, heads, outputs and arguments,
-    so it is a drop-in replacement (``model.sem_seg_head.predictor.name=MaskedDecoder``).
+    so it is a drop-in replacement (``model.transformer_decoder.name=MaskedDecoder``).
     Its standard cross-attention is stored as ``multihead_attn`` (Mask2Former's name).
 
     Args:
