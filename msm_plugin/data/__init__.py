@@ -10,10 +10,11 @@ from .camera import check_intrinsics, read_camera_json
 from .catalog import DatasetCatalog, Metadata, MetadataCatalog
 from .datasets import (BUILTIN_NAMES, register_all_builtin, register_coco_instances, register_ocid,
                        register_osd, register_tabletop)
+from ..structures import contiguous_labels
 from .frame import read_rgbd_frame
 from .io import (DataFileError, DepthUnitWarning, check_depth_units, read_depth_m, read_depth_mm, read_image_bgr,
                  read_label)
-from .mapper import RGBDDatasetMapper, contiguous_labels
+from .mapper import RGBDDatasetMapper
 from .pcd import PCDError, PointCloud, read_pcd, read_pcd_xyz, write_pcd
 from .transforms import depth_to_xyz
 
