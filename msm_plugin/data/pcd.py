@@ -250,8 +250,9 @@ def read_pcd_xyz(path: str) -> Tuple[np.ndarray, Optional[np.ndarray]]:
         raise PCDError(f"{path}: an unorganised point cloud (WIDTH {h.width} x HEIGHT 1); an organised cloud "
                        "with one point per image pixel (HEIGHT = image rows) is needed, as a depth camera's "
                        "driver saves it")
-    xyz = np.where(np.isfinite(cloud.xyz).all(-1, keepdims=True), cloud.xyz, 0).astype(np.float32)
-    return xyz, cloud.rgb
+    from ..structures import clean_xyz
+
+    return clean_xyz(cloud.xyz.astype(np.float32), channel_dim=-1), cloud.rgb
 
 
 def write_pcd(path: str, xyz: np.ndarray, rgb: Optional[np.ndarray] = None, *, data: str = "binary") -> None:

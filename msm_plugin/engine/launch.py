@@ -71,7 +71,7 @@ def launch(
             if torch.cuda.is_available():
                 torch.cuda.set_device(local_rank)
             dist.init_process_group(backend=_backend(), init_method="env://", timeout=timeout)
-            comm.set_local_rank(local_rank, int(os.environ.get("LOCAL_WORLD_SIZE", world_size)))
+            comm.set_local_rank(local_rank)
             comm.synchronize()
         main_func(*args)
         return
@@ -125,7 +125,7 @@ def _distributed_worker(
         )
     except Exception as e:
         raise RuntimeError(f"Process group initialisation failed at {dist_url}: {e}") from e
-    comm.set_local_rank(local_rank, num_gpus_per_machine)
+    comm.set_local_rank(local_rank)
     comm.synchronize()
     try:
         main_func(*args)

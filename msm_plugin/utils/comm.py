@@ -8,9 +8,8 @@ import torch.distributed as dist
 _LOCAL_RANK = None  # set by engine.launch; falls back to $LOCAL_RANK (torchrun)
 
 
-def set_local_rank(local_rank: int, local_world_size: Optional[int] = None) -> None:
-    """Record this process' rank on its machine (called by ``launch``; ``local_world_size``,
-    the process count on the machine, is accepted and not used)."""
+def set_local_rank(local_rank: int) -> None:
+    """Record this process' rank on its machine (called by ``launch``)."""
     global _LOCAL_RANK
     _LOCAL_RANK = local_rank
 
