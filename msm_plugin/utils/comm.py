@@ -1,6 +1,6 @@
 """Distributed helpers that also work in a single process without torch.distributed."""
 import os
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List
 
 import torch
 import torch.distributed as dist
