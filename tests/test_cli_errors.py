@@ -227,3 +227,36 @@ def test_a_full_disk_names_the_file_and_keeps_the_previous_checkpoint(tmp_path):
     assert (out / "last_checkpoint").read_text() == "model_0000004.pth"
     assert "Training stopped at iteration 9: no space left writing" in (out / "log.txt").read_text()
     assert torch.load(out / "model_0000004.pth", weights_only=True)["iteration"] == 4
+
+
+# the reporting itself ------------------------------------------------------------------------
+def test_report_user_errors_one_line_debug_traceback_and_workers(capsys):
+    from torch.multiprocessing import ProcessExitedException
+
+    from msm_plugin.utils.errors import UserInputError, report_user_errors
+
+    with pytest.raises(SystemExit) as e:
+        with report_user_errors("tool"):
+            raise UserInputError("x.pth: bad\n  detail 1")
+    assert e.value.code == 2 and capsys.readouterr().err == "  detail 1\ntool: error: x.pth: bad\n"
+    with pytest.raises(UserInputError):  # --debug: the exception itself, with its traceback
+        with report_user_errors("tool", debug=True):
+            raise UserInputError("x.pth: bad")
+    with pytest.raises(ZeroDivisionError):  # a bug keeps its traceback
+        with report_user_errors("tool"):
+            1 / 0
+    with pytest.raises(SystemExit) as e:  # a worker that reported its error and exited with 2
+        with report_user_errors("tool"):
+            raise ProcessExitedException("process 1 terminated with exit code 2", 1, 123, 2)
+    assert e.value.code == 2 and capsys.readouterr().err == ""
+
+
+def test_an_interrupted_stage_1_is_not_overwritten_without_resume(tmp_path):
+    cfg = LazyConfig.apply_overrides(LazyConfig.load(str(ROOT / "configs" / "synthetic" / "msmformer_rgbd.py")),
+                                     [f"train.output_dir={tmp_path}"])
+    (tmp_path / "pretrain").mkdir()
+    (tmp_path / "pretrain" / "model_0000099.pth").write_bytes(b"x")
+    from msm_plugin.engine import do_pretrain
+
+    with pytest.raises(ValueError, match=r"pretrain already holds the checkpoints of an earlier run \(model_0000099.pth\)"):
+        do_pretrain(cfg, resume=False)
