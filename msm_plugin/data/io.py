@@ -20,13 +20,15 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from msm_plugin.utils.errors import UserFacingError
+
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
 _EXR_SIG = b"\x76\x2f\x31\x01"
 
 logger = logging.getLogger(__name__)
 
 
-class DataFileError(ValueError):
+class DataFileError(UserFacingError, ValueError):
     """A dataset file that is missing, unreadable or of the wrong kind (message names the file)."""
 
 

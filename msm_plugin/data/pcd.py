@@ -13,13 +13,15 @@ from typing import Optional, Tuple
 
 import numpy as np
 
+from msm_plugin.utils.errors import UserFacingError
+
 _HEADER_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA")
 _TYPES = {("F", 4): "<f4", ("F", 8): "<f8", ("U", 1): "u1", ("U", 2): "<u2", ("U", 4): "<u4",
           ("U", 8): "<u8", ("I", 1): "i1", ("I", 2): "<i2", ("I", 4): "<i4", ("I", 8): "<i8"}
 _DATA_KINDS = ("ascii", "binary", "binary_compressed")
 
 
-class PCDError(ValueError):
+class PCDError(UserFacingError, ValueError):
     """A .pcd file this reader cannot read; the message names the file and the field."""
 
 

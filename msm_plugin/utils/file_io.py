@@ -11,8 +11,10 @@ from typing import Any, Callable, IO
 import cv2
 import numpy as np
 
+from .errors import UserFacingError
 
-class OutputWriteError(OSError):
+
+class OutputWriteError(UserFacingError, OSError):
     """A file or folder that could not be written; the message names it."""
 
 
