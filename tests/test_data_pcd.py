@@ -5,7 +5,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
+from msm_plugin.data import pcd
 from msm_plugin.data.pcd import PCDError, lzf_compress, lzf_decompress, read_pcd, read_pcd_header, write_pcd
+
+BACKENDS = ["python"] + (["c"] if pcd._clzf is not None else [])
 
 
 def _naive_lzf(data: bytes) -> bytes:
@@ -44,25 +47,119 @@ def _naive_lzf(data: bytes) -> bytes:
     return bytes(out)
 
 
-def test_lzf_known_stream_with_overlapping_back_reference():
+def _back_references(stream: bytes) -> int:
+    """How many back-references an LZF stream holds (walks its control bytes)."""
+    i, refs = 0, 0
+    while i < len(stream):
+        ctrl = stream[i]
+        if ctrl < 32:
+            i += ctrl + 2
+        else:
+            refs += 1
+            i += 3 if ctrl >> 5 == 7 else 2
+    return refs
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_lzf_known_stream_with_overlapping_back_reference(backend):
     # "abc" literal, then a back-reference of length 9 at distance 3 (overlapping copy).
     stream = bytes([2]) + b"abc" + bytes([(7 << 5) | 0, 0, 2])
-    assert lzf_decompress(stream, 12) == b"abcabcabcabc"
+    assert lzf_decompress(stream, 12, backend=backend) == b"abcabcabcabc"
 
 
-@settings(max_examples=40, deadline=None)
-@given(st.binary(min_size=0, max_size=300), st.integers(1, 4))
+@settings(max_examples=25, deadline=None)
+@given(st.binary(min_size=0, max_size=200), st.integers(1, 4))
 def test_lzf_round_trip(data, repeat):
     data = data * repeat
-    assert lzf_decompress(_naive_lzf(data), len(data)) == data
-    assert lzf_decompress(lzf_compress(data), len(data)) == data
+    for backend in BACKENDS:
+        assert lzf_decompress(_naive_lzf(data), len(data), backend=backend) == data
+        for writer in BACKENDS:
+            assert lzf_decompress(lzf_compress(data, backend=writer), len(data), backend=backend) == data
 
 
-def test_lzf_rejects_wrong_size_and_bad_reference():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_lzf_rejects_wrong_size_and_bad_reference(backend):
     with pytest.raises(PCDError, match="header says"):
-        lzf_decompress(lzf_compress(b"hello"), 6)
-    with pytest.raises(PCDError, match="before the start"):
-        lzf_decompress(bytes([(1 << 5), 10]), 3)
+        lzf_decompress(lzf_compress(b"hello"), 6, backend=backend)
+    with pytest.raises(PCDError, match="header says"):
+        lzf_decompress(lzf_compress(b"hello"), 4, backend=backend)
+    with pytest.raises(PCDError, match="before the start|corrupt"):
+        lzf_decompress(bytes([(1 << 5), 10]), 3, backend=backend)
+
+
+def _pcl_like_cloud(h, w, seed=0):
+    """An organised cloud as a depth camera gives it: a smooth surface, NaN holes in runs
+    (what makes PCL's LZF stream full of back-references), and colour."""
+    rng = np.random.default_rng(seed)
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    z = 0.8 + 0.001 * v
+    xyz = np.stack([(u - w / 2) * z / 600.0, (v - h / 2) * z / 600.0, z], axis=-1).astype(np.float32)
+    xyz[h // 3: h // 2, : w // 4] = np.nan
+    xyz[:, -3:] = np.nan
+    rgb = np.zeros((h, w, 3), np.uint8)
+    rgb[..., 0] = 200
+    rgb[h // 2:, :, 1] = rng.integers(0, 4, size=(h - h // 2, w))
+    return xyz, rgb
+
+
+def _write_compressed(path, xyz, rgb, compress):
+    """A binary_compressed file as PCL writes it (field-major x, y, z, rgb), LZF by ``compress``."""
+    h, w = xyz.shape[:2]
+    c = rgb.reshape(-1, 3).astype(np.uint32)
+    packed = ((c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]).astype(np.uint32).view(np.float32)
+    raw = b"".join(np.ascontiguousarray(col, dtype="<f4").tobytes()
+                   for col in (*xyz.reshape(-1, 3).T, packed))
+    comp = compress(raw)
+    header = (f"# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z rgb\nSIZE 4 4 4 4\n"
+              f"TYPE F F F F\nCOUNT 1 1 1 1\nWIDTH {w}\nHEIGHT {h}\nVIEWPOINT 0 0 0 1 0 0 0\n"
+              f"POINTS {h * w}\nDATA binary_compressed\n").encode()
+    path.write_bytes(header + struct.pack("<II", len(comp), len(raw)) + comp)
+    return comp
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_reads_compressed_clouds_with_back_references(tmp_path, backend, monkeypatch):
+    monkeypatch.setenv(pcd.LZF_ENV, backend)
+    xyz, rgb = _pcl_like_cloud(12, 16)
+    comp = _write_compressed(tmp_path / "ours.pcd", xyz, rgb, _naive_lzf)
+    assert _back_references(comp) > 10
+    pc = read_pcd(str(tmp_path / "ours.pcd"))
+    np.testing.assert_array_equal(np.isnan(pc.xyz), np.isnan(xyz))
+    np.testing.assert_array_equal(np.nan_to_num(pc.xyz), np.nan_to_num(xyz))
+    np.testing.assert_array_equal(pc.rgb, rgb)
+
+
+@pytest.mark.skipif(pcd._clzf is None, reason="python-lzf is not installed")
+@pytest.mark.parametrize("backend,size", [("c", (480, 640)), ("python", (120, 160))])
+def test_reads_a_cloud_compressed_by_liblzf(tmp_path, backend, size, monkeypatch):
+    # liblzf's own compressor, as PCL uses it (640 x 480 for the C decoder; smaller for the
+    # slow pure-Python one); both decoders read it
+    monkeypatch.setenv(pcd.LZF_ENV, backend)
+    xyz, rgb = _pcl_like_cloud(*size)
+    comp = _write_compressed(tmp_path / "pcl.pcd", xyz, rgb, lambda raw: pcd._clzf.compress(raw, len(raw)))
+    assert _back_references(comp) > 100
+    pc = read_pcd(str(tmp_path / "pcl.pcd"))
+    np.testing.assert_array_equal(np.nan_to_num(pc.xyz, nan=-7.0), np.nan_to_num(xyz, nan=-7.0))
+    np.testing.assert_array_equal(pc.rgb, rgb)
+
+
+def test_lzf_backend_choice(monkeypatch):
+    monkeypatch.delenv(pcd.LZF_ENV, raising=False)
+    assert pcd.lzf_backend() == ("c" if pcd._clzf is not None else "python")
+    monkeypatch.setenv(pcd.LZF_ENV, "python")
+    assert pcd.lzf_backend() == "python"
+    assert pcd.lzf_backend("auto") in ("c", "python")
+    monkeypatch.setenv(pcd.LZF_ENV, "zstd")
+    with pytest.raises(ValueError, match="MSM_PCD_LZF"):
+        pcd.lzf_backend()
+    # without python-lzf: auto falls back to the pure-Python codec, "c" is refused
+    monkeypatch.setattr(pcd, "_clzf", None)
+    monkeypatch.delenv(pcd.LZF_ENV)
+    assert pcd.lzf_backend() == "python"
+    stream = bytes([2]) + b"abc" + bytes([(7 << 5) | 0, 0, 2])
+    assert lzf_decompress(stream, 12) == b"abcabcabcabc"
+    with pytest.raises(ImportError, match="python-lzf"):
+        pcd.lzf_backend("c")
 
 
 @pytest.mark.parametrize("kind", ["ascii", "binary", "binary_compressed"])

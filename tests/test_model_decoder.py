@@ -12,6 +12,7 @@ from msm_plugin.modeling.transformer_decoder import (
     MSDecoder,
     hypersphere_attention,
 )
+from msm_plugin.modeling.transformer_decoder.layers import hidden_from_logits
 from msm_plugin.registry import build_transformer_decoder
 
 torch.set_num_threads(1)
@@ -171,10 +172,13 @@ def test_attention_mask_comes_from_the_previous_prediction():
     out = dec(x, mf)
     hook.remove()
     m0 = out["aux_outputs"][0]["pred_masks"]
-    expected = F.interpolate(m0, size=(4, 4), mode="bilinear", align_corners=False).sigmoid() < 0.5
-    expected = expected.flatten(2)
-    expected[expected.all(-1)] = False
-    assert torch.equal(seen["memory_mask"], expected)
+    resized = F.interpolate(m0, size=(4, 4), mode="bilinear", align_corners=False)
+    assert torch.equal(seen["mask_logits"], resized)
+    # the layer hides keys where sigmoid < 0.5 (or logit < 0), none from a query hiding all
+    expected = resized.sigmoid() < 0.5
+    expected[expected.flatten(2).all(-1)] = False
+    for straightforward in (True, False):
+        assert torch.equal(hidden_from_logits(resized, straightforward), expected)
 
 
 def test_round_robin_over_feature_levels():
@@ -183,7 +187,7 @@ def test_round_robin_over_feature_levels():
     x = [torch.randn(1, 8, h, w) for h, w in sizes]
     seen = []
     hooks = [
-        layer.register_forward_pre_hook(lambda m, a: seen.append(a[1].shape[1]))
+        layer.register_forward_pre_hook(lambda m, a: seen.append(a[1].feats.shape[-2:].numel()))
         for layer in dec.transformer_cross_attention_layers
     ]
     out = dec(x, torch.randn(1, 12, 12, 14))

@@ -10,7 +10,11 @@ from torch import nn
 from msm_plugin.config import LazyConfig, instantiate
 from msm_plugin.modeling.position_encoding import PositionEmbeddingSine
 from msm_plugin.modeling.transformer_decoder import MaskedDecoder, MSDecoder
-from msm_plugin.modeling.transformer_decoder.memory_projection import folded_key_value, separable_position_tables
+from msm_plugin.modeling.transformer_decoder.memory_projection import (
+    PixelMemory,
+    folded_key_value,
+    separable_position_tables,
+)
 
 C = 16
 ROOT = Path(__file__).resolve().parents[1]
@@ -91,15 +95,22 @@ def _assert_outputs_close(out, ref, atol=1e-5):
         torch.testing.assert_close(a["pred_masks"], r["pred_masks"], rtol=0, atol=atol)
 
 
-@pytest.mark.parametrize("impl", ["sdpa", "chunked"])
+def _paths(decoder, x):
+    memory = PixelMemory(feats=x[0], input_proj=decoder.input_proj[0], level_embed=decoder.level_embed.weight[0],
+                         pe_layer=decoder.pe_layer)
+    return {layer.projection_for(memory) for layer in decoder.transformer_cross_attention_layers}
+
+
+@pytest.mark.parametrize("impl", ["sparse", "sdpa", "chunked"])
 @pytest.mark.parametrize("levels", [1, 3])
 def test_decoder_default_path_equals_reference(impl, levels):
     # float64: the rewrites are exact, so only rounding remains (in float32 a tiny random
     # model with kappa 30 amplifies 1e-7 roundings to ~1e-4 over a few layers)
     fast, ref = _pair(impl, num_feature_levels=levels)
-    assert fast.fast_path and not ref.fast_path
     x, mf = _inputs(levels)
     with torch.no_grad():
+        assert _paths(fast.double(), x) == {"tiled" if impl == "sparse" else "folded"}
+        assert _paths(ref.double(), x) == {"straightforward"}
         _assert_outputs_close(fast.double().eval()(x, mf), ref.double().eval()(x, mf))
         # and float32 on one level, as the RGB-D model runs
         if levels == 1:
@@ -108,14 +119,23 @@ def test_decoder_default_path_equals_reference(impl, levels):
 
 
 def test_decoder_default_is_the_fast_path():
-    assert MSDecoder(in_channels=6, hidden_dim=C, nheads=4, num_queries=3, mask_dim=12).fast_path
+    x, _ = _inputs(dtype=torch.float32)
+    decoder = MSDecoder(in_channels=6, hidden_dim=C, nheads=4, num_queries=3, mask_dim=12)
+    assert decoder.attention_impl == "sparse"
+    with torch.no_grad():
+        assert _paths(decoder, x) == {"tiled"}
+    # training records a graph: the folded projections and the fused kernel
+    assert _paths(decoder, x) == {"folded"}
     # the masked decoder has no hypersphere cross-attention: straightforward form
-    assert not MaskedDecoder(in_channels=6, hidden_dim=C, nheads=4, num_queries=3, mask_dim=12).fast_path
+    with torch.no_grad():
+        assert _paths(MaskedDecoder(in_channels=6, hidden_dim=C, nheads=4, num_queries=3, mask_dim=12), x) == {
+            "straightforward"}
 
 
-def test_decoder_gradients_agree():
+@pytest.mark.parametrize("impl", ["sparse", "sdpa"])
+def test_decoder_gradients_agree(impl):
     # float64, where float32 rounding amplified by kappa does not blur the comparison
-    fast, ref = _pair("sdpa")
+    fast, ref = _pair(impl)
     fast.double()
     ref.double()
     x, mf = _inputs()
@@ -134,9 +154,11 @@ def test_decoder_gradients_agree():
         torch.testing.assert_close(grads[0][name], g, rtol=1e-7, atol=1e-7, msg=name)
 
 
-def test_nothing_is_stale_after_a_weight_change_or_a_new_resolution():
-    fast, ref = _pair("sdpa")
-    x, mf = _inputs(dtype=torch.float32)
+@pytest.mark.parametrize("impl", ["sparse", "sdpa"])
+def test_nothing_is_stale_after_a_weight_change_or_a_new_resolution(impl):
+    # float64, so that a stale term (an O(1) error) is the only thing that could fail it
+    fast, ref = (d.double() for d in _pair(impl))
+    x, mf = _inputs()
     with torch.no_grad():
         fast(x, mf)
         for dec in (fast, ref):
@@ -144,7 +166,7 @@ def test_nothing_is_stale_after_a_weight_change_or_a_new_resolution():
             dec.level_embed.weight.add_(0.3)
             dec.transformer_cross_attention_layers[0].meanshift_attn.in_proj_weight.mul_(-0.8)
         _assert_outputs_close(fast(x, mf), ref(x, mf))
-        x2, mf2 = [torch.randn(2, 6, 4, 9)], torch.randn(2, 12, 4, 9)
+        x2, mf2 = [torch.randn(2, 6, 4, 9, dtype=torch.float64)], torch.randn(2, 12, 4, 9, dtype=torch.float64)
         _assert_outputs_close(fast(x2, mf2), ref(x2, mf2))
 
 

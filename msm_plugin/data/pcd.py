@@ -1,8 +1,10 @@
 """Organised point clouds in the Point Cloud Library's .pcd format (read and write).
 
-Supports DATA ascii, binary and binary_compressed (LZF, field-major). The LZF codec is
-written here in pure Python/numpy; the compressor emits literal runs only, which any LZF
-decoder accepts.
+Supports DATA ascii, binary and binary_compressed (LZF, field-major). LZF goes through
+python-lzf (liblzf in C) when it is installed, else through the pure-Python codec here
+(about 0.6 s for a 640 x 480 cloud instead of a few ms); ``MSM_PCD_LZF=python`` forces the
+pure-Python one, ``MSM_PCD_LZF=c`` requires python-lzf. The pure-Python compressor emits
+literal runs only, which any LZF decoder accepts.
 """
 from __future__ import annotations
 
@@ -12,6 +14,14 @@ from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
+
+try:  # liblzf's C codec (the python-lzf package)
+    import lzf as _clzf
+except ImportError:  # pragma: no cover - depends on the install
+    _clzf = None
+
+LZF_ENV = "MSM_PCD_LZF"
+LZF_BACKENDS = ("auto", "c", "python")
 
 _HEADER_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA")
 _TYPES = {("F", 4): "<f4", ("F", 8): "<f8", ("U", 1): "u1", ("U", 2): "<u2", ("U", 4): "<u4",
@@ -46,8 +56,43 @@ class PointCloud:
     header: PCDHeader
 
 
-def lzf_decompress(data: bytes, expected_size: int) -> bytes:
-    """Decode an LZF stream (liblzf format) into exactly ``expected_size`` bytes."""
+def lzf_backend(backend: Optional[str] = None) -> str:
+    """The LZF codec in use: "c" (python-lzf) or "python". ``backend`` None reads the
+    ``MSM_PCD_LZF`` environment variable ("auto" when unset): "auto" takes python-lzf when
+    it is installed."""
+    choice = (backend if backend is not None else os.environ.get(LZF_ENV, "auto")).strip().lower() or "auto"
+    if choice not in LZF_BACKENDS:
+        raise ValueError(f"LZF backend must be one of {LZF_BACKENDS} ({LZF_ENV}), got {choice!r}")
+    if choice == "c" and _clzf is None:
+        raise ImportError(f"{LZF_ENV}=c needs the python-lzf package (pip install python-lzf)")
+    if choice == "auto":
+        return "c" if _clzf is not None else "python"
+    return choice
+
+
+def lzf_decompress(data: bytes, expected_size: int, backend: Optional[str] = None) -> bytes:
+    """Decode an LZF stream (liblzf format) into exactly ``expected_size`` bytes.
+
+    ``backend``: "auto" (default: python-lzf if installed), "c" or "python"; None reads
+    ``MSM_PCD_LZF`` (see ``lzf_backend``). Raises PCDError on a corrupt or mis-sized stream."""
+    if lzf_backend(backend) == "c":
+        if expected_size == 0:
+            out = b""
+        else:
+            try:
+                out = _clzf.decompress(bytes(data), expected_size)
+            except ValueError:
+                raise PCDError("LZF stream is corrupt (python-lzf could not decode it)") from None
+        if out is None:
+            raise PCDError(f"LZF stream decodes to more than {expected_size} bytes, the size the header says")
+        if len(out) != expected_size:
+            raise PCDError(f"LZF stream decoded to {len(out)} bytes, header says {expected_size}")
+        return out
+    return _lzf_decompress_python(data, expected_size)
+
+
+def _lzf_decompress_python(data: bytes, expected_size: int) -> bytes:
+    """The pure-Python LZF decoder (the fallback)."""
     out = bytearray()
     src = memoryview(data)
     i, n = 0, len(data)
@@ -88,11 +133,17 @@ def lzf_decompress(data: bytes, expected_size: int) -> bytes:
     return bytes(out)
 
 
-def lzf_compress(data: bytes) -> bytes:
-    """Encode ``data`` as a valid LZF stream made of literal runs (at most 32 bytes each)."""
+def lzf_compress(data: bytes, backend: Optional[str] = None) -> bytes:
+    """Encode ``data`` as a valid LZF stream: liblzf's compressor with the "c" backend
+    (see ``lzf_backend``), else literal runs of at most 32 bytes each."""
     n = len(data)
     if n == 0:
         return b""
+    if lzf_backend(backend) == "c":
+        # liblzf needs room for incompressible input: 1 control byte per 32 literals
+        out = _clzf.compress(bytes(data), n + n // 32 + 16)
+        if out is not None:
+            return out
     arr = np.frombuffer(data, dtype=np.uint8)
     full, rest = divmod(n, 32)
     body = np.empty((full, 33), dtype=np.uint8)

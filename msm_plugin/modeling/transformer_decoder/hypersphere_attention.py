@@ -11,6 +11,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .sparse_attention import fixed_shift_ok, sparse_hypersphere_attention
+
 AttentionImpl = Callable[..., torch.Tensor]
 
 
@@ -78,14 +80,30 @@ def _chunked_impl(
     return F.normalize(acc / run_sum, p=2.0, dim=-1)
 
 
+def _sparse_impl(
+    q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, kappa: float, attn_mask: Optional[torch.Tensor],
+    unit_keys: bool = False,
+) -> torch.Tensor:
+    # Skips hidden keys (sparse_attention.py) when there are some and nothing needs a graph;
+    # otherwise (no mask, a mask per head, autograd, a dtype or kappa the fixed shift does
+    # not fit) the fused kernel does the same sum.
+    records = torch.is_grad_enabled() and (q.requires_grad or k.requires_grad or v.requires_grad)
+    if attn_mask is None or attn_mask.shape[1] != 1 or records or not fixed_shift_ok(kappa, q.dtype):
+        return _sdpa_impl(q, k, v, kappa, attn_mask, unit_keys)
+    hidden = attn_mask.expand(q.shape[0], 1, q.shape[2], k.shape[2])
+    return sparse_hypersphere_attention(q, k, v, kappa, hidden, unit_keys)
+
+
 # name -> implementation; each takes (q, k, v, kappa, attn_mask, unit_keys) and returns the
-# per-head normalised output. "sdpa" (fused) is the default of the decoders.
+# per-head normalised output. "sparse" is the default of the decoders (their cross-attention
+# skips hidden keys from the pixel features directly, see CrossAttentionLayer).
 ATTENTION_IMPLS: Dict[str, AttentionImpl] = {
     "reference": _reference_impl,
     "sdpa": _sdpa_impl,
     "chunked": _chunked_impl,
+    "sparse": _sparse_impl,
 }
-DEFAULT_IMPL = "sdpa"
+DEFAULT_IMPL = "sparse"
 
 
 def hypersphere_attention(
@@ -107,8 +125,9 @@ def hypersphere_attention(
         attn_mask: optional bool mask broadcastable to (B, heads, Q, K); True = masked
             (weight 0). A row must not be fully masked (its softmax would be NaN): the
             decoder unmasks such rows before calling.
-        impl: a key of ``ATTENTION_IMPLS``: "sdpa" (fused, the default), "chunked"
-            (online softmax over key chunks) or "reference" (materialises the weights).
+        impl: a key of ``ATTENTION_IMPLS``: "sparse" (skips hidden keys, the default),
+            "sdpa" (fused), "chunked" (online softmax over key chunks) or "reference"
+            (materialises the weights).
         unit_keys: k is already L2-normalised per head (skips a copy of k).
 
     Returns:
@@ -141,8 +160,8 @@ class MeanShiftAttention(nn.Module):
         embed_dim: model width E.
         num_heads: heads; E must be divisible by it.
         kappa: concentration of the vMF kernel (30 in the published models).
-        impl: a key of ``ATTENTION_IMPLS`` ("sdpa" fused, "chunked", "reference"
-            materialises the weights).
+        impl: a key of ``ATTENTION_IMPLS`` ("sparse" skips hidden keys, "sdpa" fused,
+            "chunked", "reference" materialises the weights).
     """
 
     def __init__(self, *, embed_dim: int, num_heads: int, kappa: float = 30.0, impl: str = DEFAULT_IMPL):
@@ -180,10 +199,13 @@ class MeanShiftAttention(nn.Module):
         masked; unit_keys: k is already L2-normalised per head. Returns (B, Q, E)."""
         if attn_mask is not None and attn_mask.dim() == 3:
             attn_mask = attn_mask[:, None]
-        out = hypersphere_attention(q, k, v, self.kappa, attn_mask, impl=self.impl, unit_keys=unit_keys)
+        return self.merge_heads(hypersphere_attention(q, k, v, self.kappa, attn_mask, impl=self.impl,
+                                                      unit_keys=unit_keys))
+
+    def merge_heads(self, out: torch.Tensor) -> torch.Tensor:
+        """Per-head outputs (B, heads, Q, d) -> output projection of their concatenation (B, Q, E)."""
         b, _, n, _ = out.shape
-        out = out.transpose(1, 2).reshape(b, n, self.embed_dim)
-        return self.out_proj(out)
+        return self.out_proj(out.transpose(1, 2).reshape(b, n, self.embed_dim))
 
     def forward(
         self,

@@ -12,6 +12,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from .hypersphere_attention import DEFAULT_IMPL, MeanShiftAttention
+from .memory_projection import PixelMemory, folded_projections, position_terms
+from .sparse_attention import TILE_SHAPE, fixed_shift_ok, sparse_cross_attention
 
 
 def _with_pos(x: torch.Tensor, pos: Optional[torch.Tensor]) -> torch.Tensor:
@@ -40,8 +42,28 @@ def _attend(attn: nn.Module, q, k, v, mask: Optional[torch.Tensor]) -> torch.Ten
     return attn(q, k, v, attn_mask=mask, need_weights=False)[0]
 
 
+def hidden_from_logits(mask_logits: torch.Tensor, straightforward: bool) -> torch.Tensor:
+    """(B, Q, H, W) mask logits -> (B, Q, H, W) bool, True = hidden: sigmoid < 0.5 (the
+    published form) or, equivalently, logit < 0; a query hiding every key hides none."""
+    logits = mask_logits.detach()
+    hidden = logits.sigmoid() < 0.5 if straightforward else logits < 0
+    return hidden.masked_fill(hidden.flatten(2).all(-1)[:, :, None, None], False)
+
+
 class CrossAttentionLayer(nn.Module):
-    """Queries attend to the memory (pixel features): ``norm(tgt + attn(tgt + qpos, mem + pos, mem))``.
+    """Queries attend to the memory (pixel features): ``norm(tgt + attn(tgt + qpos, mem + pos, mem))``,
+    masked by the previous prediction.
+
+    The layer decides how to turn the memory (the features before ``input_proj``, see
+    ``PixelMemory``) into keys and values; every way gives the same result up to float
+    rounding (``projection_for`` names the one taken):
+      - "straightforward": build ``mem = input_proj(F) + level_embed`` and ``pos``, project
+        both (standard attention, ``attention_impl="reference"``);
+      - "folded": keys and values from ``F`` with input_proj and the position term folded
+        into the projections (``folded_key_value``), then fused or chunked attention
+        ("sdpa", "chunked"; "sparse" when autograd records);
+      - "tiled": "sparse" at inference: tile by tile from ``F``, skipping the keys a query
+        cannot see and the tiles no query sees (``sparse_cross_attention``).
 
     Args:
         d_model: width C.
@@ -60,40 +82,75 @@ class CrossAttentionLayer(nn.Module):
             self.meanshift_attn = attn
         else:
             self.multihead_attn = attn
+        self.attention_impl = attention_impl
         self.norm = nn.LayerNorm(d_model)
         _xavier_(self)
+
+    def projection_for(self, memory: PixelMemory) -> str:
+        """"straightforward", "folded" or "tiled": how ``forward`` projects ``memory`` now."""
+        if not hasattr(self, "meanshift_attn") or self.attention_impl == "reference":
+            return "straightforward"
+        attn = self.meanshift_attn
+        records = torch.is_grad_enabled() and (
+            memory.feats.requires_grad or any(p.requires_grad for p in self.parameters())
+            or memory.level_embed.requires_grad or any(p.requires_grad for p in memory.input_proj.parameters())
+        )
+        if self.attention_impl == "sparse" and not records and fixed_shift_ok(attn.kappa, memory.feats.dtype):
+            return "tiled"
+        return "folded"
 
     def forward(
         self,
         tgt: torch.Tensor,
-        memory: torch.Tensor,
-        memory_mask: Optional[torch.Tensor] = None,
-        pos: Optional[torch.Tensor] = None,
+        memory: PixelMemory,
+        mask_logits: Optional[torch.Tensor] = None,
         query_pos: Optional[torch.Tensor] = None,
-        projected_value: Optional[torch.Tensor] = None,
     ) -> torch.Tensor:
-        """tgt: (B, Q, C); memory, pos: (B, K, C); query_pos: (B, Q, C);
-        memory_mask: bool (B, Q, K), True = masked. Returns (B, Q, C).
-
-        With ``projected_value`` (B, K, C) (hypersphere attention only), ``memory`` holds the
-        already projected keys W_k (memory + pos) + b_k and ``projected_value`` the values
-        W_v memory + b_v (see ``folded_key_value``); ``pos`` must then be None. Without
-        autograd the keys are normalised in place (they are the caller's temporary)."""
-        if projected_value is None:
+        """tgt, query_pos: (B, Q, C); memory: the level's features (B, C_in, H, W) and how
+        they become the memory; mask_logits: (B, Q, H, W), the previous prediction at this
+        level, or None (no mask): a key is hidden from a query where its logit is negative
+        (sigmoid < 0.5), and a query that would see no key sees them all (Mask2Former).
+        Returns (B, Q, C)."""
+        query = _with_pos(tgt, query_pos)
+        path = self.projection_for(memory)
+        if path == "tiled":
+            attn = self.meanshift_attn
+            out = self._tiled(attn.project_query(query), memory, mask_logits)
+            return self.norm(tgt + attn.merge_heads(out))
+        hidden = None if mask_logits is None else hidden_from_logits(mask_logits, path == "straightforward")
+        if path == "straightforward":
             attn = self.meanshift_attn if hasattr(self, "meanshift_attn") else self.multihead_attn
-            out = _attend(attn, _with_pos(tgt, query_pos), _with_pos(memory, pos), memory, memory_mask)
+            src, pos = memory.memory_and_pos()
+            out = _attend(attn, query, src + pos, src, None if hidden is None else hidden.flatten(2))
             return self.norm(tgt + out)
-        if not hasattr(self, "meanshift_attn") or pos is not None:
-            raise TypeError("CrossAttentionLayer: projected keys/values need hypersphere attention and pos=None")
         attn = self.meanshift_attn
-        q = attn.project_query(_with_pos(tgt, query_pos))
-        k = attn.split_heads(memory)
+        q = attn.project_query(query)
+        key, value = memory.folded_key_value(attn.in_proj_weight, attn.in_proj_bias)
+        k = attn.split_heads(key)
         unit_keys = not (torch.is_grad_enabled() and k.requires_grad)
         if unit_keys:
             # inference: normalise the (large) keys in place instead of in a copy
             k.div_(torch.linalg.vector_norm(k, dim=-1, keepdim=True).clamp_min_(1e-12))
-        out = attn.attend(q, k, attn.split_heads(projected_value), memory_mask, unit_keys=unit_keys)
+        mask = None if hidden is None else hidden.flatten(2)
+        out = attn.attend(q, k, attn.split_heads(value), mask, unit_keys=unit_keys)
         return self.norm(tgt + out)
+
+    def _tiled(self, q: torch.Tensor, memory: PixelMemory, mask_logits: Optional[torch.Tensor]) -> torch.Tensor:
+        attn = self.meanshift_attn
+        feats = memory.feats
+        b, c_in, h, w = feats.shape
+        tile = (min(TILE_SHAPE[0], h), min(TILE_SHAPE[1], w))
+        w_k, bias_k, w_v, bias_v = folded_projections(
+            input_proj=memory.input_proj, level_embed=memory.level_embed, in_channels=c_in,
+            in_proj_weight=attn.in_proj_weight, in_proj_bias=attn.in_proj_bias,
+        )
+        pos_y, pos_x = memory.position_tables()
+        pos_y_term, pos_x_term = position_terms(pos_y, pos_x, attn.in_proj_weight, feats.dtype)
+        return sparse_cross_attention(
+            qs=F.normalize(q, p=2.0, dim=-1) * attn.kappa, tiles=memory.tiles(tile), size=(h, w), mask_logits=mask_logits,
+            kappa=attn.kappa, w_k=w_k, pos_y_term=pos_y_term + bias_k, pos_x_term=pos_x_term, w_v=w_v,
+            bias_v=bias_v, tile=tile,
+        )
 
 
 class SelfAttentionLayer(nn.Module):

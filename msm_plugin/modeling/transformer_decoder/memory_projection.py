@@ -12,13 +12,15 @@ projection instead of M x C x C, and never builds the (B, M, C) memory or positi
 B (W, C): (H + W) x C/2 x C multiply-adds instead of M x C x C. Both terms are recomputed
 from the current weights on every call, so there is no weight-dependent cache to go stale.
 """
-from typing import Tuple
+from dataclasses import dataclass, field
+from typing import Dict, Tuple
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from ..position_encoding import PositionEmbeddingSine
+from .sparse_attention import tiled_features
 
 
 def separable_position_tables(
@@ -46,6 +48,37 @@ def _input_proj_params(input_proj: nn.Module, in_channels: int, embed_dim: int):
         raise TypeError(f"folded_key_value: input_proj must be a 1x1 nn.Conv2d or nn.Identity, got {input_proj}")
     bias = input_proj.bias if input_proj.bias is not None else torch.zeros_like(input_proj.weight[:, 0, 0, 0])
     return input_proj.weight[:, :, 0, 0], bias
+
+
+def folded_projections(
+    *, input_proj: nn.Module, level_embed: torch.Tensor, in_channels: int, in_proj_weight: torch.Tensor,
+    in_proj_bias: torch.Tensor,
+) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The key and value projections of the features before input_proj.
+
+    Returns w_k (C, C_in) = W_k W_in, bias_k (C,) = W_k (b_in + l) + b_k, and w_v, bias_v
+    likewise: ``K = F w_k^T + bias_k + P W_k^T`` and ``V = F w_v^T + bias_v`` per pixel.
+    """
+    embed_dim = in_proj_weight.shape[1]
+    w_in, b_in = _input_proj_params(input_proj, in_channels, embed_dim)
+    _, w_k, w_v = in_proj_weight.chunk(3)
+    _, b_k, b_v = in_proj_bias.chunk(3)
+    offset = level_embed if b_in is None else b_in + level_embed
+    bias_k = torch.addmv(b_k, w_k, offset)
+    bias_v = torch.addmv(b_v, w_v, offset)
+    if w_in is not None:
+        return w_k @ w_in, bias_k, w_v @ w_in, bias_v
+    return w_k, bias_k, w_v, bias_v
+
+
+def position_terms(
+    pos_y: torch.Tensor, pos_x: torch.Tensor, in_proj_weight: torch.Tensor, dtype: torch.dtype
+) -> Tuple[torch.Tensor, torch.Tensor]:
+    """``P W_k^T = A[y] + B[x]``: A = pos_y W_k[:, :C/2]^T (H, C), B = pos_x W_k[:, C/2:]^T (W, C)."""
+    embed_dim = in_proj_weight.shape[1]
+    half = embed_dim // 2
+    w_k = in_proj_weight[embed_dim:2 * embed_dim].to(dtype)
+    return pos_y.to(dtype) @ w_k[:, :half].t(), pos_x.to(dtype) @ w_k[:, half:].t()
 
 
 def folded_key_value(
@@ -83,21 +116,72 @@ def folded_key_value(
             f"folded_key_value: position tables {tuple(pos_y.shape)}, {tuple(pos_x.shape)} do not fit a "
             f"{h}x{w} map of width {embed_dim}"
         )
-    w_in, b_in = _input_proj_params(input_proj, c_in, embed_dim)
-    _, w_k, w_v = in_proj_weight.chunk(3)
-    _, b_k, b_v = in_proj_bias.chunk(3)
-    offset = level_embed if b_in is None else b_in + level_embed
-    bias_k = torch.addmv(b_k, w_k, offset)
-    bias_v = torch.addmv(b_v, w_v, offset)
-    if w_in is not None:
-        w_k_in, w_v_in = w_k @ w_in, w_v @ w_in
-    else:
-        w_k_in, w_v_in = w_k, w_v
+    w_k_in, bias_k, w_v_in, bias_v = folded_projections(
+        input_proj=input_proj, level_embed=level_embed, in_channels=c_in, in_proj_weight=in_proj_weight,
+        in_proj_bias=in_proj_bias,
+    )
     flat = feats.flatten(2).transpose(1, 2)  # (B, M, C_in), a view
     k = F.linear(flat, w_k_in, bias_k)
     v = F.linear(flat, w_v_in, bias_v)
-    pos_y_term = pos_y.to(k.dtype) @ w_k[:, :half].t().to(k.dtype)  # (H, C)
-    pos_x_term = pos_x.to(k.dtype) @ w_k[:, half:].t().to(k.dtype)  # (W, C)
+    pos_y_term, pos_x_term = position_terms(pos_y, pos_x, in_proj_weight, k.dtype)
     grid = k.view(b, h, w, embed_dim)
     grid.add_(pos_y_term[:, None, :]).add_(pos_x_term[None, :, :])
     return k, v
+
+
+@dataclass
+class PixelMemory:
+    """One feature level as the cross-attention memory, before any projection.
+
+    The memory is ``input_proj(feats) + level_embed`` and its keys add the sine encoding
+    ``pe_layer`` of the (H, W) grid. A ``CrossAttentionLayer`` decides how to turn it into
+    keys and values (straightforwardly, folded, or tile by tile); what it derives is cached
+    here for the other layers over the same level in the same forward pass.
+
+    Args:
+        feats: (B, C_in, H, W) features of the level.
+        input_proj: the level's 1x1 conv (or identity) to the model width.
+        level_embed: (C,) the level's embedding.
+        pe_layer: the position encoding.
+    """
+
+    feats: torch.Tensor
+    input_proj: nn.Module
+    level_embed: torch.Tensor
+    pe_layer: PositionEmbeddingSine
+    cache: Dict[object, object] = field(default_factory=dict, repr=False)
+
+    @property
+    def size(self) -> Tuple[int, int]:
+        return tuple(self.feats.shape[-2:])
+
+    def _cached(self, key, make):
+        if key not in self.cache:
+            self.cache[key] = make()
+        return self.cache[key]
+
+    def memory_and_pos(self) -> Tuple[torch.Tensor, torch.Tensor]:
+        """The straightforward (B, H*W, C) memory and position maps."""
+
+        def make():
+            pos = self.pe_layer(self.feats).to(self.feats.dtype).flatten(2).transpose(1, 2)
+            proj = self.input_proj(self.feats).flatten(2) + self.level_embed[None, :, None]
+            return proj.transpose(1, 2), pos
+
+        return self._cached("memory_and_pos", make)
+
+    def position_tables(self) -> Tuple[torch.Tensor, torch.Tensor]:
+        """pos_y (H, C/2), pos_x (W, C/2) (see ``separable_position_tables``)."""
+        return self._cached("tables", lambda: separable_position_tables(self.pe_layer, self.size, self.feats.device))
+
+    def folded_key_value(self, in_proj_weight: torch.Tensor, in_proj_bias: torch.Tensor):
+        """(B, H*W, C) keys and values by ``folded_key_value`` (not cached: per layer)."""
+        pos_y, pos_x = self.position_tables()
+        return folded_key_value(
+            feats=self.feats, input_proj=self.input_proj, level_embed=self.level_embed, pos_y=pos_y, pos_x=pos_x,
+            in_proj_weight=in_proj_weight, in_proj_bias=in_proj_bias,
+        )
+
+    def tiles(self, tile: Tuple[int, int]) -> torch.Tensor:
+        """The features cut into tiles (see ``sparse_attention.tiled_features``)."""
+        return self._cached(("tiles", tile), lambda: tiled_features(self.feats, tile))

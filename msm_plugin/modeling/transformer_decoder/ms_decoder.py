@@ -16,7 +16,7 @@ from msm_plugin.registry import TRANSFORMER_DECODER_REGISTRY
 from ..position_encoding import PositionEmbeddingSine
 from .hypersphere_attention import ATTENTION_IMPLS, DEFAULT_IMPL
 from .layers import MLP, CrossAttentionLayer, FFNLayer, SelfAttentionLayer
-from .memory_projection import folded_key_value, separable_position_tables
+from .memory_projection import PixelMemory
 
 
 @TRANSFORMER_DECODER_REGISTRY.register()
@@ -48,10 +48,10 @@ class MSDecoder(nn.Module):
         use_attention_mask: mask cross-attention with the previous prediction.
         kappa: hypersphere concentration (the same for cross and self attention).
         attention_impl: hypersphere attention implementation (see ``ATTENTION_IMPLS``):
-            "sdpa" (default) or "chunked" also fold input_proj and the position encoding
-            into the cross-attention key/value projections (``folded_key_value``) and
-            threshold intermediate masks as logit < 0; "reference" is the straightforward
+            "sparse" (default), "sdpa" or "chunked"; "reference" is the straightforward
             form of the same model (same parameters, equal outputs up to float rounding).
+            How each implementation projects the memory is the cross-attention layer's
+            business (``CrossAttentionLayer``).
     """
 
     def __init__(
@@ -90,8 +90,6 @@ class MSDecoder(nn.Module):
         self.block_norm = block_norm
         self.use_attention_mask = use_attention_mask
         self.attention_impl = attention_impl
-        # the exact rewrites need the hypersphere cross-attention's packed projection
-        self.fast_path = attention_impl != "reference" and meanshift_cross_attention
 
         self.pe_layer = PositionEmbeddingSine(hidden_dim // 2, normalize=True)
         self.transformer_self_attention_layers = nn.ModuleList()
@@ -151,50 +149,32 @@ class MSDecoder(nn.Module):
                 f"{type(self).__name__}: expected {self.num_feature_levels} feature level(s), got {len(x)}"
             )
         sizes = [tuple(feat.shape[-2:]) for feat in x]
-        src, pos, pos_tables = [], [], []
-        for i, feat in enumerate(x):
-            if self.fast_path:
-                pos_tables.append(separable_position_tables(self.pe_layer, sizes[i], feat.device))
-                continue
-            pos.append(self.pe_layer(feat).to(feat.dtype).flatten(2).transpose(1, 2))
-            proj = self.input_proj[i](feat).flatten(2) + self.level_embed.weight[i][None, :, None]
-            src.append(proj.transpose(1, 2))
+        memories = [
+            PixelMemory(feats=feat, input_proj=self.input_proj[i], level_embed=self.level_embed.weight[i],
+                        pe_layer=self.pe_layer)
+            for i, feat in enumerate(x)
+        ]
 
         bs = mask_features.shape[0]
         query_pos = self.query_embed.weight.unsqueeze(0).expand(bs, -1, -1)
         output = self.query_feat.weight.unsqueeze(0).repeat(bs, 1, 1)
 
         classes, masks = [], []
-        logits, mask_logits, attn_mask = self._heads(output, mask_features, sizes[0])
+        logits, mask_logits, attn_logits = self._heads(output, mask_features, sizes[0])
         classes.append(logits)
         masks.append(mask_logits)
         for i in range(self.num_layers):
-            level = i % self.num_feature_levels
-            if attn_mask is not None:
-                # a query that masks out every key attends everywhere instead (Mask2Former)
-                attn_mask = attn_mask.masked_fill(attn_mask.all(dim=-1, keepdim=True), False)
-            cross = self.transformer_cross_attention_layers[i]
-            if self.fast_path:
-                key, value = folded_key_value(
-                    feats=x[level],
-                    input_proj=self.input_proj[level],
-                    level_embed=self.level_embed.weight[level],
-                    pos_y=pos_tables[level][0],
-                    pos_x=pos_tables[level][1],
-                    in_proj_weight=cross.meanshift_attn.in_proj_weight,
-                    in_proj_bias=cross.meanshift_attn.in_proj_bias,
-                )
-                output = cross(output, key, memory_mask=attn_mask, query_pos=query_pos, projected_value=value)
-                del key, value
-            else:
-                output = cross(output, src[level], memory_mask=attn_mask, pos=pos[level], query_pos=query_pos)
+            memory = memories[i % self.num_feature_levels]
+            output = self.transformer_cross_attention_layers[i](
+                output, memory, mask_logits=attn_logits, query_pos=query_pos
+            )
             output = self.transformer_self_attention_layers[i](output, query_pos=query_pos)
             output = self.transformer_ffn_layers[i](output)
             if self.block_norm:
                 output = F.normalize(output, p=2.0, dim=-1)
             last = i == self.num_layers - 1
             next_size = None if last else sizes[(i + 1) % self.num_feature_levels]
-            logits, mask_logits, attn_mask = self._heads(output, mask_features, next_size)
+            logits, mask_logits, attn_logits = self._heads(output, mask_features, next_size)
             classes.append(logits)
             masks.append(mask_logits)
 
@@ -207,18 +187,14 @@ class MSDecoder(nn.Module):
     def _heads(
         self, output: torch.Tensor, mask_features: torch.Tensor, attn_size: Optional[Tuple[int, int]]
     ) -> Tuple[torch.Tensor, torch.Tensor, Optional[torch.Tensor]]:
-        """Class logits (B, Q, K+1), mask logits (B, Q, H', W') and the next cross-attention
-        mask (B, Q, h*w) bool at ``attn_size`` (None when not needed)."""
+        """Class logits (B, Q, K+1), mask logits (B, Q, H', W') and the mask logits resized
+        to ``attn_size`` for the next cross-attention mask (None when not needed)."""
         decoded = self.decoder_norm(output)
         logits = self.class_embed(decoded)
         mask_logits = torch.einsum("bqc,bchw->bqhw", self.mask_embed(decoded), mask_features)
-        attn_mask = None
+        attn_logits = None
         if self.use_attention_mask and attn_size is not None:
-            resized = mask_logits
+            attn_logits = mask_logits
             if tuple(mask_logits.shape[-2:]) != tuple(attn_size):
-                resized = F.interpolate(mask_logits, size=attn_size, mode="bilinear", align_corners=False)
-            if self.fast_path:
-                attn_mask = (resized < 0).flatten(2).detach()  # sigmoid < 0.5, without the sigmoid
-            else:
-                attn_mask = (resized.sigmoid() < 0.5).flatten(2).detach()
-        return logits, mask_logits, attn_mask
+                attn_logits = F.interpolate(mask_logits, size=attn_size, mode="bilinear", align_corners=False)
+        return logits, mask_logits, attn_logits
