@@ -18,6 +18,9 @@ setup(
         "scipy",
         "numpy",
         "tqdm",
+        # liblzf in C for binary_compressed .pcd clouds (OCID, OSD): ~100x faster than the
+        # pure-Python fallback in msm_plugin/data/pcd.py; builds with any C compiler
+        "python-lzf",
     ],
     extras_require={"test": ["pytest", "hypothesis"]},
     entry_points={"console_scripts": ["msm-segment=msm_plugin.tools.demo:main"]},

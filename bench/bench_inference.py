@@ -3,12 +3,20 @@
 
     python bench/bench_inference.py                      # 480x640, 1 warm-up + 2 repeats
     python bench/bench_inference.py --quick              # 240x320, 1 + 1, a minute or two
-    python bench/bench_inference.py --models first_stage --impls sdpa,chunked,reference --json out.json
+    python bench/bench_inference.py --models first_stage --impls sparse,sdpa,reference --json out.json
+    python bench/bench_inference.py --models first_stage --weights zoo   # the shipped trained model
 
-Models (batch 1, seeded random weights, the same for every implementation):
+Models (batch 1, seeded random weights, the same for every implementation, unless
+--weights gives a checkpoint; --weights zoo = the shipped model with its own config):
   first_stage  configs/tabletop/msmformer_rgbd.py at --size (RGB-D, 6 decoder layers)
   zoom_in      configs/tabletop/msmformer_rgbd_zoomin.py on one --crop x --crop ROI (8 layers)
   rgb          configs/tabletop/msmformer_rgb.py at --size (ResNet-50, 9 layers)
+
+Input (--input): "scene" (default), a synthetic tabletop scene rendered by
+msm_plugin.data.synthetic (objects on a table, so a trained model's queries each find an
+object), or "random" (noise colours on a tilted plane). The masks a model predicts decide
+how many keys the sparse attention skips: "scored" is the fraction of (query, key) pairs
+it scored against the dense count, in the first repeat.
 
 Each (model, device, implementation) runs in a fresh subprocess, so peak memory does not
 mix: peak RSS (ru_maxrss) on CPU, max allocated on CUDA. Times are medians over the
@@ -36,6 +44,8 @@ CONFIGS = {
     "zoom_in": "configs/tabletop/msmformer_rgbd_zoomin.py",
     "rgb": "configs/tabletop/msmformer_rgb.py",
 }
+# the authors' implementation, measured once on the 2-core benchmark machine (not re-run)
+AUTHORS_S = {"first_stage": "41-46 s, 7.1 GB", "zoom_in": "5.5 s", "rgb": "1.1 s"}
 COMPONENTS = ("preprocess", "backbone", "pixel_decoder", "transformer_decoder", "postprocess")
 
 
@@ -48,11 +58,25 @@ def _rss_mb(field: str) -> float:
     return float("nan")
 
 
-def _make_input(model_name: str, size, seed: int) -> List[dict]:
+def _make_input(model_name: str, size, seed: int, kind: str = "random") -> List[dict]:
     import torch
 
     g = torch.Generator().manual_seed(seed)
     h, w = size
+    if kind == "scene":
+        import numpy as np
+
+        from msm_plugin.data.synthetic import Intrinsics, render_view, sample_pose, sample_scene
+        from msm_plugin.data.synthetic.formats import depth_to_pcd_xyz
+
+        intr = Intrinsics.tabletop(height=h, width=w)
+        rng = np.random.default_rng(seed)
+        scene = sample_scene(rng, max_objects=8)
+        view = render_view(scene, intr, sample_pose(rng, scene.focus, azimuth=scene.azimuth), rng=rng)
+        d = {"image": torch.from_numpy(np.ascontiguousarray(view.rgb[..., ::-1])).permute(2, 0, 1).contiguous()}
+        if model_name != "rgb":
+            d["xyz"] = torch.from_numpy(depth_to_pcd_xyz(view.depth_mm, intr)).permute(2, 0, 1).contiguous()
+        return [d]
     image = torch.randint(0, 256, (3, h, w), dtype=torch.uint8, generator=g)
     d = {"image": image}
     if model_name != "rgb":
@@ -72,11 +96,23 @@ def run_child(spec: dict) -> dict:
 
     device = torch.device(spec["device"])
     cuda = device.type == "cuda"
-    cfg = LazyConfig.load(str(ROOT / CONFIGS[spec["model"]]))
+    cfg = LazyConfig.load(spec.get("config") or str(ROOT / CONFIGS[spec["model"]]))
     cfg.model.transformer_decoder.attention_impl = spec["impl"]
+    channels_last = spec["channels_last"]
+    if channels_last is None:  # as the config says (None there: at inference, i.e. here)
+        configured = cfg.model.get("channels_last", None)
+        channels_last = True if configured is None else bool(configured)
+    spec = dict(spec, channels_last=channels_last)
+    if "channels_last" in cfg.model:
+        cfg.model.channels_last = False  # the bench sets the memory format itself, below
     torch.manual_seed(0)
-    model = instantiate(cfg.model).eval().to(device)
-    inputs = _make_input(spec["model"], spec["size"], seed=1)
+    model = instantiate(cfg.model)
+    if spec.get("weights"):
+        from msm_plugin.checkpoint.checkpointer import Checkpointer
+
+        Checkpointer(model).load(spec["weights"])
+    model = model.eval().to(device)
+    inputs = _make_input(spec["model"], spec["size"], seed=1, kind=spec.get("input", "random"))
 
     amp_dtype = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}[spec["amp"]]
     memory_format = torch.channels_last if spec["channels_last"] else torch.contiguous_format
@@ -128,20 +164,27 @@ def run_child(spec: dict) -> dict:
                      postprocess=t5 - t4, total=t5 - t0)
         return times, out, post
 
+    from msm_plugin.modeling.transformer_decoder.sparse_attention import ScoreCounter
+
     rss_before = _rss_mb("VmRSS")
     if cuda:
         torch.cuda.reset_peak_memory_stats(device)
     runs, cpu = [], []
+    counter = ScoreCounter()
     with torch.no_grad():
         out = post = None
         for i in range(spec["warmup"] + spec["repeats"]):
             del out, post  # the last run's outputs must not add to this run's peak
             c0 = time.process_time()
-            times, out, post = once()
+            if i == 0:
+                with counter:
+                    times, out, post = once()
+            else:
+                times, out, post = once()
             if i >= spec["warmup"]:
                 runs.append(times)
                 cpu.append(time.process_time() - c0)
-    result = dict(spec)
+    result = dict(spec)  # channels_last resolved
     result["median_s"] = {k: statistics.median(r[k] for r in runs) for k in COMPONENTS + ("total",)}
     result["all_total_s"] = [r["total"] for r in runs]
     result["cpu_s"] = statistics.median(cpu)
@@ -151,6 +194,8 @@ def run_child(spec: dict) -> dict:
         result["cuda_max_allocated_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
         result["device_name"] = torch.cuda.get_device_name(device)
     result["compile_error"] = compile_error
+    result["scored_fraction"] = counter.scored / counter.dense if counter.dense else None
+    result["projected_fraction"] = counter.projected_keys / counter.total_keys if counter.total_keys else None
     result["num_instances"] = int(post["instances"]["scores"].numel())
     if spec.get("save"):
         torch.save({"pred_logits": out["pred_logits"].float().cpu(), "pred_masks": out["pred_masks"].float().cpu()},
@@ -186,8 +231,8 @@ def _max_abs_diff(a_path: str, b_path: str) -> Dict[str, float]:
 
 def _print_table(results: List[dict]) -> None:
     head = (f"{'model':<12} {'device':<6} {'impl':<10} {'size':<8} {'thr':>3} {'total s':>8} {'cpu s':>7} "
-            f"{'bbone':>6} {'pixdec':>6} {'decod':>6} {'post':>5} {'peak MB':>8} {'speedup':>7} {'mem x':>6} "
-            f"{'|d logits|':>10} {'|d masks|':>9}")
+            f"{'bbone':>6} {'pixdec':>6} {'decod':>6} {'post':>5} {'peak MB':>8} {'speedup':>7} {'cpu x':>6} "
+            f"{'mem x':>6} {'scored':>6} {'|d logits|':>10} {'|d masks|':>9}")
     print(head)
     print("-" * len(head))
     for r in results:
@@ -198,20 +243,32 @@ def _print_table(results: List[dict]) -> None:
         m = r["median_s"]
         peak = r.get("cuda_max_allocated_mb", r["peak_rss_mb"])
         ratio = r.get("speedup_vs_reference")
+        cpu_ratio = r.get("cpu_speedup_vs_reference")
         mem = r.get("memory_ratio_vs_reference")
+        scored = r.get("scored_fraction")
         diff = r.get("max_abs_diff_vs_reference", {})
         print(f"{r['model']:<12} {r['device']:<6} {r['impl']:<10} {size:<8} {r['threads']:>3} {m['total']:>8.2f} "
               f"{r['cpu_s']:>7.1f} {m['backbone']:>6.2f} {m['pixel_decoder']:>6.2f} {m['transformer_decoder']:>6.2f} "
               f"{m['postprocess']:>5.2f} {peak:>8.0f} {'' if ratio is None else f'{ratio:.2f}x':>7} "
-              f"{'' if mem is None else f'{mem:.2f}x':>6} "
+              f"{'' if cpu_ratio is None else f'{cpu_ratio:.2f}x':>6} "
+              f"{'' if mem is None else f'{mem:.2f}x':>6} {'' if scored is None else f'{scored:.3f}':>6} "
               f"{diff.get('pred_logits', float('nan')):>10.2e} {diff.get('pred_masks', float('nan')):>9.2e}")
-    print("peak MB: peak RSS of the process on CPU (model and runtime included), max allocated on CUDA")
+    print("peak MB: peak RSS of the process on CPU (model and runtime included), max allocated on CUDA; "
+          "speedup / cpu x: reference's wall / CPU seconds over this row's, in this run; scored: fraction of "
+          "(query, key) pairs the sparse attention scored")
+    print(f"stored figure for the authors' implementation on this kind of machine (2 threads): "
+          f"first stage 480x640 {AUTHORS_S['first_stage']}, zoom-in ROI {AUTHORS_S['zoom_in']}, "
+          f"RGB {AUTHORS_S['rgb']} (not re-run here)")
 
 
 def main(argv: Optional[List[str]] = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--models", default="first_stage,zoom_in,rgb", help="comma list of: " + ",".join(CONFIGS))
-    p.add_argument("--impls", default="sdpa,reference", help="attention_impl values to compare")
+    p.add_argument("--impls", default="sparse,reference", help="attention_impl values to compare")
+    p.add_argument("--weights", default=None,
+                   help="checkpoint to load (all models given); 'zoo' = the shipped model with its config")
+    p.add_argument("--config", default=None, help="model config file instead of the model's tabletop config")
+    p.add_argument("--input", choices=("scene", "random"), default="scene", help="synthetic scene or noise")
     p.add_argument("--devices", default=None, help="comma list; default cpu, plus cuda when available")
     p.add_argument("--size", type=_parse_size, default=(480, 640), help="first-stage / RGB input HxW")
     p.add_argument("--crop", type=int, default=224, help="zoom-in ROI side")
@@ -220,7 +277,9 @@ def main(argv: Optional[List[str]] = None) -> None:
     p.add_argument("--threads", type=int, default=2, help="CPU threads (torch.set_num_threads)")
     p.add_argument("--quick", action="store_true", help="240x320, 1 warm-up + 1 repeat")
     p.add_argument("--amp", choices=("none", "bf16", "fp16"), default="none", help="autocast dtype (CUDA)")
-    p.add_argument("--channels-last", action="store_true", help="channels_last backbone and pixel decoder")
+    p.add_argument("--channels-last", dest="channels_last", action="store_true", default=None,
+                   help="channels_last backbone and pixel decoder (default: as the model's config says)")
+    p.add_argument("--no-channels-last", dest="channels_last", action="store_false")
     p.add_argument("--compile", action="store_true", help="torch.compile backbone, pixel decoder, decoder")
     p.add_argument("--json", default=None, help="write all results to this file")
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -236,6 +295,10 @@ def main(argv: Optional[List[str]] = None) -> None:
         if m not in CONFIGS:
             p.error(f"--models: unknown model {m!r}; known: {', '.join(CONFIGS)}")
     impls = [i for i in args.impls.split(",") if i]
+    if args.weights == "zoo":
+        from msm_plugin.model_zoo import DEFAULT_CONFIG, DEFAULT_WEIGHTS
+
+        args.weights, args.config = DEFAULT_WEIGHTS, args.config or DEFAULT_CONFIG
     if args.devices is None:
         import torch
 
@@ -254,7 +317,8 @@ def main(argv: Optional[List[str]] = None) -> None:
                 for impl in impls:
                     spec = dict(model=model, device=device, impl=impl, size=list(size), threads=args.threads,
                                 warmup=args.warmup, repeats=args.repeats, amp=args.amp,
-                                channels_last=args.channels_last, compile=args.compile,
+                                channels_last=args.channels_last, compile=args.compile, input=args.input,
+                                weights=args.weights, config=args.config,
                                 save=os.path.join(tmp, f"{model}_{device}_{impl}.pt"))
                     print(f"running {model} on {device} with attention_impl={impl} at {size} ...", file=sys.stderr, flush=True)
                     r = _run_config(spec)
@@ -263,6 +327,7 @@ def main(argv: Optional[List[str]] = None) -> None:
                 for r in group:
                     if ref is not None and "error" not in r:
                         r["speedup_vs_reference"] = ref["median_s"]["total"] / r["median_s"]["total"]
+                        r["cpu_speedup_vs_reference"] = ref["cpu_s"] / r["cpu_s"]
                         peak_key = "cuda_max_allocated_mb" if device == "cuda" else "peak_rss_mb"
                         r["memory_ratio_vs_reference"] = ref[peak_key] / r[peak_key]
                         r["max_abs_diff_vs_reference"] = _max_abs_diff(r["save"], ref["save"])

@@ -189,9 +189,11 @@ def test_channels_last_option_keeps_outputs():
     torch.manual_seed(0)
     model = instantiate(cfg.model).eval()
     inputs = [{"image": torch.randint(0, 256, (3, 32, 32), dtype=torch.uint8), "xyz": torch.rand(3, 32, 32)}]
+    assert model.channels_last is None  # the default: NHWC at inference only
     with torch.no_grad():
+        model.channels_last = False
         plain = model.raw_outputs(inputs)
-        model.channels_last = True
+        model.channels_last = None
         nhwc = model.raw_outputs(inputs)
     torch.testing.assert_close(nhwc["pred_logits"], plain["pred_logits"], rtol=0, atol=1e-4)
     torch.testing.assert_close(nhwc["pred_masks"], plain["pred_masks"], rtol=0, atol=1e-4)

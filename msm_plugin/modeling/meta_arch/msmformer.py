@@ -53,6 +53,8 @@ class MSMFormer(nn.Module):
         num_queries: the decoder's query count (checked against its output).
         channels_last: feed the backbone channels_last (NHWC) tensors: faster convolutions
             (oneDNN on CPU, tensor cores on CUDA); outputs equal up to float rounding.
+            None (default): at inference only (eval mode), where it was measured faster;
+            training keeps NCHW (faster for the small CPU training batches).
         freeze_backbone: train the decoder only (after UCN pre-training): the backbone's
             parameters do not require grad (so autograd records nothing there), and its
             BatchNorm stays in eval mode (the pre-trained running statistics are kept).
@@ -73,7 +75,7 @@ class MSMFormer(nn.Module):
         overlap_threshold: float = 0.0,
         topk: int = 20,
         num_queries: int = 100,
-        channels_last: bool = False,
+        channels_last: Optional[bool] = None,
         freeze_backbone: bool = False,
     ):
         super().__init__()
@@ -176,7 +178,8 @@ class MSMFormer(nn.Module):
         return self._decode(images, xyz)
 
     def _decode(self, images: torch.Tensor, xyz: Optional[torch.Tensor]) -> Dict[str, object]:
-        if self.channels_last:
+        channels_last = (not self.training) if self.channels_last is None else self.channels_last
+        if channels_last:
             images = images.contiguous(memory_format=torch.channels_last)
             xyz = None if xyz is None else xyz.contiguous(memory_format=torch.channels_last)
         # a frozen backbone records no graph: none of its parameters requires grad
