@@ -56,6 +56,8 @@ class MSMFormer(nn.Module):
             ``num_queries`` (the model's query count is the decoder's; see ``num_queries``).
         channels_last: feed the backbone channels_last (NHWC) tensors: faster convolutions
             (oneDNN on CPU, tensor cores on CUDA); outputs equal up to float rounding.
+            None (default): at inference only (eval mode), where it was measured faster;
+            training keeps NCHW (faster for the small CPU training batches).
         freeze_backbone: train the decoder only (after UCN pre-training): the backbone's
             parameters do not require grad (so autograd records nothing there), and its
             BatchNorm stays in eval mode (the pre-trained running statistics are kept).
@@ -76,7 +78,7 @@ class MSMFormer(nn.Module):
         overlap_threshold: float = 0.0,
         topk: int = 20,
         num_queries: Optional[int] = None,
-        channels_last: bool = False,
+        channels_last: Optional[bool] = None,
         freeze_backbone: bool = False,
     ):
         super().__init__()
@@ -148,7 +150,8 @@ class MSMFormer(nn.Module):
         return self._decode(images, xyz)
 
     def _decode(self, images: torch.Tensor, xyz: Optional[torch.Tensor]) -> Dict[str, object]:
-        if self.channels_last:
+        channels_last = (not self.training) if self.channels_last is None else self.channels_last
+        if channels_last:
             images = images.contiguous(memory_format=torch.channels_last)
             xyz = None if xyz is None else xyz.contiguous(memory_format=torch.channels_last)
         # a frozen backbone records no graph: none of its parameters requires grad
