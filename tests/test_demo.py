@@ -179,7 +179,7 @@ def test_the_shipped_model_runs_without_a_config(synthetic_pair, tmp_path):
     assert rc == 0
     _check_outputs(tmp_path, "000001", (60, 80))
     cfg = LazyConfig.load(demo.DEFAULT_CONFIG)
-    assert list(cfg.demo.input_size) == [96, 128]
+    assert list(cfg.demo.input_size) == [240, 320] and cfg.demo.table_refine is not None
 
 
 def test_missing_inputs_are_reported_before_the_model_is_built(tmp_path, capsys):

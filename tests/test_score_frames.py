@@ -151,7 +151,7 @@ def test_cli_with_the_default_model_at_a_tiny_size(folder, tmp_path):
     assert report["settings"]["model"]["input_size"] == [32, 32]
     for frame in report["frames"]:
         if frame["labelled"]:
-            assert set(frame["scores"]) == {"baseline", "model", "model+table"}
+            assert set(frame["scores"]) == {"baseline", "model", "model+refine", "model+table"}
             # filtering only removes masks
             assert frame["scores"]["model+table"]["n_pred"] <= frame["scores"]["model"]["n_pred"]
 

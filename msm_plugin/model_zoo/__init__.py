@@ -1,6 +1,11 @@
-"""Shipped models: a small MSMFormer RGB-D trained on the synthetic tabletop scenes of the
-main job (configs/synthetic/msmformer_rgbd.py), so that ``msm-segment`` runs before any
-training. Its config (model and demo input size only) is stored beside it as YAML."""
+"""Shipped models, so that ``msm-segment`` runs before any training; each config (the model and
+the ``demo`` entry: input size, test-time refinement) is stored beside it as YAML.
+
+- ``real_msmformer_rgbd``: msm-segment's default, for real camera frames: a small MSMFormer
+  RGB-D at 240 x 320 fine-tuned on the physics scenes (configs/synthetic/msmformer_rgbd_real.py),
+  its masks refined with the table plane;
+- ``synthetic_msmformer_rgbd``: the main job's model (configs/synthetic/msmformer_rgbd.py,
+  96 x 128 ray-cast scenes), which the real-frames model starts from."""
 from __future__ import annotations
 
 import os
@@ -10,9 +15,8 @@ import torch
 __all__ = ["MODEL_ZOO_DIR", "DEFAULT_CONFIG", "DEFAULT_WEIGHTS", "MAIN_JOB_CONFIG", "MAIN_JOB_WEIGHTS", "export_model"]
 
 MODEL_ZOO_DIR = os.path.dirname(os.path.abspath(__file__))
-DEFAULT_CONFIG = os.path.join(MODEL_ZOO_DIR, "synthetic_msmformer_rgbd.yaml")
-DEFAULT_WEIGHTS = os.path.join(MODEL_ZOO_DIR, "synthetic_msmformer_rgbd.pth")
-# The main job's model (configs/synthetic/msmformer_rgbd.py): the real-frames model starts from it.
+DEFAULT_CONFIG = os.path.join(MODEL_ZOO_DIR, "real_msmformer_rgbd.yaml")
+DEFAULT_WEIGHTS = os.path.join(MODEL_ZOO_DIR, "real_msmformer_rgbd.pth")
 MAIN_JOB_CONFIG = os.path.join(MODEL_ZOO_DIR, "synthetic_msmformer_rgbd.yaml")
 MAIN_JOB_WEIGHTS = os.path.join(MODEL_ZOO_DIR, "synthetic_msmformer_rgbd.pth")
 

@@ -7,7 +7,7 @@
 
 Depth images are uint16 millimetres (PNG) or floating-point metres (float32 TIFF; EXR where
 OpenCV reads it); .pcd points are metres. Without --config-file/--weights the shipped
-synthetic model (msm_plugin/model_zoo) is used.
+model for real frames (msm_plugin/model_zoo: 240 x 320, masks refined with the table plane) is used.
 Per frame it writes <stem>-label.png (uint16 ids, 0 background), <stem>-overlay.png,
 <stem>-confidence.png (heat map) and <stem>-instances.json (score, bbox [x, y, w, h], area,
 COCO RLE with ascii counts, for every id of the label map). Errors are one line (exit 2);
@@ -283,7 +283,7 @@ def write_outputs(output_dir: str, frame: Frame, result: dict) -> dict:
 def argument_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="msm-segment", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
-    p.add_argument("--config-file", help="model config (.py or .yaml); default: the shipped synthetic model")
+    p.add_argument("--config-file", help="model config (.py or .yaml); default: the shipped model for real frames")
     p.add_argument("--weights", help="checkpoint (.pth)")
     src = p.add_argument_group("input (one of)")
     src.add_argument("--color", help="colour PNG (with --depth)")
