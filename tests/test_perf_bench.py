@@ -21,20 +21,32 @@ def test_bench_compares_impls_in_subprocesses(tmp_path, capsys):
     _bench().main(["--models", "zoom_in", "--crop", "64", "--warmup", "0", "--repeats", "1", "--threads", "1",
                    "--devices", "cpu", "--json", str(out)])
     results = json.loads(out.read_text())["results"]
-    assert [r["impl"] for r in results] == ["sdpa", "reference"]
+    assert [r["impl"] for r in results] == ["sparse", "reference"]
     for r in results:
         assert "error" not in r, r.get("error")
         assert r["peak_rss_mb"] > 0 and r["median_s"]["total"] > 0
         assert set(r["median_s"]) >= {"backbone", "pixel_decoder", "transformer_decoder", "postprocess"}
     diff = results[0]["max_abs_diff_vs_reference"]
     assert diff["pred_logits"] < 1e-3 and diff["pred_masks"] < 1e-3
-    assert "speedup" in capsys.readouterr().out
+    assert 0 < results[0]["scored_fraction"] <= 1 and results[1]["scored_fraction"] is None
+    assert results[0]["cpu_speedup_vs_reference"] > 0
+    printed = capsys.readouterr().out
+    assert "speedup" in printed and "authors' implementation" in printed
+
+
+def test_bench_runs_the_shipped_model(tmp_path):
+    out = tmp_path / "zoo.json"
+    _bench().main(["--models", "first_stage", "--weights", "zoo", "--size", "64x96", "--impls", "sparse",
+                   "--warmup", "0", "--repeats", "1", "--threads", "1", "--devices", "cpu", "--json", str(out)])
+    (r,) = json.loads(out.read_text())["results"]
+    assert "error" not in r, r.get("error")
+    assert r["weights"].endswith(".pth") and 0 < r["scored_fraction"] <= 1
 
 
 def test_bench_inference_options_run_on_cpu(tmp_path):
     # the CUDA options (autocast, channels_last) share the code path; bf16 autocast runs on CPU
     torch.set_num_threads(1)
-    spec = dict(model="zoom_in", device="cpu", impl="sdpa", size=[32, 32], threads=1, warmup=0, repeats=1,
+    spec = dict(model="zoom_in", device="cpu", impl="sparse", size=[32, 32], threads=1, warmup=0, repeats=1,
                 amp="bf16", channels_last=True, compile=False, save=str(tmp_path / "o.pt"))
     r = _bench().run_child(spec)
     saved = torch.load(str(tmp_path / "o.pt"))

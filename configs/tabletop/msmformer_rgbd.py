@@ -30,8 +30,9 @@ model = L(MSMFormer)(
         num_layers=6,
         mask_dim=256,
         num_feature_levels=1,
-        # hypersphere attention: "sdpa" (fused, default), "chunked" (online softmax) or "reference"
-        attention_impl="sdpa",
+        # hypersphere attention: "sparse" (skips hidden keys, default), "sdpa" (fused),
+        # "chunked" (online softmax) or "reference"
+        attention_impl="sparse",
     ),
     criterion=L(SetCriterion)(
         num_classes=2,

@@ -6,7 +6,7 @@ model:
     in_channels: 32, mask_dim: 64, memory_stride: 2}
   transformer_decoder: {_target_: msm_plugin.registry.build_transformer_decoder, name: MSDecoder, in_channels: 32,
     num_classes: 2, hidden_dim: 64, num_queries: 20, nheads: 4, dim_feedforward: 128, num_layers: 3, mask_dim: 64,
-    num_feature_levels: 1, attention_impl: sdpa}
+    num_feature_levels: 1, attention_impl: sparse}
   criterion:
     _target_: msm_plugin.modeling.criterion.SetCriterion
     num_classes: 2

@@ -311,7 +311,11 @@ def sparse_cross_attention(
             if free.numel():
                 valid = to_tiles(lg.new_zeros((1, h, w)), tile, float("-inf"))
                 logit_tiles[free] = valid
-            groups = plan_groups(logit_tiles.amax(-1) >= 0, tkeys)
+            # per (query, tile): sees some key / sees every key (NaN counts as seen, as
+            # ``logit < 0`` is the hidden rule)
+            seen = ~(logit_tiles.amax(-1) < 0)
+            full = ~(logit_tiles.amin(-1) < 0)
+            groups = plan_groups(seen, tkeys)
         with _single_threaded_kernels() as workers:
             workers = max(1, min(workers, len(groups)))
             acc_f = qs.new_zeros((workers, heads, nq, c_in + 1))  # weighted features + sums
@@ -331,16 +335,16 @@ def sparse_cross_attention(
                 torch.div(keys, norm, out=unit[:, :d])
                 unit[:, d] = 1.0
                 del keys, norm
-                rows = None
-                if logit_tiles is None:
-                    q_g, keep = qs_ext[i], None
-                else:
-                    keep = logit_tiles[:, tid].view(nq, keys_n) >= 0
+                rows, keep = None, None
+                q_g = qs_ext[i]
+                if logit_tiles is not None:
                     if n < nq:
-                        rows = keep.any(-1).nonzero()[:, 0]
-                        keep = keep.index_select(0, rows)
-                    q_g = qs_ext[i] if rows is None else qs_ext[i].index_select(1, rows)
-                    keep = keep.to(qs.dtype)
+                        rows = seen[:, tid].any(-1).nonzero()[:, 0]
+                        q_g = q_g.index_select(1, rows)
+                    # no mask needed where each query of the group sees every key of it
+                    if not (full[:, tid] if rows is None else full.index_select(0, rows)[:, tid]).all():
+                        lg_g = logit_tiles[:, tid] if rows is None else logit_tiles.index_select(0, rows)[:, tid]
+                        keep = (~(lg_g.view(n, keys_n) < 0)).to(qs.dtype)
                 wts = torch.bmm(q_g, unit).exp_()  # (heads, n, keys)
                 if keep is not None:
                     wts.mul_(keep)  # exactly 0 where hidden
