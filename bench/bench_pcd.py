@@ -94,7 +94,8 @@ def main(argv=None):
         if "error" in r:
             print(f"{r['backend']:<12} {r['error']}")
             continue
-        print(f"{r['backend']:<12} {r['ms_per_cloud']:>9.1f} {r['cpu_ms_per_cloud']:>8.1f} {r['reads']:>6} {str(r['equal']):>6}")
+        print(f"{r['backend']:<12} {r['ms_per_cloud']:>9.1f} {r['cpu_ms_per_cloud']:>8.1f} {r['reads']:>6} "
+              f"{str(r['equal']):>6}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"cloud": info, "size": [h, w], "results": results}, f, indent=2)

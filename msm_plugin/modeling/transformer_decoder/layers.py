@@ -147,9 +147,9 @@ class CrossAttentionLayer(nn.Module):
         pos_y, pos_x = memory.position_tables()
         pos_y_term, pos_x_term = position_terms(pos_y, pos_x, attn.in_proj_weight, feats.dtype)
         return sparse_cross_attention(
-            qs=F.normalize(q, p=2.0, dim=-1) * attn.kappa, tiles=memory.tiles(tile), size=(h, w), mask_logits=mask_logits,
-            kappa=attn.kappa, w_k=w_k, pos_y_term=pos_y_term + bias_k, pos_x_term=pos_x_term, w_v=w_v,
-            bias_v=bias_v, tile=tile,
+            qs=F.normalize(q, p=2.0, dim=-1) * attn.kappa, tiles=memory.tiles(tile), size=(h, w),
+            mask_logits=mask_logits, kappa=attn.kappa, w_k=w_k, pos_y_term=pos_y_term + bias_k,
+            pos_x_term=pos_x_term, w_v=w_v, bias_v=bias_v, tile=tile,
         )
 
 
