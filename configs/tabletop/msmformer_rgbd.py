@@ -37,8 +37,9 @@ model = L(MSMFormer)(
         num_layers=6,
         mask_dim="${..pixel_decoder.mask_dim}",
         num_feature_levels=1,
-        # hypersphere attention: "sdpa" (fused, default), "chunked" (online softmax) or "reference"
-        attention_impl="sdpa",
+        # hypersphere attention: "sparse" (skips hidden keys, default), "sdpa" (fused),
+        # "chunked" (online softmax) or "reference"
+        attention_impl="sparse",
     ),
     criterion=L(SetCriterion)(
         num_classes="${..transformer_decoder.num_classes}",
