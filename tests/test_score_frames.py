@@ -66,7 +66,7 @@ def test_scores_of_hand_made_predictions(sf, folder, tmp_path, monkeypatch):
     monkeypatch.setattr(sf, "segment_frame", lambda model, frame, device, input_size: {
         "label_map": predictions[frame.name], "scores": {i: 0.9 for i in range(1, 20)}})
     out = tmp_path / "out"
-    assert sf.main(["--input-dir", str(folder), "--output", str(out), "--table-filter"]) == 0
+    assert sf.main(["--input-dir", str(folder), "--output", str(out), "--table-filter", "--no-table-refine"]) == 0
     report = json.loads((out / "scores.json").read_text())
     assert report["methods"] == ["baseline", "model", "model+table"]
     assert report["unlabelled"] == ["000002"]
