@@ -11,6 +11,7 @@ import torch
 from msm_plugin.checkpoint import Checkpointer
 from msm_plugin.config import LazyConfig, instantiate
 from shared_data import FRAMES, PARITY, ROOT, fakeweights, load_file_module
+from tolerance import assert_close_scaled
 
 CONFIG = ROOT / "configs" / "tabletop" / "msmformer_rgbd.py"
 
@@ -51,11 +52,12 @@ def test_converted_file_reproduces_the_authors_outputs(files, reference):
     with torch.no_grad():
         raw = _loaded(ours).raw_outputs(inputs)
     ref = reference
-    torch.testing.assert_close(raw["pred_logits"][0], ref["pred_logits"], rtol=0, atol=1e-4)
+    # a whole float32 network on another CPU: ~1e-5 of the largest magnitude
+    assert_close_scaled(raw["pred_logits"][0], ref["pred_logits"], 1e-4)
     aux = torch.stack([a["pred_logits"][0] for a in raw["aux_outputs"]])
-    torch.testing.assert_close(aux, ref["aux_logits"], rtol=0, atol=1e-4)
+    assert_close_scaled(aux, ref["aux_logits"], 1e-4)
     assert tuple(raw["pred_masks"].shape) == tuple(ref["pred_masks_shape"])
-    torch.testing.assert_close(raw["pred_masks"][0, :, ::8, ::8], ref["pred_masks_s8"], rtol=0, atol=1e-4)
+    assert_close_scaled(raw["pred_masks"][0, :, ::8, ::8], ref["pred_masks_s8"], 1e-4)
 
 
 def test_published_file_loaded_directly_gives_the_same_model(files):

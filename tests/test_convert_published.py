@@ -8,6 +8,7 @@ import torch
 from msm_plugin.checkpoint import convert_checkpoint, detect_layout
 from msm_plugin.config import LazyConfig, instantiate
 from shared_data import FRAMES, PARITY, ROOT, fakeweights
+from tolerance import assert_close_scaled
 
 
 # config -> (key file, tensors, parameters, decoder layers, input size of the forward pass)
@@ -82,7 +83,7 @@ def test_rgb_model_uses_the_loaders_normalisation(converted):
     mean = torch.tensor([123.675, 116.28, 103.53]).view(3, 1, 1)
     std = torch.tensor([58.395, 57.12, 57.375]).view(3, 1, 1)
     assert xyz is None
-    torch.testing.assert_close(images[0], (image.float() - mean) / std)
+    assert_close_scaled(images[0], (image.float() - mean) / std, 1e-5)
 
 
 @pytest.fixture(scope="module")

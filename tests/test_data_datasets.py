@@ -15,6 +15,7 @@ from msm_plugin.data import (DataFileError, DatasetCatalog, MetadataCatalog, RGB
 from msm_plugin.data.io import read_palette_png, write_palette_png
 from msm_plugin.data.synthetic import Intrinsics, generate_dataset
 from msm_plugin.data.transforms import depth_to_xyz
+from tolerance import assert_close_scaled
 
 REPO = Path(__file__).resolve().parents[1]
 H, W = 60, 80
@@ -101,7 +102,7 @@ def test_xyz_from_depth_matches_pcd(roots, fmt):
         valid = depth > 0
         assert valid.mean() > 0.3
         np.testing.assert_array_equal(np.isnan(pcd.xyz[..., 2]), ~valid)
-        assert np.abs(from_depth[valid] - pcd.xyz[valid]).max() < 1e-3
+        assert_close_scaled(from_depth[valid], pcd.xyz[valid], 1e-5)
         np.testing.assert_array_equal(pcd.rgb, cv2.imread(d["file_name"])[..., ::-1])
 
 

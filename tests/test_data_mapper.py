@@ -10,6 +10,7 @@ from msm_plugin.data.synthetic import generate_dataset
 from msm_plugin.data.datasets import load_tabletop
 from msm_plugin.data.transforms import (chromatic_jitter, depth_to_xyz, ellipse_dropout,
                                         gamma_depth_noise, gaussian_process_noise, square_box_around, zoom_in_crop)
+from tolerance import assert_close_scaled
 
 H, W = 48, 64
 
@@ -54,8 +55,9 @@ def test_depth_augmentations_keep_geometry():
     rng = np.random.default_rng(0)
     g = gamma_depth_noise(xyz, rng)
     ratio = g[..., 2] / xyz[..., 2]
-    assert np.allclose(ratio, ratio.flat[0]) and abs(ratio.flat[0] - 1) < 0.2
-    np.testing.assert_allclose(g[..., :2], xyz[..., :2] * ratio[..., None], rtol=1e-5)
+    assert_close_scaled(ratio, np.full_like(ratio, ratio.flat[0]), 1e-5)
+    assert abs(ratio.flat[0] - 1) < 0.2
+    assert_close_scaled(g[..., :2], xyz[..., :2] * ratio[..., None], 1e-5)
     d = ellipse_dropout(xyz, rng, mean_ellipses=5)
     kept = d[..., 2] > 0
     np.testing.assert_array_equal(d[kept], xyz[kept])  # only zeroed, never moved
@@ -72,8 +74,8 @@ def test_zoom_in_crop_keeps_masks_aligned():
     assert img.shape == (40, 40, 3) and xz.shape == (40, 40, 3) and lab.shape == (40, 40)
     inside = _interior(lab)
     assert inside.sum() > 100
-    np.testing.assert_allclose(img[inside], palette[lab[inside]], atol=1)
-    np.testing.assert_allclose(xz[inside][:, 2], 0.8 - 0.05 * lab[inside], atol=1e-5)
+    assert_close_scaled(img[inside], palette[lab[inside]], 1 / 255, floor=255)  # one grey level (uint8 rounding)
+    assert_close_scaled(xz[inside][:, 2], 0.8 - 0.05 * lab[inside], 1e-5)
 
 
 def test_square_box_padding():

@@ -6,6 +6,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from msm_plugin.data.pcd import PCDError, lzf_compress, lzf_decompress, read_pcd, read_pcd_header, write_pcd
+from tolerance import assert_close_scaled
 
 
 def _naive_lzf(data: bytes) -> bytes:
@@ -96,7 +97,7 @@ def test_pcd_reads_pcl_style_ascii_with_integer_rgb_and_padding_fields(tmp_path)
             "0.1 0.2 0.3 16711680 0\nnan nan nan 255 0\n")
     (tmp_path / "p.pcd").write_text(text)
     pc = read_pcd(str(tmp_path / "p.pcd"))
-    np.testing.assert_allclose(pc.xyz[0, 0], [0.1, 0.2, 0.3], rtol=1e-6)
+    assert_close_scaled(pc.xyz[0, 0], [0.1, 0.2, 0.3], 1e-6)  # float32 of the text values
     assert np.isnan(pc.xyz[0, 1]).all()
     assert pc.rgb[0, 0].tolist() == [255, 0, 0] and pc.rgb[0, 1].tolist() == [0, 0, 255]
 

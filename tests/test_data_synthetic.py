@@ -59,7 +59,9 @@ def test_render_depth_labels_and_occlusion():
     assert np.all(view.depth[obj][behind > 0] < behind[behind > 0] + 1e-4)
     assert set(np.unique(table_only.label)) <= {0, 1, 2}
     assert view.depth_mm.dtype == np.uint16
-    np.testing.assert_allclose(view.depth_mm / 1000.0, view.depth, atol=5e-4 + 1e-6)
+    # millimetre rounding (an absolute 0.5 mm) plus float32 rounding of the depth's magnitude
+    np.testing.assert_allclose(view.depth_mm / 1000.0, view.depth, rtol=0,
+                               atol=5e-4 + 1e-6 * max(1.0, float(view.depth.max())))
 
 
 def test_render_table_plane_depth_is_exact():
@@ -67,7 +69,7 @@ def test_render_table_plane_depth_is_exact():
     scene = sample_scene(np.random.default_rng(1), num_objects=1)
     pose = look_at(np.array([0.0, 0.0, 0.8]), np.array([0.0, 1e-3, 0.0]))  # straight down, 0.8 m
     v = render_view(scene, intr, pose, objects=[], show_background=False)
-    assert v.label[24, 32] == 2 and v.depth[24, 32] == pytest.approx(0.8, abs=1e-5)
+    assert v.label[24, 32] == 2 and v.depth[24, 32] == pytest.approx(0.8, rel=1e-5)
 
 
 def test_depth_degradation_adds_holes_and_noise():

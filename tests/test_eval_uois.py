@@ -18,6 +18,7 @@ from msm_plugin.evaluation.uois import (
     match_objects,
     uois_metrics,
 )
+from tolerance import assert_close_scaled
 
 _BENCH = Path(__file__).resolve().parents[1] / "bench"
 
@@ -243,7 +244,7 @@ def test_relabelling_does_not_change_the_scores(maps, rnd):
     a, b = match_objects(pred, gt), match_objects(relabelled, gt)
     total_a = a.f_measure[a.gt_index, a.pred_index].sum()
     total_b = b.f_measure[b.gt_index, b.pred_index].sum()
-    assert abs(total_a - total_b) <= 1e-12  # both matchings are optimal
+    assert_close_scaled(total_a, total_b, 1e-12)  # both matchings are optimal
     pairs_a = {(int(a.gt_ids[i]), lut[int(a.pred_ids[j])]) for i, j in zip(a.gt_index, a.pred_index)}
     pairs_b = {(int(b.gt_ids[i]), int(b.pred_ids[j])) for i, j in zip(b.gt_index, b.pred_index)}
     ma, mb = uois_metrics(pred, gt), uois_metrics(relabelled, gt)

@@ -9,6 +9,7 @@ from msm_plugin.modeling.layers import FrozenBatchNorm2d
 from msm_plugin.modeling.shape_spec import ShapeSpec
 from msm_plugin.registry import BACKBONE_REGISTRY, build_backbone
 from shared_data import fake_state_dict, published_shapes
+from tolerance import assert_close_scaled, scaled_error
 
 torch.set_num_threads(2)
 
@@ -39,9 +40,9 @@ def test_resnet34_8s_any_size_full_resolution(hw):
     # output stride 8 (conv1, maxpool and layer2 subsample, each rounding up)
     assert trunk.shape[-2:] == tuple(-(-s // 8) for s in hw)
     # align_corners=True: the corner pixels are exactly the trunk's corner values
-    torch.testing.assert_close(out[..., 0, 0], trunk[..., 0, 0])
-    torch.testing.assert_close(out[..., -1, -1], trunk[..., -1, -1])
-    torch.testing.assert_close(out, F.interpolate(trunk, size=hw, mode="bilinear", align_corners=True))
+    assert_close_scaled(out[..., 0, 0], trunk[..., 0, 0], 1e-5)
+    assert_close_scaled(out[..., -1, -1], trunk[..., -1, -1], 1e-5)
+    assert_close_scaled(out, F.interpolate(trunk, size=hw, mode="bilinear", align_corners=True), 1e-5)
 
 
 def test_resnet34_8s_dilation_layout():
@@ -82,7 +83,7 @@ def test_fusion_modes_unit_norm(fusion, channels):
     assert net.output_shape() == {"res_embed": ShapeSpec(channels, 1)}
     out = net(torch.randn(2, 3, 37, 45), torch.randn(2, 3, 37, 45))["res_embed"]
     assert out.shape == (2, channels, 37, 45)
-    torch.testing.assert_close(out.norm(dim=1), torch.ones(2, 37, 45))
+    assert_close_scaled(out.norm(dim=1), torch.ones(2, 37, 45), 1e-5)
     has_depth_net = hasattr(net, "fcn_depth")
     assert has_depth_net == (fusion in ("add", "cat"))
     assert net.fcn.resnet34_8s.conv1.in_channels == (6 if fusion == "early" else 3)
@@ -95,10 +96,10 @@ def test_add_fusion_sums_unnormalised_branches():
     image, xyz = torch.randn(1, 3, 24, 32), torch.randn(1, 3, 24, 32)
     with torch.no_grad():
         expected = F.normalize(net.fcn(image) + net.fcn_depth(xyz), dim=1)
-        torch.testing.assert_close(net(image, xyz)["res_embed"], expected)
+        assert_close_scaled(net(image, xyz)["res_embed"], expected, 1e-5)
         # and that differs from normalising each branch first
         per_branch = F.normalize(F.normalize(net.fcn(image), dim=1) + F.normalize(net.fcn_depth(xyz), dim=1), dim=1)
-        assert not torch.allclose(per_branch, expected, atol=1e-3)
+        assert scaled_error(per_branch, expected) > 1e-2
 
 
 def test_depth_mode_reads_xyz_only():
@@ -107,7 +108,7 @@ def test_depth_mode_reads_xyz_only():
     with torch.no_grad():
         a = net(torch.randn(1, 3, 16, 16), xyz)["res_embed"]
         b = net(torch.zeros(1, 3, 16, 16), xyz)["res_embed"]
-    torch.testing.assert_close(a, b)
+    assert_close_scaled(a, b, 1e-5)
 
 
 def test_fusion_bad_input():
@@ -206,15 +207,15 @@ def test_frozen_bn_formula_and_state():
     x = torch.randn(2, 4, 3, 5)
     v = lambda t: t.view(1, -1, 1, 1)
     expected = (x - v(bn.running_mean)) / torch.sqrt(v(bn.running_var) + 1e-5) * v(bn.weight) + v(bn.bias)
-    torch.testing.assert_close(bn(x), expected)
+    assert_close_scaled(bn(x), expected, 1e-5)
     ref = torch.nn.BatchNorm2d(4).eval()
     ref.load_state_dict({**bn.state_dict(), "num_batches_tracked": torch.tensor(0)})
-    torch.testing.assert_close(bn(x), ref(x))
+    assert_close_scaled(bn(x), ref(x), 1e-5)
     assert list(bn.parameters()) == []
     assert sorted(bn.state_dict()) == ["bias", "running_mean", "running_var", "weight"]
     # a state dict carrying num_batches_tracked (ordinary BN) still loads strictly
     bn.load_state_dict(ref.state_dict(), strict=True)
-    torch.testing.assert_close(FrozenBatchNorm2d(3)(x[:, :3]), x[:, :3])  # fresh = identity
+    assert_close_scaled(FrozenBatchNorm2d(3)(x[:, :3]), x[:, :3], 1e-5)  # fresh = identity
 
 
 # ------------------------------------------------------------------ output stride 4 (CPU option)
@@ -229,7 +230,7 @@ def test_output_stride_4_keeps_the_keys_and_doubles_the_grid():
     net = UCNRGBDBackbone(fusion="add", embedding_dim=8, width=4, output_stride=4)
     out = net(torch.randn(1, 3, 40, 56), torch.randn(1, 3, 40, 56))["res_embed"]
     assert tuple(out.shape) == (1, 8, 40, 56)
-    assert torch.allclose(out.norm(dim=1), torch.ones(1, 40, 56), atol=1e-5)
+    assert_close_scaled(out.norm(dim=1), torch.ones(1, 40, 56), 1e-5)
 
 
 def test_bad_output_stride_is_refused():

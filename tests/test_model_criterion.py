@@ -9,6 +9,7 @@ from msm_plugin.modeling.point_sampling import (
     get_uncertain_point_coords_with_randomness,
     point_sample,
 )
+from tolerance import assert_close_scaled
 
 torch.set_num_threads(1)
 
@@ -17,7 +18,7 @@ def test_point_sample_reads_pixel_centres():
     x = torch.arange(12.0).view(1, 1, 3, 4)
     # centre of pixel (row 1, col 2) is ((2 + 0.5) / 4, (1 + 0.5) / 3)
     coords = torch.tensor([[[2.5 / 4, 1.5 / 3], [0.5 / 4, 0.5 / 3]]])
-    torch.testing.assert_close(point_sample(x, coords), torch.tensor([[[6.0, 0.0]]]))
+    assert_close_scaled(point_sample(x, coords), torch.tensor([[[6.0, 0.0]]]), 1e-5)
 
 
 def test_importance_sampling_prefers_uncertain_points():
@@ -110,7 +111,7 @@ def test_class_loss_is_weighted_cross_entropy_with_no_object_weight():
     losses = crit(out, [empty, empty])
     # every query targets "no object" (class 2): weighted mean = plain mean; times weight 2
     expected = torch.nn.functional.cross_entropy(logits.detach().reshape(-1, 3), torch.full((8,), 2))
-    torch.testing.assert_close(losses["loss_ce"].detach(), 2.0 * expected)
+    assert_close_scaled(losses["loss_ce"], 2.0 * expected, 1e-5)
 
 
 def test_mask_losses_on_known_points():

@@ -13,6 +13,7 @@ from msm_plugin.modeling.transformer_decoder import (
     hypersphere_attention,
 )
 from msm_plugin.registry import build_transformer_decoder
+from tolerance import assert_close_scaled, scaled_error
 
 torch.set_num_threads(1)
 
@@ -37,14 +38,14 @@ def test_hypersphere_attention_matches_formula_on_hand_made_vectors():
     expected = mean / mean.norm()
     out = hypersphere_attention(q, k, v, kappa)
     assert out.shape == (1, 1, 1, 2)
-    torch.testing.assert_close(out[0, 0, 0], expected, rtol=1e-6, atol=1e-6)
+    assert_close_scaled(out[0, 0, 0], expected, 1e-5)
 
 
 def test_hypersphere_attention_output_is_unit_norm_per_head():
     torch.manual_seed(0)
     q, k, v = torch.randn(2, 3, 4, 5), torch.randn(2, 3, 7, 5), torch.randn(2, 3, 7, 5) * 10
     out = hypersphere_attention(q, k, v, 30.0)
-    torch.testing.assert_close(out.norm(dim=-1), torch.ones(2, 3, 4))
+    assert_close_scaled(out.norm(dim=-1), torch.ones(2, 3, 4), 1e-5)
 
 
 def test_kappa_scales_the_logits_and_not_the_norms_of_q_k():
@@ -55,7 +56,7 @@ def test_kappa_scales_the_logits_and_not_the_norms_of_q_k():
     for kappa in (1.0, 5.0, 30.0):
         out = hypersphere_attention(q * 7.0, k * 0.1, v, kappa)  # scales of q, k do not matter
         expected = F.normalize(torch.softmax(kappa * cos, dim=-1), dim=-1)
-        torch.testing.assert_close(out, expected)
+        assert_close_scaled(out, expected, 1e-5)  # kappa 30 logits: 30 x float32 rounding
 
 
 def test_masked_entries_get_zero_weight():
@@ -66,7 +67,7 @@ def test_masked_entries_get_zero_weight():
     out = hypersphere_attention(q, k, v, 30.0, attn_mask=mask)
     assert torch.all(out[0, 0][mask[0, 0]] == 0)
     assert torch.all(out[0, 0][~mask[0, 0]] > 0)
-    torch.testing.assert_close(out[0, 0, 1], torch.tensor([0.0, 0.0, 0.0, 1.0]))
+    assert_close_scaled(out[0, 0, 1], torch.tensor([0.0, 0.0, 0.0, 1.0]), 1e-5)
 
 
 def test_attention_rejects_bad_arguments():
@@ -98,7 +99,7 @@ def test_mean_shift_attention_module_has_multihead_attention_parameters():
         w = torch.softmax(30.0 * F.normalize(qh, dim=-1) @ F.normalize(kh, dim=-1).transpose(1, 2), dim=-1)
         heads.append(F.normalize(w @ vh, dim=-1))
     expected = msa.out_proj(torch.cat(heads, dim=-1))
-    torch.testing.assert_close(msa(q, kv, kv), expected, rtol=1e-5, atol=1e-5)
+    assert_close_scaled(msa(q, kv, kv), expected, 1e-5)
 
 
 # ------------------------------------------------------------------ decoders
@@ -128,10 +129,10 @@ def test_ms_decoder_queries_are_unit_vectors_after_each_layer():
     seen = _queries_seen_by_heads(dec, [torch.randn(1, 8, 5, 5)], torch.randn(1, 12, 5, 5))
     assert len(seen) == 4
     for q in seen[1:]:
-        torch.testing.assert_close(q.norm(dim=-1), torch.ones(1, 5))
+        assert_close_scaled(q.norm(dim=-1), torch.ones(1, 5), 1e-5)
     masked = _decoder(MaskedDecoder)
     seen = _queries_seen_by_heads(masked, [torch.randn(1, 8, 5, 5)], torch.randn(1, 12, 5, 5))
-    assert not torch.allclose(seen[-1].norm(dim=-1), torch.ones(1, 5))
+    assert scaled_error(seen[-1].norm(dim=-1), torch.ones(1, 5)) > 1e-2
 
 
 def test_ms_decoder_uses_hypersphere_attention_and_masked_decoder_does_not():
@@ -159,7 +160,7 @@ def test_fully_masked_rows_are_unmasked(cls):
     free = _all_masked(_decoder(cls, use_attention_mask=False))
     out, ref = masked(x, mf), free(x, mf)
     assert torch.isfinite(out["pred_logits"]).all()
-    torch.testing.assert_close(out["pred_logits"], ref["pred_logits"])
+    assert_close_scaled(out["pred_logits"], ref["pred_logits"], 1e-5)
 
 
 def test_attention_mask_comes_from_the_previous_prediction():

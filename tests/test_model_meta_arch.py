@@ -6,6 +6,7 @@ from msm_plugin.modeling import HungarianMatcher, MSMFormer, SetCriterion
 from msm_plugin.modeling.backbone import UCNRGBDBackbone
 from msm_plugin.modeling.pixel_decoder import SimplePixelDecoder
 from msm_plugin.registry import build_transformer_decoder
+from tolerance import assert_close_scaled
 
 torch.set_num_threads(2)
 
@@ -170,7 +171,7 @@ def test_nan_and_inf_in_xyz_count_as_missing_depth():
     with torch.no_grad():
         a, b = model.raw_outputs([bad]), model.raw_outputs([zero])
     assert torch.isfinite(a["pred_masks"]).all()
-    torch.testing.assert_close(a["pred_masks"], b["pred_masks"])
+    assert_close_scaled(a["pred_masks"], b["pred_masks"], 1e-5)
 
 
 @pytest.mark.parametrize(

@@ -14,6 +14,7 @@ from msm_plugin.modeling.pixel_decoder import (
 from msm_plugin.modeling.pixel_decoder.msdeform_attn import MSDeformAttnEncoder
 from msm_plugin.registry import PIXEL_DECODER_REGISTRY, build_pixel_decoder
 from shared_data import fake_state_dict, published_shapes
+from tolerance import assert_close_scaled
 
 torch.set_num_threads(2)
 PREFIX = "sem_seg_head.pixel_decoder."
@@ -73,9 +74,9 @@ def test_core_equals_explicit_bilinear_loop():
     weights = torch.rand(n, lq, m, len(shapes), p, dtype=torch.float64)
     ours = multi_scale_deformable_attention(value, torch.tensor(shapes), locations, weights)
     assert ours.shape == (n, lq, m * d)
-    torch.testing.assert_close(ours, _slow_reference(value, shapes, locations, weights))
+    assert_close_scaled(ours, _slow_reference(value, shapes, locations, weights), 1e-12)  # float64
     # spatial shapes as a plain list work too
-    torch.testing.assert_close(multi_scale_deformable_attention(value, shapes, locations, weights), ours)
+    assert torch.equal(multi_scale_deformable_attention(value, shapes, locations, weights), ours)
 
 
 def test_core_at_pixel_centres_reads_the_pixel():
@@ -86,7 +87,7 @@ def test_core_at_pixel_centres_reads_the_pixel():
     loc = torch.stack(((xs.flatten() + 0.5) / w, (ys.flatten() + 0.5) / h), -1).float()
     locations = loc.view(1, h * w, 1, 1, 1, 2)
     out = multi_scale_deformable_attention(value, [(h, w)], locations, torch.ones(1, h * w, 1, 1, 1))
-    torch.testing.assert_close(out, value.reshape(1, h * w, 2))
+    assert_close_scaled(out, value.reshape(1, h * w, 2), 1e-5)
 
 
 def test_core_rejects_mismatched_shapes():
@@ -100,13 +101,12 @@ def test_msdeform_attn_init_and_reference_points():
     attn = MSDeformAttn(d_model=16, n_levels=2, n_heads=4, n_points=2)
     bias = attn.sampling_offsets.bias.view(4, 2, 2, 2)
     # head 0 points along +x at distances 1, 2 (pixels), the same on every level
-    torch.testing.assert_close(bias[0, :, :, 0], torch.tensor([[1.0, 2.0], [1.0, 2.0]]))
-    torch.testing.assert_close(bias[0, :, :, 1], torch.zeros(2, 2), atol=1e-6, rtol=0)
+    assert_close_scaled(bias[0, :, :, :], torch.tensor([[[1.0, 0.0], [2.0, 0.0]]] * 2), 1e-5)
     assert torch.count_nonzero(attn.attention_weights.weight) == 0
     ref = MSDeformAttnEncoder.reference_points([(2, 4), (1, 2)], 3, 2, torch.device("cpu"))
     assert ref.shape == (3, 10, 2, 2)
-    torch.testing.assert_close(ref[0, 0, 0], torch.tensor([0.125, 0.25]))
-    torch.testing.assert_close(ref[0, 8, 1], torch.tensor([0.25, 0.5]))
+    assert_close_scaled(ref[0, 0, 0], torch.tensor([0.125, 0.25]), 1e-5)
+    assert_close_scaled(ref[0, 8, 1], torch.tensor([0.25, 0.5]), 1e-5)
 
 
 # ---------------------------------------------------------------------- deformable decoder
@@ -145,7 +145,7 @@ def test_msdeform_decoder_is_float32_under_autocast_and_batch_independent():
     assert mask_features.dtype == torch.float32 and all(x.dtype == torch.float32 for x in multi_scale)
     with torch.no_grad():
         single, _ = dec({k: v[1:] for k, v in feats.items()})
-    torch.testing.assert_close(mask_features[1:], single, atol=1e-5, rtol=1e-5)
+    assert_close_scaled(mask_features[1:], single, 1e-5)
 
 
 def test_msdeform_decoder_custom_input_shape_and_errors():
@@ -182,9 +182,10 @@ def test_msdeform_decoder_cuda_matches_cpu():
     with torch.no_grad():
         cpu_mask, cpu_ms = dec(feats)
         gpu_mask, gpu_ms = dec.cuda()({k: v.cuda() for k, v in feats.items()})
-    torch.testing.assert_close(gpu_mask.cpu(), cpu_mask, atol=1e-3, rtol=1e-3)
+    # CUDA's TF32 / other kernels: ~1e-4 of the magnitude
+    assert_close_scaled(gpu_mask.cpu(), cpu_mask, 1e-3)
     for a, b in zip(gpu_ms, cpu_ms):
-        torch.testing.assert_close(a.cpu(), b, atol=1e-3, rtol=1e-3)
+        assert_close_scaled(a.cpu(), b, 1e-3)
 
 
 # -------------------------------------------------------------------------- simple decoder
@@ -219,7 +220,7 @@ def test_simple_decoder_memory_stride_pools_the_memory_only():
     assert torch.equal(mem_full, x)
     assert torch.equal(mask_full, mask_pooled) and tuple(mask_pooled.shape) == (2, 16, 24, 33)
     assert tuple(mem_pooled.shape) == (2, 8, 12, 17)  # rounded up
-    assert torch.allclose(mem_pooled[:, :, 3, 5], x[:, :, 6:8, 10:12].mean(dim=(-2, -1)), atol=1e-6)
-    assert torch.allclose(mem_pooled[:, :, 0, 16], x[:, :, 0:2, 32].mean(dim=-1), atol=1e-6)  # edge: no padding
+    assert_close_scaled(mem_pooled[:, :, 3, 5], x[:, :, 6:8, 10:12].mean(dim=(-2, -1)), 1e-5)
+    assert_close_scaled(mem_pooled[:, :, 0, 16], x[:, :, 0:2, 32].mean(dim=-1), 1e-5)  # edge: no padding
     with pytest.raises(ValueError, match="memory_stride must be a positive int, got 0"):
         SimplePixelDecoder(in_channels=8, mask_dim=16, memory_stride=0)

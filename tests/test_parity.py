@@ -6,6 +6,7 @@ import torch
 
 from msm_plugin.config import LazyConfig, instantiate
 from shared_data import FRAMES, PARITY, ROOT, fakeweights, to_our_keys
+from tolerance import assert_close_scaled
 
 
 pytestmark = pytest.mark.skipif(
@@ -33,21 +34,22 @@ def run():
 
 def test_logits_match(run):
     raw, _, ref = run
-    torch.testing.assert_close(raw["pred_logits"][0], ref["pred_logits"], rtol=0, atol=1e-4)
+    # a whole float32 network on another CPU: ~1e-5 of the largest magnitude
+    assert_close_scaled(raw["pred_logits"][0], ref["pred_logits"], 1e-4)
     aux = torch.stack([a["pred_logits"][0] for a in raw["aux_outputs"]])
     assert aux.shape == ref["aux_logits"].shape == (6, 100, 3)
-    torch.testing.assert_close(aux, ref["aux_logits"], rtol=0, atol=1e-4)
+    assert_close_scaled(aux, ref["aux_logits"], 1e-4)
 
 
 def test_final_mask_logits_match(run):
     raw, _, ref = run
     assert tuple(raw["pred_masks"].shape) == tuple(ref["pred_masks_shape"])
-    torch.testing.assert_close(raw["pred_masks"][0, :, ::8, ::8], ref["pred_masks_s8"], rtol=0, atol=1e-4)
+    assert_close_scaled(raw["pred_masks"][0, :, ::8, ::8], ref["pred_masks_s8"], 1e-4)
 
 
 def test_top20_instances_match(run):
     _, post, ref = run
-    torch.testing.assert_close(post["instances"]["scores"], ref["scores"].float(), rtol=0, atol=1e-4)
+    assert_close_scaled(post["instances"]["scores"], ref["scores"].float(), 1e-4)
     ref_masks = np.unpackbits(ref["masks_packed"].numpy(), axis=-1)[..., :320].astype(bool)
     ours = post["instances"]["masks"].numpy()
     assert ours.shape == ref_masks.shape

@@ -5,11 +5,14 @@ import pytest
 import torch
 
 from msm_plugin.modeling.transformer_decoder import ATTENTION_IMPLS, MeanShiftAttention, hypersphere_attention
+from tolerance import assert_close_scaled
 
 # the module (the package re-exports a function of the same name)
 ha = importlib.import_module("msm_plugin.modeling.transformer_decoder.hypersphere_attention")
 
 FAST = [name for name in ATTENTION_IMPLS if name != "reference"]
+# kappa 30 logits amplify the dtype's rounding ~30x
+RTOL = {torch.float32: 1e-5, torch.float64: 1e-12}
 
 
 def _inputs(b=2, heads=4, q=5, k=37, d=8, seed=0, masked=True):
@@ -40,8 +43,8 @@ def test_impl_equals_reference(impl, masked, dtype, monkeypatch):
     ref = hypersphere_attention(q, k, v, 30.0, mask, impl="reference")
     out = hypersphere_attention(q, k, v, 30.0, mask, impl=impl)
     assert out.shape == ref.shape and out.dtype == ref.dtype
-    torch.testing.assert_close(out, ref, rtol=0, atol=1e-5)
-    torch.testing.assert_close(out.norm(dim=-1), torch.ones(out.shape[:-1], dtype=dtype), rtol=0, atol=1e-5)
+    assert_close_scaled(out, ref, RTOL[dtype])
+    assert_close_scaled(out.norm(dim=-1), torch.ones(out.shape[:-1], dtype=dtype), RTOL[dtype])
 
 
 @pytest.mark.parametrize("impl", FAST)
@@ -55,7 +58,7 @@ def test_impl_gradients_equal_reference(impl, monkeypatch):
         (out * torch.linspace(-1, 1, out.numel(), dtype=out.dtype).view_as(out)).sum().backward()
         grads[name] = [t.grad for t in leaves]
     for g_ref, g_fast in zip(grads["reference"], grads[impl]):
-        torch.testing.assert_close(g_fast, g_ref, rtol=0, atol=1e-5)
+        assert_close_scaled(g_fast, g_ref, RTOL[torch.float64])
 
 
 def test_sdpa_mask_polarity():
@@ -63,7 +66,7 @@ def test_sdpa_mask_polarity():
     q, k, v, _ = _inputs(b=1, heads=1, q=1, k=3, d=4, masked=False)
     mask = torch.tensor([[[[False, True, True]]]])
     out = hypersphere_attention(q, k, v, 30.0, mask, impl="sdpa")
-    torch.testing.assert_close(out[0, 0, 0], torch.nn.functional.normalize(v[0, 0, 0], dim=-1), rtol=0, atol=1e-6)
+    assert_close_scaled(out[0, 0, 0], torch.nn.functional.normalize(v[0, 0, 0], dim=-1), RTOL[torch.float64])
 
 
 @pytest.mark.parametrize("impl", FAST)
@@ -75,7 +78,7 @@ def test_module_impls_agree(impl):
     query, memory = torch.randn(2, 6, 16), torch.randn(2, 40, 16)
     mask = torch.rand(2, 6, 40) < 0.5
     mask = mask.masked_fill(mask.all(-1, keepdim=True), False)
-    torch.testing.assert_close(fast(query, memory, memory, mask), ref(query, memory, memory, mask), rtol=0, atol=1e-5)
+    assert_close_scaled(fast(query, memory, memory, mask), ref(query, memory, memory, mask), RTOL[torch.float32])
 
 
 def test_unknown_impl_is_rejected():

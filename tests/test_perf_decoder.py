@@ -11,6 +11,7 @@ from msm_plugin.config import LazyConfig, instantiate
 from msm_plugin.modeling.position_encoding import PositionEmbeddingSine
 from msm_plugin.modeling.transformer_decoder import MaskedDecoder, MSDecoder
 from msm_plugin.modeling.transformer_decoder.memory_projection import folded_key_value, separable_position_tables
+from tolerance import assert_close_scaled
 
 C = 16
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,15 +47,15 @@ def test_folded_projections_equal_the_straightforward_ones(in_channels):
                             in_proj_weight=w, in_proj_bias=b)
     k_ref, v_ref = _straightforward_kv(feats, input_proj, level_embed, pe, w, b)
     assert k.shape == v.shape == (2, 35, C)
-    torch.testing.assert_close(k, k_ref, rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(v, v_ref, rtol=1e-5, atol=1e-5)
+    assert_close_scaled(k, k_ref, 1e-5)
+    assert_close_scaled(v, v_ref, 1e-5)
 
     leaves = [feats, level_embed, w, b] + list(input_proj.parameters())
     probe = torch.randn_like(k)
     g_fast = torch.autograd.grad((k * probe).sum() + (v * probe).sum(), leaves)
     g_ref = torch.autograd.grad((k_ref * probe).sum() + (v_ref * probe).sum(), leaves)
     for a, r in zip(g_fast, g_ref):
-        torch.testing.assert_close(a, r, rtol=1e-4, atol=1e-4)
+        assert_close_scaled(a, r, 1e-5)
 
 
 def test_folded_projections_reject_bad_input_proj():
@@ -83,12 +84,19 @@ def _inputs(levels=1, seed=1, dtype=torch.float64):
     return x, torch.randn(2, 12, 6, 8, generator=g, dtype=dtype)
 
 
-def _assert_outputs_close(out, ref, atol=1e-5):
-    torch.testing.assert_close(out["pred_logits"], ref["pred_logits"], rtol=0, atol=atol)
-    torch.testing.assert_close(out["pred_masks"], ref["pred_masks"], rtol=0, atol=atol)
+# float64 (the rewrites are exact: only rounding remains) leaves ~1e-15; float32 with kappa
+# 30 amplifies 1e-7 roundings to ~1e-5 of the outputs' magnitude on some CPUs
+RTOL_F64 = 1e-10
+RTOL_F32 = 1e-4
+
+
+def _assert_outputs_close(out, ref, rtol=RTOL_F64):
+    assert_close_scaled(out["pred_logits"], ref["pred_logits"], rtol, msg="pred_logits")
+    assert_close_scaled(out["pred_masks"], ref["pred_masks"], rtol, msg="pred_masks")
     assert len(out["aux_outputs"]) == len(ref["aux_outputs"])
-    for a, r in zip(out["aux_outputs"], ref["aux_outputs"]):
-        torch.testing.assert_close(a["pred_masks"], r["pred_masks"], rtol=0, atol=atol)
+    for i, (a, r) in enumerate(zip(out["aux_outputs"], ref["aux_outputs"])):
+        assert_close_scaled(a["pred_logits"], r["pred_logits"], rtol, msg=f"aux {i} pred_logits")
+        assert_close_scaled(a["pred_masks"], r["pred_masks"], rtol, msg=f"aux {i} pred_masks")
 
 
 @pytest.mark.parametrize("impl", ["sdpa", "chunked"])
@@ -104,7 +112,7 @@ def test_decoder_default_path_equals_reference(impl, levels):
         # and float32 on one level, as the RGB-D model runs
         if levels == 1:
             x, mf = [t.float() for t in x], mf.float()
-            _assert_outputs_close(fast.float()(x, mf), ref.float()(x, mf), atol=1e-4)
+            _assert_outputs_close(fast.float()(x, mf), ref.float()(x, mf), rtol=RTOL_F32)
 
 
 def test_decoder_default_is_the_fast_path():
@@ -131,12 +139,17 @@ def test_decoder_gradients_agree():
     assert grads[0].keys() == grads[1].keys()
     for name, g in grads[1].items():
         assert grads[0][name] is not None, name
-        torch.testing.assert_close(grads[0][name], g, rtol=1e-7, atol=1e-7, msg=name)
+        assert_close_scaled(grads[0][name], g, RTOL_F64, msg=name)
 
 
 def test_nothing_is_stale_after_a_weight_change_or_a_new_resolution():
+    # float64: a stale table or weight shows as an O(1) difference, rounding as ~1e-15 (in
+    # float32 the rounding alone reached 1e-5 on some CPUs and thread counts)
     fast, ref = _pair("sdpa")
-    x, mf = _inputs(dtype=torch.float32)
+    fast.double()
+    ref.double()
+    x, mf = _inputs()
+    g = torch.Generator().manual_seed(2)
     with torch.no_grad():
         fast(x, mf)
         for dec in (fast, ref):
@@ -144,7 +157,8 @@ def test_nothing_is_stale_after_a_weight_change_or_a_new_resolution():
             dec.level_embed.weight.add_(0.3)
             dec.transformer_cross_attention_layers[0].meanshift_attn.in_proj_weight.mul_(-0.8)
         _assert_outputs_close(fast(x, mf), ref(x, mf))
-        x2, mf2 = [torch.randn(2, 6, 4, 9)], torch.randn(2, 12, 4, 9)
+        x2 = [torch.randn(2, 6, 4, 9, generator=g, dtype=torch.float64)]
+        mf2 = torch.randn(2, 12, 4, 9, generator=g, dtype=torch.float64)
         _assert_outputs_close(fast(x2, mf2), ref(x2, mf2))
 
 
@@ -171,5 +185,6 @@ def test_channels_last_option_keeps_outputs():
         plain = model.raw_outputs(inputs)
         model.channels_last = True
         nhwc = model.raw_outputs(inputs)
-    torch.testing.assert_close(nhwc["pred_logits"], plain["pred_logits"], rtol=0, atol=1e-4)
-    torch.testing.assert_close(nhwc["pred_masks"], plain["pred_masks"], rtol=0, atol=1e-4)
+    # float32 convolutions in another memory layout: another summation order
+    assert_close_scaled(nhwc["pred_logits"], plain["pred_logits"], RTOL_F32)
+    assert_close_scaled(nhwc["pred_masks"], plain["pred_masks"], RTOL_F32)

@@ -3,6 +3,7 @@ import torch
 import torch.nn.functional as F
 
 from msm_plugin.modeling.ucn import connected_components, select_seeds, vmf_mean_shift
+from tolerance import assert_close_scaled
 
 
 def vmf_like_clusters(sizes, dim=16, spread=0.05, seed=0):
@@ -32,7 +33,7 @@ def test_recovers_well_separated_clusters_largest_is_background():
     assert (labels[truth == 3] == 3).all()
     # centres are unit vectors close to the true directions
     assert result.centers.shape == (4, 16)
-    assert torch.allclose(result.centers.norm(dim=1), torch.ones(4), atol=1e-5)
+    assert_close_scaled(result.centers.norm(dim=1), torch.ones(4), 1e-5)
     assert (result.centers[0] @ centres[0]) > 0.99
 
 

@@ -13,6 +13,7 @@ from msm_plugin.modeling.zoom_in import (
     resize_nearest,
     tight_boxes,
 )
+from tolerance import assert_close_scaled
 
 
 def test_tight_and_padded_boxes_exact():
@@ -36,7 +37,7 @@ def test_crop_and_resize_matches_torch_interpolate():
     for i, (x0, y0, x1, y1) in enumerate(boxes.tolist()):
         patch = image[None, :, y0 : y1 + 1, x0 : x1 + 1]
         ref = F.interpolate(patch, size=(16, 16), mode="bilinear", align_corners=True)[0]
-        assert torch.allclose(crops[i], ref, atol=1e-5)
+        assert_close_scaled(crops[i], ref, 1e-5)
         ref_n = F.interpolate(patch, size=(16, 16), mode="nearest")[0]
         assert torch.equal(near[i], ref_n)
     assert crops.shape == (3, 3, 16, 16)
