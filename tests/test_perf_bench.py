@@ -36,7 +36,7 @@ def test_bench_compares_impls_in_subprocesses(tmp_path, capsys):
 
 def test_bench_runs_the_shipped_model(tmp_path):
     out = tmp_path / "zoo.json"
-    _bench().main(["--models", "first_stage", "--weights", "zoo", "--size", "64x96", "--impls", "sparse",
+    _bench().main(["--models", "first_stage", "--weights", "zoo", "--size", "64x128", "--impls", "sparse",
                    "--warmup", "0", "--repeats", "1", "--threads", "1", "--devices", "cpu", "--json", str(out)])
     (r,) = json.loads(out.read_text())["results"]
     assert "error" not in r, r.get("error")

@@ -116,7 +116,7 @@ def test_errors_are_clear_and_exit_2(sf, folder, tmp_path, capsys):
     assert "camera file not found" in capsys.readouterr().err
     (bad / "camera_params.json").write_text(json.dumps({"fx": 1.0, "fy": 1.0, "x_offset": 0.0}))
     assert sf.main(["--input-dir", str(bad), "--output", str(tmp_path / "o"), "--methods", "baseline"]) == 2
-    assert "'y_offset' or 'cy'" in capsys.readouterr().err
+    assert "has no 'y_offset or cy'" in capsys.readouterr().err
     (bad / "camera_params.json").write_text(json.dumps(CAMERA))
     assert sf.main(["--input-dir", str(bad), "--output", str(tmp_path / "o"), "--methods", "baseline"]) == 2
     err = capsys.readouterr().err

@@ -9,6 +9,7 @@ import pytest
 
 from msm_plugin.data import DatasetCatalog, RGBDDatasetMapper, register_coco_instances, register_ocid, register_osd, \
     register_tabletop
+from msm_plugin.data import read_camera_json
 from msm_plugin.data.synthetic import Intrinsics, camera_rays, depth_to_pcd_xyz, generate_dataset, look_at, \
     render_view, sample_scene
 from msm_plugin.data.synthetic.formats import COCO_JSON
@@ -115,7 +116,7 @@ def test_demo_frame_xyz_on_hand_values(tmp_path):
     cam = tmp_path / "camera_params.json"
     cam.write_text(json.dumps({"fx": CAMERA["fx"], "fy": CAMERA["fy"], "x_offset": CAMERA["cx"],
                                "y_offset": CAMERA["cy"]}))
-    camera = demo._camera_from_json(str(cam))
+    camera = read_camera_json(str(cam))
     assert camera == CAMERA
     frame = demo.load_frame(color=str(color), depth=str(depth), camera=camera)
     assert_close_scaled(frame.xyz, _hand_xyz(depth_mm / 1000.0, CAMERA), RTOL)

@@ -140,16 +140,16 @@ def test_ms_decoder_layers_use_their_kappa(impl, kappa):
     with torch.no_grad():
         for i, call in enumerate(cross):
             layer = dec.transformer_cross_attention_layers[i]
-            tgt, memory = call["args"][:2]
-            kw = call["kwargs"]
-            assert torch.equal(kw["memory_mask"], masks[i])
-            q_in = _with_pos(tgt, kw.get("query_pos"))
-            if kw.get("projected_value") is not None:  # folded fast path: projected keys and values
-                attn = _hand_hypersphere(layer.meanshift_attn, q_in, memory, kw["projected_value"], kappa,
-                                         kw["memory_mask"], projected=True)
-            else:
-                attn = _hand_hypersphere(layer.meanshift_attn, q_in, _with_pos(memory, kw.get("pos")), memory,
-                                         kappa, kw["memory_mask"])
+            names = ("tgt", "memory", "mask_logits", "query_pos")
+            given = {**dict(zip(names, call["args"])), **call["kwargs"]}
+            tgt, memory, logits = given["tgt"], given["memory"], given.get("mask_logits")
+            # the previous prediction, at the memory's size, is the layer's mask
+            hidden = (logits.sigmoid() < 0.5).flatten(2)
+            hidden[hidden.all(-1)] = False
+            assert torch.equal(hidden, masks[i])
+            src, pos = memory.memory_and_pos()  # (B, h*w, C): input_proj(features), positions
+            q_in = _with_pos(tgt, given.get("query_pos"))
+            attn = _hand_hypersphere(layer.meanshift_attn, q_in, src + pos, src, kappa, hidden)
             assert_close_scaled(call["output"], layer.norm(tgt + attn), 1e-9, msg=f"cross-attention {i}")
         for i, call in enumerate(self_calls):
             layer = dec.transformer_self_attention_layers[i]

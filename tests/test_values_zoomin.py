@@ -4,7 +4,8 @@ import pytest
 import torch
 from torch import nn
 
-from msm_plugin.modeling.zoom_in import ZoomInRefiner, label_map_to_masks
+from msm_plugin.modeling.zoom_in import ZoomInRefiner
+from msm_plugin.structures import label_map_to_masks
 from tolerance import assert_close_scaled
 
 H, W = 40, 48

@@ -31,10 +31,12 @@ import cv2
 import numpy as np
 
 from msm_plugin.baselines import PlaneComponents
+from msm_plugin.data import read_camera_json
 from msm_plugin.data.io import read_label
 from msm_plugin.evaluation import METRIC_KEYS, uois_metrics
 from msm_plugin.geometry import filter_label_map_off_table
 from msm_plugin.tools.demo import build_predictor, build_table_refiner, find_frames, load_frame, segment_frame
+from msm_plugin.utils.file_io import atomic_write
 from msm_plugin.utils.visualize import overlay, side_by_side
 
 METHODS = ("baseline", "model")
@@ -45,19 +47,10 @@ COLUMNS = {"overlap_p": "Ov P", "overlap_r": "Ov R", "overlap_f": "Ov F", "bound
 
 
 # ------------------------------------------------------------------ files
-def _atomic_write(path: str, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file: a failure leaves no partial file."""
-    folder, name = os.path.split(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    tmp = os.path.join(folder, f".{name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+def _write_bytes(path: str, data: bytes) -> None:
+    """Write ``data`` atomically (msm_plugin.utils.file_io), making the folder first."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    atomic_write(path, lambda fh: fh.write(data))
 
 
 def _write_png(path: str, image: np.ndarray) -> None:
@@ -65,25 +58,14 @@ def _write_png(path: str, image: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 6])
     if not ok:
         raise ValueError(f"cannot encode {path!r} as PNG")
-    _atomic_write(path, buf.tobytes())
+    _write_bytes(path, buf.tobytes())
 
 
 def read_camera(path: str) -> dict:
-    """{"fx", "fy", "cx", "cy"} from a JSON file with fx, fy, x_offset (or cx), y_offset (or cy)."""
-    try:
-        with open(path) as fh:
-            data = json.load(fh)
-    except FileNotFoundError:
-        raise FileNotFoundError(f"camera file not found: {path!r}") from None
-    except (OSError, ValueError) as e:
-        raise ValueError(f"cannot parse camera file {path!r}: {e}") from None
-    camera = {}
-    for key, names in {"fx": ("fx",), "fy": ("fy",), "cx": ("x_offset", "cx"), "cy": ("y_offset", "cy")}.items():
-        value = next((data[n] for n in names if n in data), None)
-        if not isinstance(value, (int, float)):
-            raise ValueError(f"camera file {path!r}: {' or '.join(map(repr, names))} missing or not a number")
-        camera[key] = float(value)
-    return camera
+    """{"fx", "fy", "cx", "cy"} from a camera JSON (fx, fy, x_offset or cx, y_offset or cy),
+    checked as msm-segment checks it (msm_plugin.data.read_camera_json)."""
+    camera = read_camera_json(path)
+    return {k: camera[k] for k in ("fx", "fy", "cx", "cy")}
 
 
 def label_path(job: dict) -> str:
@@ -259,8 +241,8 @@ def run(args: argparse.Namespace) -> dict:
                      "table_refine": None if refiner is None else vars(refiner).copy() | {"components": vars(refiner.components)}},
         "frames": frames, "mean": mean, "unlabelled": unlabelled,
     }
-    _atomic_write(os.path.join(args.output, "scores.json"), json.dumps(report, indent=1).encode())
-    _atomic_write(os.path.join(args.output, "scores.csv"), _csv_text(frames, mean, methods).encode())
+    _write_bytes(os.path.join(args.output, "scores.json"), json.dumps(report, indent=1).encode())
+    _write_bytes(os.path.join(args.output, "scores.csv"), _csv_text(frames, mean, methods).encode())
     return report
 
 

@@ -318,8 +318,6 @@ def sparse_cross_attention(
             groups = plan_groups(seen, tkeys)
         with _single_threaded_kernels() as workers:
             workers = max(1, min(workers, len(groups)))
-            # real keys per tile (the padding beyond the grid is never a key: not counted)
-            real_keys = to_tiles(qs.new_ones((1, h, w)), tile, 0.0)[0].sum(-1).to(torch.long).tolist()
             acc_f = qs.new_zeros((workers, heads, nq, c_in + 1))  # weighted features + sums
             acc_v = qs.new_zeros((workers, heads, nq, d + 1))  # weighted values + sums
             counts = [0] * workers
@@ -364,7 +362,7 @@ def sparse_cross_attention(
                     target.add_(part)
                 else:
                     target.index_add_(1, rows, part)
-                counts[wid] += heads * n * sum(real_keys[t] for t in tile_ids)
+                counts[wid] += heads * n * keys_n
 
             _run_spread([lambda wid, grp=grp: job(grp, wid) for grp in groups], workers)
         acc_f, acc_v = acc_f.sum(0), acc_v.sum(0)
