@@ -70,7 +70,8 @@ def main() -> None:
         for degrade in (False, True):
             for max_obj in (5, 20):
                 wall, cpu = run(a.views, a.height, a.width, degrade=degrade, max_objects=max_obj)
-                rows.append(("raycast", f"{a.height}x{a.width}", f"1..{max_obj}", "yes" if degrade else "no", wall, cpu))
+                rows.append(("raycast", f"{a.height}x{a.width}", f"1..{max_obj}", "yes" if degrade else "no",
+                             wall, cpu))
     if a.generator in ("pybullet", "both"):
         from msm_plugin.data.sim import assets
 

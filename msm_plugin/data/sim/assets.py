@@ -217,7 +217,8 @@ def icosphere(subdivisions: int = 2) -> Tuple[np.ndarray, np.ndarray]:
 def ellipsoid(a: float, b: float, c: float) -> Mesh:
     v, f = icosphere(2)
     v = v * [a, b, c]
-    return Mesh("ellipsoid", v.astype(np.float32), outward(v, f).astype(np.int32), "sphere" if a == b == c else "convex")
+    collision = "sphere" if a == b == c else "convex"
+    return Mesh("ellipsoid", v.astype(np.float32), outward(v, f).astype(np.int32), collision)
 
 
 def blob(rng: np.random.Generator, size: np.ndarray, bumps: int = 4, amplitude: float = 0.25) -> Mesh:

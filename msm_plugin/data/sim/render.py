@@ -44,7 +44,8 @@ def render_physics_view(
     h, w = intr.height, intr.width
     shown = set(range(len(scene.objects))) if objects is None else set(int(k) for k in objects)
     hidden = [b for k, b in enumerate(scene.objects) if k not in shown]
-    hidden += [b for b in scene.background if (b.label == 2 and not show_table) or (b.label < 2 and not show_background)]
+    hidden += [b for b in scene.background
+               if (b.label == 2 and not show_table) or (b.label < 2 and not show_background)]
     world.hide(hidden)
     try:
         _, _, _, buf, seg = p.getCameraImage(w, h, view_matrix(pose), projection_matrix(intr, NEAR, FAR),
@@ -114,7 +115,8 @@ def render_physics_view(
         gy, gx = rng.uniform(-0.25, 0.25, 2)
         yy = np.linspace(-0.5, 0.5, h, dtype=np.float32)[:, None]
         xx = np.linspace(-0.5, 0.5, w, dtype=np.float32)[None, :]
-        rgb *= (1.0 + gy * yy + gx * xx)[..., None] * rng.uniform(0.9, 1.1, 3).astype(np.float32) * rng.uniform(0.8, 1.2)
+        gain = rng.uniform(0.9, 1.1, 3).astype(np.float32) * rng.uniform(0.8, 1.2)
+        rgb *= (1.0 + gy * yy + gx * xx)[..., None] * gain
         rgb += rng.normal(0, 2.5, (h, w, 1)).astype(np.float32)
     rgb[~hit] = 0
     rgb = np.clip(rgb, 0, 255).astype(np.uint8)

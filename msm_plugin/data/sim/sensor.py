@@ -115,11 +115,8 @@ def apply_sensor(
     # take a value between their depth and their nearest neighbour's)
     fly = far & (rng.uniform(size=(h, w)) < rng.uniform(*o.flying_p) * min(1.0, sx))
     if fly.any():
-        zz = np.where(valid, z, 0.0)
-        nearest = np.full((h, w), np.inf)
-        for dv, du in ((0, 1), (0, -1), (1, 0), (-1, 0)):
-            shifted = np.roll(zz, (dv, du), axis=(0, 1))
-            nearest = np.minimum(nearest, np.where(shifted > 0, shifted, np.inf))
+        zz = np.pad(np.where(valid, z, np.inf), 1, constant_values=np.inf)
+        nearest = np.minimum(np.minimum(zz[:-2, 1:-1], zz[2:, 1:-1]), np.minimum(zz[1:-1, :-2], zz[1:-1, 2:]))
         t = rng.uniform(0.15, 0.85, size=(h, w))
         ok = fly & np.isfinite(nearest) & (nearest < z)
         z[ok] = nearest[ok] + t[ok] * (z[ok] - nearest[ok])
