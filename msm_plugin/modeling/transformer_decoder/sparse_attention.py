@@ -140,7 +140,9 @@ _POOL_LOCK = threading.Lock()
 
 
 def _run_spread(jobs: Sequence[Callable[[int], None]], workers: int) -> None:
-    """Run ``job(worker_id)`` for every job on up to ``workers`` threads, jobs taken in order."""
+    """Run ``job(worker_id)`` for every job on up to ``workers`` threads. Worker w runs jobs
+    w, w + workers, ... in order, so each worker's sums (and the result) do not depend on
+    which thread happens to be faster."""
     global _POOL, _POOL_SIZE
     if workers <= 1 or len(jobs) <= 1:
         for job in jobs:
@@ -152,28 +154,16 @@ def _run_spread(jobs: Sequence[Callable[[int], None]], workers: int) -> None:
                 _POOL.shutdown(wait=True)
             _POOL, _POOL_SIZE = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="msm-sparse"), workers
         pool = _POOL
-    queue = list(jobs)
-    lock = threading.Lock()
-    errors: List[BaseException] = []
 
     def worker(wid: int) -> None:
-        while True:
-            with lock:
-                if not queue or errors:
-                    return
-                job = queue.pop(0)
-            try:
-                job(wid)
-            except BaseException as e:  # re-raised in the caller
-                with lock:
-                    errors.append(e)
-                return
+        for job in jobs[wid::workers]:
+            job(wid)
 
     futures = [pool.submit(worker, w) for w in range(workers)]
-    for f in futures:
-        f.result()
-    if errors:
-        raise errors[0]
+    errors = [f.exception() for f in futures]
+    for e in errors:
+        if e is not None:
+            raise e
 
 
 def sparse_hypersphere_attention(
