@@ -15,6 +15,7 @@ import torch
 from msm_plugin.config import ConfigOverrideError, LazyConfig, instantiate
 from msm_plugin.engine import check_eval_weights, do_train
 from msm_plugin.utils import seed_all_rng
+from cli_env import cli_env
 
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN_NET = ROOT / "tools" / "train_net.py"
@@ -24,15 +25,10 @@ TINY_EVAL = ROOT / "tests" / "configs" / "engine_tiny_eval.py"
 torch.set_num_threads(1)
 
 
-def _env():
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
-    env["OMP_NUM_THREADS"] = "1"
-    return env
 
 
 def _run(*argv, cwd):
-    return subprocess.run([sys.executable, *map(str, argv)], capture_output=True, text=True, env=_env(),
+    return subprocess.run([sys.executable, *map(str, argv)], capture_output=True, text=True, env=cli_env(),
                           timeout=300, cwd=cwd)
 
 

@@ -1,7 +1,6 @@
 """tools/train_net.py: the command line, CPU DDP on gloo, evaluation during and after training."""
 import ast
 import json
-import os
 import re
 import subprocess
 import sys
@@ -13,6 +12,7 @@ import torch
 from msm_plugin.config import LazyConfig, instantiate
 from msm_plugin.engine import do_test, do_train
 from msm_plugin.utils import seed_all_rng
+from cli_env import cli_env
 
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN_NET = ROOT / "tools" / "train_net.py"
@@ -21,16 +21,11 @@ TINY_EVAL = ROOT / "tests" / "configs" / "engine_tiny_eval.py"
 torch.set_num_threads(1)
 
 
-def _env():
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
-    env["OMP_NUM_THREADS"] = "1"
-    return env
 
 
 def test_help_lists_every_flag():
     out = subprocess.run(
-        [sys.executable, str(TRAIN_NET), "--help"], capture_output=True, text=True, env=_env(), timeout=120
+        [sys.executable, str(TRAIN_NET), "--help"], capture_output=True, text=True, env=cli_env(), timeout=120
     )
     assert out.returncode == 0, out.stderr
     for flag in ["--config-file", "--resume", "--eval-only", "--num-gpus", "--num-machines",
@@ -42,7 +37,7 @@ def test_two_gloo_workers_keep_parameters_identical(tmp_path):
     out_dir = tmp_path / "ddp"
     cmd = [sys.executable, str(TRAIN_NET), "--num-gpus", "2", "--config-file", str(TINY),
            f"train.output_dir={out_dir}", "train.max_iter=6", "train.device=cpu"]
-    run = subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=300, cwd=tmp_path)
+    run = subprocess.run(cmd, capture_output=True, text=True, env=cli_env(), timeout=300, cwd=tmp_path)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
 
     fingerprints = {}
@@ -89,7 +84,7 @@ def test_eval_only_loads_weights(tmp_path):
 
     cmd = [sys.executable, str(TRAIN_NET), "--config-file", str(TINY_EVAL), "--eval-only",
            "--weights", str(tmp_path / "train" / "model_final.pth"), f"train.output_dir={tmp_path / 'eval'}", "train.seed=7"]
-    run = subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=120, cwd=tmp_path)
+    run = subprocess.run(cmd, capture_output=True, text=True, env=cli_env(), timeout=120, cwd=tmp_path)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     log = (tmp_path / "eval" / "log.txt").read_text()
     results = ast.literal_eval(re.search(r"Results on toy: (\{.*\})", log).group(1))
