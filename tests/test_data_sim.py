@@ -1,6 +1,5 @@
 """The physics generator (msm_plugin.data.sim): determinism, resting physics, exact rendering
 geometry, the depth-sensor model and every dataset layout through its loader."""
-import hashlib
 import json
 from pathlib import Path
 
@@ -22,19 +21,11 @@ from msm_plugin.data.sim.physics import World  # noqa: E402
 from msm_plugin.data.sim.sensor import shadow_mask  # noqa: E402
 from msm_plugin.data.synthetic import Intrinsics, generate_dataset  # noqa: E402
 from msm_plugin.data.synthetic.camera import camera_rays  # noqa: E402
+from file_tree import tree_digest
 
 H, W = 60, 80
 FEW = {"objects": (2, 4)}
 CLEAN = SensorOptions(flying_p=(0.0, 0.0), edge_hole_p=(0.0, 0.0), noise=False, quantize=False, left_band_p=1.0)
-
-
-def _digest(root: Path) -> str:
-    h = hashlib.sha256()
-    for p in sorted(root.rglob("*")):
-        if p.is_file():
-            h.update(str(p.relative_to(root)).encode())
-            h.update(p.read_bytes())
-    return h.hexdigest()
 
 
 @pytest.fixture(scope="module")
@@ -51,10 +42,10 @@ def layouts(tmp_path_factory):
 def test_same_seed_same_files_other_seed_other_files(layouts, tmp_path):
     generate_dataset(str(tmp_path / "a"), fmt="tod", num_scenes=1, seed=3, height=H, width=W,
                      generator="pybullet", generator_options=FEW)
-    assert _digest(tmp_path / "a") == _digest(layouts["tod"])
+    assert tree_digest(tmp_path / "a") == tree_digest(layouts["tod"])
     generate_dataset(str(tmp_path / "b"), fmt="tod", num_scenes=1, seed=4, height=H, width=W,
                      generator="pybullet", generator_options=FEW)
-    assert _digest(tmp_path / "b") != _digest(layouts["tod"])
+    assert tree_digest(tmp_path / "b") != tree_digest(layouts["tod"])
 
 
 def test_objects_rest_without_sinking():

@@ -1,5 +1,4 @@
 """Synthetic scene generator: ray casting, z-buffer labels, determinism, layouts."""
-import hashlib
 import os
 import subprocess
 import sys
@@ -11,6 +10,7 @@ import pytest
 from msm_plugin.data.synthetic import Intrinsics, generate_dataset, look_at, render_view, sample_pose, sample_scene
 from msm_plugin.data.synthetic.primitives import INTERSECTORS, intersect_bowl, intersect_box, intersect_sphere
 from msm_plugin.data.synthetic.render import LABEL_FIRST_OBJECT
+from file_tree import tree_digest
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -89,23 +89,14 @@ def test_intrinsics_scale_with_size():
     assert (i.fx, i.fy, i.cx, i.cy) == pytest.approx((579.411 / 4, 579.411 / 4, 80.0, 60.0))
 
 
-def _tree_digest(root: Path) -> str:
-    h = hashlib.sha256()
-    for p in sorted(root.rglob("*")):
-        if p.is_file():
-            h.update(str(p.relative_to(root)).encode())
-            h.update(p.read_bytes())
-    return h.hexdigest()
-
-
 @pytest.mark.parametrize("fmt", ["tod", "ocid", "osd", "coco"])
 def test_generator_output_is_a_function_of_the_seed(tmp_path, fmt):
     kw = dict(fmt=fmt, num_scenes=2, height=30, width=40)
     generate_dataset(str(tmp_path / "a"), seed=7, **kw)
     generate_dataset(str(tmp_path / "b"), seed=7, **kw)
     generate_dataset(str(tmp_path / "c"), seed=8, **kw)
-    assert _tree_digest(tmp_path / "a") == _tree_digest(tmp_path / "b")
-    assert _tree_digest(tmp_path / "a") != _tree_digest(tmp_path / "c")
+    assert tree_digest(tmp_path / "a") == tree_digest(tmp_path / "b")
+    assert tree_digest(tmp_path / "a") != tree_digest(tmp_path / "c")
 
 
 def test_tod_layout_has_seven_views(tmp_path):

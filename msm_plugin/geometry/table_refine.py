@@ -38,6 +38,7 @@ import numpy as np
 from scipy import ndimage
 
 from msm_plugin.baselines.plane_components import PlaneComponents
+from msm_plugin.geometry.table_plane import valid_points
 
 __all__ = ["TableRefiner"]
 
@@ -148,7 +149,7 @@ class TableRefiner:
             return label_map.astype(np.int64), scores
         comps = self.components.components(xyz, self.components.object_mask(xyz, plane))
         support = comps > 0  # components under the minimum area are no support either
-        valid = np.isfinite(xyz).all(-1) & (xyz[..., 2] > 0)
+        valid = valid_points(xyz)
         h, w = label_map.shape
         min_pixels = self.components.min_pixels(h, w)
         label_map = label_map.astype(np.int64)
