@@ -30,7 +30,9 @@ HEIGHT, WIDTH = 96, 128
 TRAIN_SCENES = 400  # x 5 views each; the test set: 20 x 5 (msmformer_rgbd_full.py)
 FOCAL_SCALE = 2.0  # the Tabletop focal length x2: a centre crop of a 192 x 256 view
 WIDTH_BACKBONE, EMBED, HIDDEN, QUERIES, LAYERS, POINTS = 16, 32, 64, 20, 3, 1024
-PRETRAIN_ITERS, ITERS = 1600, 1200  # stage 1 (UCN embedding), stage 2 (the whole MSMFormer)
+# stage 1 (UCN embedding), stage 2 (the whole MSMFormer): sized to stay under 30 min on a
+# 2.7x slower 2-core CPU (docs/RESULTS.md)
+PRETRAIN_ITERS, ITERS = 800, 1000
 
 model.backbone.width = WIDTH_BACKBONE
 model.backbone.embedding_dim = EMBED
