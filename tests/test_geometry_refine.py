@@ -1,6 +1,7 @@
 """TableRefiner: the model decides which pixels form which object, the depth where an object ends."""
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from msm_plugin.geometry.table_refine import TableRefiner
 from tests.box_scene import make_scene
@@ -119,3 +120,17 @@ def test_a_mask_split_along_a_smooth_surface_is_joined_again():
     assert _is_box(out, s, 1) and _is_box(out, s, 2)
     split = TableRefiner(min_edge_share=0.0)(pred, s.xyz, {1: 0.9, 2: 0.8, 3: 0.7})[0]
     assert len(np.unique(split)) == 4  # without the depth-edge test the cut stays
+
+
+def test_a_mask_over_two_objects_and_the_table_between_gives_each_only_its_own_hull():
+    s = make_scene(boxes=APART)
+    ys, xs = np.nonzero(s.label > 0)
+    pred = np.zeros_like(s.label)
+    pred[ys.min(): ys.max() + 1, xs.min(): xs.max() + 1] = 1  # one blurred mask over both and the table
+    out, scores = _refiner()(pred, s.xyz, {1: 0.7})
+    assert sorted(np.unique(out)) == [0, 1, 2] and scores == {1: 0.7, 2: 0.7}
+    # the table between the boxes lies inside the hull of both boxes together, not of either:
+    # no table pixel more than 2 pixels from a box is given to an object
+    far = ndimage.distance_transform_edt(s.label == 0) > 2
+    assert not ((out > 0) & (s.surface == 1) & far).any()
+    assert min(_iou(out == k, s.label == k) for k in (1, 2)) > 0.85

@@ -26,8 +26,10 @@ frame, on the other hand, marks an object's extent sharply wherever it stands on
    object;
 5. an instance that received several large components apart in 3-D (objects the model
    merged) is split into one object per component;
-6. an instance keeps the pixels of its own mask that are not support but lie inside the
-   convex hull of its support pixels (a bowl's inside, parts whose depth is missing).
+6. each resulting object keeps the pixels of its instance's mask that are not support but
+   lie inside the convex hull of its own support pixels (a bowl's inside, parts whose depth
+   is missing). This comes after step 5: the hull of an instance that merged two objects
+   would span the table between them (and give one object the inside of the other).
 """
 from __future__ import annotations
 
@@ -176,7 +178,7 @@ class TableRefiner:
                       if counts[i] >= self.min_share * size or counts[i] >= 0.5 * own_support[i]]
             if not takers:
                 if self.add_missed:
-                    added.append(((box, comp), 0.0))
+                    added.append(((box, comp), 0.0, None))
                 continue
             for i in takers:
                 taken[i].append(c)
@@ -189,12 +191,6 @@ class TableRefiner:
             _, (iy, ix) = ndimage.distance_transform_edt(~mine, return_indices=True)
             split = np.where(comp, own_box[iy, ix], 0)
             out[box][comp] = self._join_smooth(split, xyz[box])[comp]
-        for i, box in enumerate(ndimage.find_objects(out), start=1):
-            if box is None or i not in taken:  # the inside of an object's support hull that its mask claims
-                continue
-            own = out[box] == i
-            extra = (label_map[box] == i) & (out[box] == 0) & ~support[box] & _hull_mask(own)
-            out[box][extra] = i
         for i in kept:  # one instance over components apart in 3-D: the objects it merged
             if len(taken[i]) < 2:
                 continue
@@ -205,17 +201,30 @@ class TableRefiner:
                 box = boxes[c - 1]
                 part = (out[box] == i) & (comps[box] == c)
                 out[box][part] = 0
-                added.append(((box, part), float(scores.get(i, 0.0))))
+                added.append(((box, part), float(scores.get(i, 0.0)), i))
 
         # renumber: the kept instances in their order, then the added objects
         new_scores: Dict[int, float] = {}
+        source: Dict[int, int] = {}  # final id -> the model instance whose mask it came from
         lookup = np.zeros(max(ids, default=0) + 1, dtype=np.int64)
         for i in kept:
             if i in taken and (out == i).any():
                 lookup[i] = len(new_scores) + 1
                 new_scores[len(new_scores) + 1] = float(scores.get(i, 0.0))
+                source[len(new_scores)] = i
         refined = lookup[out]
-        for (box, part), score in added:
+        for (box, part), score, src in added:
             new_scores[len(new_scores) + 1] = score
             refined[box][part] = len(new_scores)
+            if src is not None:
+                source[len(new_scores)] = src
+        # each object keeps the pixels of its mask that are no support but lie inside the convex
+        # hull of its own support (a bowl's inside, parts without depth); after the split, so
+        # that an instance that merged two objects does not claim the table between them
+        for k, box in enumerate(ndimage.find_objects(refined), start=1):
+            if box is None or k not in source:
+                continue
+            extra = ((label_map[box] == source[k]) & (refined[box] == 0) & ~support[box]
+                     & _hull_mask(refined[box] == k))
+            refined[box][extra] = k
         return refined, new_scores
