@@ -50,6 +50,21 @@ COMPONENTS = ("preprocess", "backbone", "pixel_decoder", "transformer_decoder", 
 
 
 # ---------------------------------------------------------------------------- child
+def _forward_features_module(pixel_decoder):
+    """The pixel decoder's forward_features as a module's forward (for torch.compile)."""
+    import torch
+
+    class ForwardFeatures(torch.nn.Module):
+        def __init__(self, inner):
+            super().__init__()
+            self.inner = inner
+
+        def forward(self, features):
+            return self.inner.forward_features(features)
+
+    return ForwardFeatures(pixel_decoder)
+
+
 def _rss_mb(field: str) -> float:
     with open("/proc/self/status") as f:
         for line in f:
@@ -120,15 +135,18 @@ def run_child(spec: dict) -> dict:
         model.backbone.to(memory_format=memory_format)
         model.sem_seg_head.pixel_decoder.to(memory_format=memory_format)
     backbone, pixel_decoder, predictor = model.backbone, model.sem_seg_head.pixel_decoder, model.sem_seg_head.predictor
-    compile_error = None
-    if spec["compile"]:
-        try:
-            backbone = torch.compile(backbone)
-            pixel_decoder = torch.compile(pixel_decoder)
-            predictor = torch.compile(predictor, dynamic=False)
-        except Exception as e:  # torch.compile is optional; fall back to eager
-            compile_error = f"{type(e).__name__}: {e}"
-            backbone, pixel_decoder, predictor = model.backbone, model.sem_seg_head.pixel_decoder, model.sem_seg_head.predictor
+    compiled = []
+    if spec["compile"]:  # eager, silently, where compiling fails (reported in compile_error)
+        from msm_plugin.utils.compile import CompiledForward
+
+        backbone = CompiledForward(module=backbone, name="backbone")
+        predictor = CompiledForward(module=predictor, name="transformer decoder")
+        compiled = [backbone, predictor]
+        # the pixel decoder is called through its forward_features method
+        pixel_decoder_fn = CompiledForward(module=_forward_features_module(pixel_decoder), name="pixel decoder")
+        compiled.append(pixel_decoder_fn)
+    else:
+        pixel_decoder_fn = pixel_decoder.forward_features
 
     def sync():
         if cuda:
@@ -151,7 +169,7 @@ def run_child(spec: dict) -> dict:
             feats = backbone(images, xyz) if xyz is not None else backbone(images)
             sync()
             t2 = time.perf_counter()
-            mask_features, multi_scale = pixel_decoder.forward_features(feats)
+            mask_features, multi_scale = pixel_decoder_fn(feats)
             sync()
             t3 = time.perf_counter()
             out = predictor(multi_scale, mask_features)
@@ -193,7 +211,7 @@ def run_child(spec: dict) -> dict:
     if cuda:
         result["cuda_max_allocated_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
         result["device_name"] = torch.cuda.get_device_name(device)
-    result["compile_error"] = compile_error
+    result["compile_error"] = "; ".join(f"{c.name}: {c.failed}" for c in compiled if c.failed) or None
     result["scored_fraction"] = counter.scored / counter.dense if counter.dense else None
     result["projected_fraction"] = counter.projected_keys / counter.total_keys if counter.total_keys else None
     result["num_instances"] = int(post["instances"]["scores"].numel())
@@ -253,6 +271,10 @@ def _print_table(results: List[dict]) -> None:
               f"{'' if cpu_ratio is None else f'{cpu_ratio:.2f}x':>6} "
               f"{'' if mem is None else f'{mem:.2f}x':>6} {'' if scored is None else f'{scored:.3f}':>6} "
               f"{diff.get('pred_logits', float('nan')):>10.2e} {diff.get('pred_masks', float('nan')):>9.2e}")
+    for r in results:
+        if r.get("compile") and "error" not in r:
+            print(f"{r['model']} {r['impl']}: " + (f"compiled parts ran eagerly ({r['compile_error']})"
+                                                    if r.get("compile_error") else "compiled (torch.compile)"))
     print("peak MB: peak RSS of the process on CPU (model and runtime included), max allocated on CUDA; "
           "speedup / cpu x: reference's wall / CPU seconds over this row's, in this run; scored: fraction of "
           "(query, key) pairs the sparse attention scored")

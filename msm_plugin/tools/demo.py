@@ -156,7 +156,8 @@ def find_frames(input_dir: str) -> List[dict]:
 
 
 # ------------------------------------------------------------------ model
-def _load_model(config_file: str, weights: str, device: str, score_threshold: Optional[float]):
+def _load_model(config_file: str, weights: str, device: str, score_threshold: Optional[float],
+                compile_backbone: bool = False):
     import msm_plugin.modeling  # noqa: F401 - registers the model components (a YAML config names them)
     from msm_plugin.checkpoint import Checkpointer
     from msm_plugin.config import LazyConfig, instantiate
@@ -166,6 +167,8 @@ def _load_model(config_file: str, weights: str, device: str, score_threshold: Op
     if not os.path.isfile(weights):
         raise FileNotFoundError(f"weights not found: {weights!r}")
     cfg = LazyConfig.load(config_file)
+    if compile_backbone:
+        cfg.model.compile_backbone = True
     model = instantiate(cfg.model)
     Checkpointer(model).load(weights)
     if score_threshold is not None and hasattr(model, "score_threshold"):
@@ -184,13 +187,15 @@ def build_predictor(args: argparse.Namespace):
     if not args.config_file and not (os.path.isfile(DEFAULT_CONFIG) and os.path.isfile(DEFAULT_WEIGHTS)):
         raise FileNotFoundError(f"no shipped model in {os.path.dirname(DEFAULT_CONFIG)!r}: give --config-file "
                                 "and --weights (e.g. output/synthetic_msmformer_rgbd/model_final.pth)")
-    model, size = _load_model(config, weights, args.device, args.score_threshold)
+    compile_backbone = bool(getattr(args, "compile", False))
+    model, size = _load_model(config, weights, args.device, args.score_threshold, compile_backbone)
     if args.refine:
         if not args.refine_config_file or not args.refine_weights:
             raise ValueError("--refine needs --refine-config-file and --refine-weights (the zoom-in network)")
         from msm_plugin.modeling.zoom_in import ZoomInRefiner
 
-        second, _ = _load_model(args.refine_config_file, args.refine_weights, args.device, args.score_threshold)
+        second, _ = _load_model(args.refine_config_file, args.refine_weights, args.device, args.score_threshold,
+                                compile_backbone)
         model = ZoomInRefiner(first_stage=model, second_stage=second).to(args.device).eval()
     return model, size
 
@@ -299,6 +304,8 @@ def argument_parser() -> argparse.ArgumentParser:
     p.add_argument("--refine-config-file")
     p.add_argument("--refine-weights")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the backbone (first frame compiles; eager where compiling fails)")
     p.add_argument("--score-threshold", type=float, help="keep instances scoring above it (config default)")
     p.add_argument("--input-size", type=int, nargs=2, metavar=("H", "W"),
                    help="resize frames to this size for the model (default: the config's demo.input_size)")

@@ -8,6 +8,7 @@ from torch import nn
 
 from msm_plugin.registry import META_ARCH_REGISTRY
 from msm_plugin.structures import ImageBatch, batch_inputs, masks_to_label_map, pad_to
+from msm_plugin.utils.compile import CompiledForward
 
 from .mask_head import MaskFormerHead
 
@@ -61,6 +62,10 @@ class MSMFormer(nn.Module):
         freeze_backbone: train the decoder only (after UCN pre-training): the backbone's
             parameters do not require grad (so autograd records nothing there), and its
             BatchNorm stays in eval mode (the pre-trained running statistics are kept).
+        compile_backbone: at inference (eval mode), run the backbone through
+            ``torch.compile`` (``msm_plugin.utils.compile.CompiledForward``: eager mode,
+            silently, where compiling fails, e.g. without a C compiler). The first call of
+            each input size compiles (about 30 s on a 2-core CPU); docs/BENCHMARKS.md.
     """
 
     def __init__(
@@ -80,6 +85,7 @@ class MSMFormer(nn.Module):
         num_queries: Optional[int] = None,
         channels_last: Optional[bool] = None,
         freeze_backbone: bool = False,
+        compile_backbone: bool = False,
     ):
         super().__init__()
         if input_format not in INPUT_FORMATS:
@@ -107,6 +113,9 @@ class MSMFormer(nn.Module):
         self.freeze_backbone = freeze_backbone
         if freeze_backbone:
             self.backbone.requires_grad_(False)
+        self.compile_backbone = bool(compile_backbone)
+        # a plain attribute, not a submodule: state-dict keys stay the backbone's
+        self._compiled_backbone = CompiledForward(module=backbone, name="backbone") if compile_backbone else None
         # not saved in checkpoints (the published ones have no such keys)
         self.register_buffer("pixel_mean", torch.tensor(pixel_mean, dtype=torch.float32).view(3, 1, 1), False)
         self.register_buffer("pixel_std", torch.tensor(pixel_std, dtype=torch.float32).view(3, 1, 1), False)
@@ -155,7 +164,10 @@ class MSMFormer(nn.Module):
             images = images.contiguous(memory_format=torch.channels_last)
             xyz = None if xyz is None else xyz.contiguous(memory_format=torch.channels_last)
         # a frozen backbone records no graph: none of its parameters requires grad
-        features = self.backbone(images, xyz) if xyz is not None else self.backbone(images)
+        backbone = self.backbone
+        if self._compiled_backbone is not None and not self.training and not torch.is_grad_enabled():
+            backbone = self._compiled_backbone
+        features = backbone(images, xyz) if xyz is not None else backbone(images)
         return self.sem_seg_head(features)
 
     def forward(self, batched_inputs: List[dict]):
