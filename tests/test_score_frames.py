@@ -167,3 +167,32 @@ def test_baseline_on_the_labelled_real_frame(sf):
                           camera=sf.read_camera(str(FRAMES / "camera_params.json")))
     scores = uois_metrics(PlaneComponents()(frame.xyz), read_label(str(FRAMES / "000000-label.png")))
     assert scores["n_pred"] >= 5 and scores["overlap_f"] > 0.5 and scores["boundary_f"] > 0.3
+
+
+def test_a_tabletop_layout_is_scored_with_each_scenes_camera(sf, tmp_path):
+    from msm_plugin.baselines import PlaneComponents
+    from msm_plugin.data.datasets.tabletop import load_tabletop
+    from msm_plugin.data.frame import read_rgbd_frame
+    from msm_plugin.data.synthetic.formats import generate_dataset
+    from msm_plugin.evaluation import uois_metrics
+
+    root = tmp_path / "tod"
+    generate_dataset(str(root), fmt="tod", num_scenes=2, seed=3, height=60, width=80)
+    records = load_tabletop(str(root), split="train")
+    out = tmp_path / "out"
+    assert sf.main(["--tabletop", str(root), "--output", str(out), "--methods", "baseline"]) == 0
+    report = json.loads((out / "scores.json").read_text())
+    assert len(report["frames"]) == len(records) and all(f["labelled"] for f in report["frames"])
+    # the numbers of the baseline on each view, with the table label as background
+    r = records[-1]
+    _, xyz = read_rgbd_frame(color=r["file_name"], depth=r["depth_file_name"], camera=r["camera"])
+    from msm_plugin.data.io import read_label
+
+    gt = read_label(r["label_file_name"])
+    gt[np.isin(gt, [0, *r["background_labels"]])] = 0
+    expected = uois_metrics(PlaneComponents()(xyz), gt)
+    got = report["frames"][-1]["scores"]["baseline"]
+    assert got["n_gt"] == expected["n_gt"] > 0
+    assert abs(got["overlap_f"] - expected["overlap_f"]) < 1e-9
+    proc = _cli("--tabletop", str(root), "--input-dir", str(root), "--output", str(out))
+    assert proc.returncode == 2 and "not allowed with argument" in proc.stderr

@@ -4,11 +4,15 @@
     python tools/score_frames.py --input-dir FOLDER --output out/
     python tools/score_frames.py --input-dir FOLDER --output out/ --methods baseline,model --table-filter
     python tools/score_frames.py --input-dir FOLDER --output out/ --config-file C --weights W --input-size 192 256
+    python tools/score_frames.py --tabletop ROOT --output out/     # a Tabletop (TOD) layout, e.g. generated scenes
 
 A folder holds STEM-color.png + STEM-depth.png (uint16 mm) pairs (or rgb/ + depth/, or *.pcd),
 camera_params.json (fx, fy, x_offset, y_offset) and, for the scored frames, STEM-label.png
 (uint16 ids, 0 background including the table; label/STEM.png for rgb/ + depth/). Frames
-without a label are segmented and drawn, but not scored.
+without a label are segmented and drawn, but not scored. ``--tabletop ROOT`` scores the object
+views of a dataset in the Tabletop Object Dataset layout instead (each scene with its own
+camera, as ``tools/make_synthetic_tabletop.py --format tod`` writes it; table and background
+labels are background).
 
 Methods: ``baseline`` (RANSAC table plane + 3-D connected components, depth only) and
 ``model`` (an MSMFormer; default: the shipped model of msm_plugin/model_zoo). With
@@ -32,10 +36,11 @@ import numpy as np
 
 from msm_plugin.baselines import PlaneComponents
 from msm_plugin.data import read_camera_json
+from msm_plugin.data.datasets.tabletop import load_tabletop
 from msm_plugin.data.io import read_label
 from msm_plugin.evaluation import METRIC_KEYS, uois_metrics
 from msm_plugin.geometry import filter_label_map_off_table
-from msm_plugin.tools.demo import build_predictor, build_table_refiner, find_frames, load_frame, segment_frame
+from msm_plugin.tools.demo import Frame, build_predictor, build_table_refiner, find_frames, load_frame, segment_frame
 from msm_plugin.utils.file_io import atomic_write
 from msm_plugin.utils.visualize import overlay, side_by_side
 
@@ -164,12 +169,40 @@ def _parse_methods(text: str, table_filter: bool) -> List[str]:
     return list(dict.fromkeys(methods))
 
 
+def _labelled_frames(args: argparse.Namespace, jobs: List[dict], camera: Optional[dict]):
+    """(Frame, ground truth (H, W) int64 or None) per job: a frame folder's jobs (find_frames)
+    or a Tabletop layout's records (load_tabletop: own camera, background labels set to 0)."""
+    for job in jobs:
+        if args.tabletop:
+            frame = load_frame(color=job["file_name"], depth=job["depth_file_name"], camera=job["camera"])
+            scene = os.path.basename(os.path.dirname(job["file_name"]))
+            frame = Frame(f"{scene}-{frame.name}", frame.bgr, frame.xyz)
+            gt = read_label(job["label_file_name"])
+            gt = np.where(np.isin(gt, [0, *job.get("background_labels", [])]), 0, gt)
+            lpath = job["label_file_name"]
+        else:
+            frame = load_frame(camera=None if "pcd" in job else camera, **job)
+            lpath = label_path(job)
+            gt = read_label(lpath) if os.path.isfile(lpath) else None
+        if gt is not None and gt.shape != frame.bgr.shape[:2]:
+            raise ValueError(f"label {lpath!r} is {gt.shape[1]}x{gt.shape[0]}, the frame "
+                             f"{frame.bgr.shape[1]}x{frame.bgr.shape[0]}")
+        yield frame, gt
+
+
 def run(args: argparse.Namespace) -> dict:
     """Segment and score every frame; write the outputs; returns the scores.json content."""
     methods = _parse_methods(args.methods, args.table_filter)
-    jobs = find_frames(args.input_dir)
-    camera = read_camera(args.camera or os.path.join(args.input_dir, "camera_params.json")) \
-        if any("pcd" not in j for j in jobs) else None
+    if bool(args.input_dir) == bool(args.tabletop):
+        raise ValueError("give one of --input-dir (a folder of frames) and --tabletop (a Tabletop layout root)")
+    if args.tabletop:
+        jobs, camera = load_tabletop(args.tabletop, split=args.split), None
+        if not jobs:
+            raise FileNotFoundError(f"no Tabletop scenes in {args.tabletop!r} (split {args.split!r})")
+    else:
+        jobs = find_frames(args.input_dir)
+        camera = read_camera(args.camera or os.path.join(args.input_dir, "camera_params.json")) \
+            if any("pcd" not in j for j in jobs) else None
     baseline = PlaneComponents(min_height=args.min_height, neighbour_gap=args.neighbour_gap,
                                min_area=args.min_area, seed=args.seed)
     model = size = refiner = None
@@ -187,16 +220,8 @@ def run(args: argparse.Namespace) -> dict:
     filter_kw = dict(min_above=args.filter_min_above, min_fraction_on_table=args.filter_min_fraction,
                      min_valid_fraction=args.filter_min_valid)
     frames, unlabelled = [], []
-    for job in jobs:
-        frame = load_frame(camera=None if "pcd" in job else camera, **job)
-        lpath = label_path(job)
-        gt = None
-        if os.path.isfile(lpath):
-            gt = read_label(lpath)
-            if gt.shape != frame.bgr.shape[:2]:
-                raise ValueError(f"label {lpath!r} is {gt.shape[1]}x{gt.shape[0]}, the frame "
-                                 f"{frame.bgr.shape[1]}x{frame.bgr.shape[0]}")
-        else:
+    for frame, gt in _labelled_frames(args, jobs, camera):
+        if gt is None:
             unlabelled.append(frame.name)
         labels, times = {}, {}
         t0 = time.perf_counter()
@@ -231,7 +256,7 @@ def run(args: argparse.Namespace) -> dict:
     scored = [f for f in frames if f["labelled"]]
     mean = {m: _mean([f["scores"][m] for f in scored]) for m in methods} if scored else {}
     report = {
-        "input_dir": args.input_dir, "methods": methods, "metric_values": "fractions in [0, 1]",
+        "input_dir": args.input_dir or args.tabletop, "methods": methods, "metric_values": "fractions in [0, 1]",
         "settings": {"baseline": {"min_height": baseline.min_height, "neighbour_gap": baseline.neighbour_gap,
                                   "min_area": baseline.min_area, "seed": baseline.seed},
                      "model": None if model is None else {"config_file": args.config_file or "model_zoo default",
@@ -249,7 +274,10 @@ def run(args: argparse.Namespace) -> dict:
 def argument_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--input-dir", required=True, help="folder of frames (see above)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--input-dir", help="folder of frames (see above)")
+    src.add_argument("--tabletop", metavar="ROOT", help="a dataset in the Tabletop (TOD) layout (see above)")
+    p.add_argument("--split", default="train", help="with --tabletop: train (training_set) or test (test_set)")
     p.add_argument("--output", required=True, help="output folder")
     p.add_argument("--methods", default="baseline,model", help="comma-separated: baseline, model")
     p.add_argument("--camera", help="camera JSON (default: INPUT_DIR/camera_params.json)")
