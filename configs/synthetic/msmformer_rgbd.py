@@ -3,9 +3,9 @@
     python tools/train_net.py --config-file configs/synthetic/msmformer_rgbd.py
 
 Two stages in one command, as the paper trains it: stage 1 pre-trains the RGB-D embedding
-backbone with UCN's metric-learning loss (configs/synthetic/ucn_rgbd.py, 1,600 iterations,
+backbone with UCN's metric-learning loss (configs/synthetic/ucn_rgbd.py, 800 iterations,
 into <output_dir>/pretrain); stage 2 trains the whole MSMFormer (backbone fine-tuned at the
-full learning rate, MS decoder from random weights) from it for 1,200 iterations. The training
+full learning rate, MS decoder from random weights) from it for 1,000 iterations. The training
 and the held-out test sets are generated on first use and cached under
 $MSM_DATASETS/synthetic_tabletop/ (msm_plugin.data.datasets.synthetic_cached). Training ends
 with the UOIS evaluation on the test set; the output folder gets model_final.pth,
@@ -15,7 +15,7 @@ CPU-sized model and budget (in brackets: the published model, configs/tabletop/m
   input 96 x 128 (480 x 640), one UCN ResNet34-8s on RGB + XYZ, "early" fusion (two
   networks summed, "add"), width 16 (64) at output stride 4 (8), embedding 32 (64), decoder hidden 64 (256), 4 heads (8), FFN 128 (2048), 20 queries
   (100), 3 layers (6), cross-attention memory pooled 2x (full resolution), mask features 64
-  (256), 1024 sampled points (12544), batch 4 (4), 1,600 UCN + 1,200 MSMFormer iterations
+  (256), 1024 sampled points (12544), batch 4 (4), 800 UCN + 1,000 MSMFormer iterations
   (UCN: 200,000 at batch 16; MSMFormer: 71,000), AdamW lr 1e-3 (1e-4) with a cosine decay in
   both stages, no 0.1x backbone lr, gradient clipping at 1.0 (0.01), no augmentation, score
   threshold 0.5 (0.7), overlap threshold 0.5 (none); 400 training scenes x 5 views, 20 test
@@ -30,16 +30,17 @@ HEIGHT, WIDTH = 96, 128
 TRAIN_SCENES = 400  # x 5 views each; the test set: 20 x 5 (msmformer_rgbd_full.py)
 FOCAL_SCALE = 2.0  # the Tabletop focal length x2: a centre crop of a 192 x 256 view
 WIDTH_BACKBONE, EMBED, HIDDEN, QUERIES, LAYERS, POINTS = 16, 32, 64, 20, 3, 1024
-# stage 1 (UCN embedding), stage 2 (the whole MSMFormer): sized to stay under 30 min on a
-# 2.7x slower 2-core CPU (docs/RESULTS.md)
+# stage 1 (UCN embedding), stage 2 (the whole MSMFormer): 10 min on the 2-core CPU of
+# docs/RESULTS.md, so under 30 min on one 2.7x slower; 1,600 + 1,200 (14 min): 77.7 / 59.2 / 64.2
+# against 68.0 / 44.3 / 49.6
 PRETRAIN_ITERS, ITERS = 800, 1000
 
 model.backbone.width = WIDTH_BACKBONE
 model.backbone.embedding_dim = EMBED
 # Early fusion (UCN's option: one ResNet34-8s on RGB + XYZ, 6 channels) instead of the
 # published "add" (two networks): 1.5-1.7x faster per iteration, so more iterations in the
-# same time. Same ~14 min budget: early, 1,600 + 1,200 iterations: overlap / boundary F
-# 77.7 / 59.2; add, 1,000 + 750: 70.2 / 49.4 (early at add's 1,000 + 750: 68.5 / 45.7).
+# same time. In ~14 min: early, 1,600 + 1,200 iterations: overlap / boundary F 77.7 / 59.2;
+# add, 1,000 + 750: 70.2 / 49.4 (early at add's 1,000 + 750: 68.5 / 45.7).
 model.backbone.fusion = "early"
 # Stride 4 (the stem's max-pool dropped) instead of 8: at 96 x 128 a stride-8 grid gives a
 # median object (300 pixels) 2 x 2 cells. Overlap / boundary F at 600 iterations: 57.4 / 29.9
