@@ -103,3 +103,20 @@ def test_env_info_and_logger(tmp_path):
         h.flush()
     assert "hello from rank 1" in (tmp_path / "log.txt.rank1").read_text()
     assert not any(isinstance(h, logging.StreamHandler) and not isinstance(h, logging.FileHandler) for h in logger.handlers)
+
+
+def test_eval_only_setup_keeps_the_runs_config(tmp_path):
+    import argparse
+
+    from msm_plugin.config import LazyConfig
+    from msm_plugin.engine.defaults import default_setup
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.create({"train": {"output_dir": str(tmp_path), "seed": 1}, "model": {"width": 16}})
+    default_setup(cfg, argparse.Namespace(config_file="", eval_only=False))
+    trained = (tmp_path / "config.yaml").read_text()
+    cfg.model.width = 99  # evaluated with other settings: the training run's record stays
+    default_setup(cfg, argparse.Namespace(config_file="", eval_only=True))
+    assert (tmp_path / "config.yaml").read_text() == trained
+    assert LazyConfig.load(str(tmp_path / "config_eval.yaml")).model.width == 99
+    assert (tmp_path / "env_eval.txt").is_file() and (tmp_path / "env.txt").is_file()

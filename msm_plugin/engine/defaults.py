@@ -76,8 +76,10 @@ def default_setup(cfg: Any, args: argparse.Namespace) -> None:
     """Create the output folder, set up logging, record config/environment, seed the RNGs.
 
     Writes ``log.txt`` (``log.txt.rank<r>`` for other ranks), ``config.yaml`` and ``env.txt``
-    to ``cfg.train.output_dir``. Seeds with ``cfg.train.seed + rank`` (a negative or missing
-    seed draws one at random).
+    to ``cfg.train.output_dir``; with ``args.eval_only``, ``config_eval.yaml`` and
+    ``env_eval.txt`` instead, so that evaluating a finished run keeps the config it was
+    trained with. Seeds with ``cfg.train.seed + rank`` (a negative or missing seed draws one
+    at random).
     """
     from ..config import LazyConfig
 
@@ -98,9 +100,10 @@ def default_setup(cfg: Any, args: argparse.Namespace) -> None:
             logger.info(f"Contents of args.config_file={args.config_file}:\n{f.read()}")
 
     if comm.is_main_process() and output_dir:
-        with open(os.path.join(output_dir, "env.txt"), "w") as f:
+        suffix = "_eval" if getattr(args, "eval_only", False) else ""
+        with open(os.path.join(output_dir, f"env{suffix}.txt"), "w") as f:
             f.write(env_info + "\n")
-        path = os.path.join(output_dir, "config.yaml")
+        path = os.path.join(output_dir, f"config{suffix}.yaml")
         try:
             LazyConfig.save(cfg, path)
             logger.info(f"Full config saved to {path}")
