@@ -105,12 +105,16 @@ def test_env_info_and_logger(tmp_path):
     assert not any(isinstance(h, logging.StreamHandler) and not isinstance(h, logging.FileHandler) for h in logger.handlers)
 
 
-def test_eval_only_setup_keeps_the_runs_config(tmp_path):
+def test_eval_only_setup_keeps_the_runs_config(tmp_path, monkeypatch):
     import argparse
 
     from msm_plugin.config import LazyConfig
+    from msm_plugin.engine import defaults
     from msm_plugin.engine.defaults import default_setup
     from omegaconf import OmegaConf
+
+    # the package loggers stay as they are (setup_logger is cached and stops propagation)
+    monkeypatch.setattr(defaults, "setup_logger", lambda *a, name="", **k: logging.getLogger("msm_setup_test." + name))
 
     cfg = OmegaConf.create({"train": {"output_dir": str(tmp_path), "seed": 1}, "model": {"width": 16}})
     default_setup(cfg, argparse.Namespace(config_file="", eval_only=False))

@@ -18,9 +18,6 @@ ROOT = Path(__file__).resolve().parents[1]
 TRAIN_NET = ROOT / "tools" / "train_net.py"
 TINY = ROOT / "tests" / "configs" / "engine_tiny.py"
 TINY_EVAL = ROOT / "tests" / "configs" / "engine_tiny_eval.py"
-torch.set_num_threads(1)
-
-
 
 
 def test_help_lists_every_flag():
@@ -89,7 +86,9 @@ def test_eval_only_loads_weights(tmp_path):
     log = (tmp_path / "eval" / "log.txt").read_text()
     results = ast.literal_eval(re.search(r"Results on toy: (\{.*\})", log).group(1))
     assert results["mse"] == pytest.approx(expected, rel=1e-6)
-    assert "model_final.pth" in (tmp_path / "eval" / "config.yaml").read_text()
+    # the evaluation records its config beside a training run's, never over it
+    assert "model_final.pth" in (tmp_path / "eval" / "config_eval.yaml").read_text()
+    assert not (tmp_path / "eval" / "config.yaml").exists()
 
 
 def test_do_test_without_test_set_returns_empty(tmp_path):
