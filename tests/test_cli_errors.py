@@ -22,9 +22,6 @@ TRAIN_NET = ROOT / "tools" / "train_net.py"
 CONVERT = ROOT / "tools" / "convert_checkpoint.py"
 TINY = ROOT / "tests" / "configs" / "engine_tiny.py"
 TINY_EVAL = ROOT / "tests" / "configs" / "engine_tiny_eval.py"
-torch.set_num_threads(1)
-
-
 
 
 def _run(*argv, cwd):

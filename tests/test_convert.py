@@ -23,7 +23,6 @@ from msm_plugin.modeling.pixel_decoder import SimplePixelDecoder
 from msm_plugin.modeling.ucn import UCN
 from msm_plugin.registry import build_transformer_decoder
 
-torch.set_num_threads(2)
 
 ROOT = Path(__file__).resolve().parents[1]
 TOOL = ROOT / "tools" / "convert_checkpoint.py"

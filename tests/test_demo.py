@@ -14,7 +14,6 @@ from msm_plugin.config import LazyConfig
 from msm_plugin.tools import demo
 from msm_plugin.utils.visualize import confidence_heatmap, id_colors, overlay
 
-torch.set_num_threads(2)
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "real_frames"

@@ -24,7 +24,6 @@ from msm_plugin.utils.events import EventWriter, get_event_storage
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_CONFIG = ROOT / "tests" / "configs" / "engine_tiny.py"
-torch.set_num_threads(1)
 
 
 def _load(name, path):

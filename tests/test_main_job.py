@@ -16,7 +16,6 @@ from msm_plugin.data.datasets import synthetic_cached
 from msm_plugin.engine import check_backbone_fits, do_pretrain
 from msm_plugin.data.datasets.synthetic_cached import synthetic_cache_dir, synthetic_tabletop_dicts
 
-torch.set_num_threads(2)
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs" / "synthetic"

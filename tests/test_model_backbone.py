@@ -11,8 +11,6 @@ from msm_plugin.registry import BACKBONE_REGISTRY, build_backbone
 from shared_data import fake_state_dict, published_shapes
 from tolerance import assert_close_scaled, scaled_error
 
-torch.set_num_threads(2)
-
 
 def _shapes(module):
     return {k: tuple(v.shape) for k, v in module.state_dict().items()}

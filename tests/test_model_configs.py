@@ -7,7 +7,6 @@ import torch
 from msm_plugin.config import LazyConfig, instantiate
 from shared_data import PARITY, fake_state_dict, to_our_keys
 
-torch.set_num_threads(2)
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs" / "tabletop"

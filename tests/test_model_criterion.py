@@ -11,8 +11,6 @@ from msm_plugin.modeling.point_sampling import (
 )
 from tolerance import assert_close_scaled
 
-torch.set_num_threads(1)
-
 
 def test_point_sample_reads_pixel_centres():
     x = torch.arange(12.0).view(1, 1, 3, 4)

@@ -16,7 +16,6 @@ from msm_plugin.modeling.transformer_decoder.layers import hidden_from_logits
 from msm_plugin.registry import build_transformer_decoder
 from tolerance import assert_close_scaled, scaled_error
 
-torch.set_num_threads(1)
 
 SMALL = dict(in_channels=8, hidden_dim=16, num_queries=5, nheads=2, dim_feedforward=32, num_layers=3, mask_dim=12)
 

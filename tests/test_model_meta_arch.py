@@ -8,7 +8,6 @@ from msm_plugin.modeling.pixel_decoder import SimplePixelDecoder
 from msm_plugin.registry import build_transformer_decoder
 from tolerance import assert_close_scaled
 
-torch.set_num_threads(2)
 
 NUM_QUERIES = 6
 

@@ -16,7 +16,6 @@ from msm_plugin.registry import PIXEL_DECODER_REGISTRY, build_pixel_decoder
 from shared_data import fake_state_dict, published_shapes
 from tolerance import assert_close_scaled
 
-torch.set_num_threads(2)
 PREFIX = "sem_seg_head.pixel_decoder."
 
 

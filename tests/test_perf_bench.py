@@ -45,7 +45,6 @@ def test_bench_runs_the_shipped_model(tmp_path):
 
 def test_bench_inference_options_run_on_cpu(tmp_path):
     # the CUDA options (autocast, channels_last) share the code path; bf16 autocast runs on CPU
-    torch.set_num_threads(1)
     spec = dict(model="zoom_in", device="cpu", impl="sparse", size=[32, 32], threads=1, warmup=0, repeats=1,
                 amp="bf16", channels_last=True, compile=False, save=str(tmp_path / "o.pt"))
     r = _bench().run_child(spec)

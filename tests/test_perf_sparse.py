@@ -75,10 +75,16 @@ def test_sparse_cross_attention_equals_dense_and_skips_hidden_tiles(tile, monkey
     seen = to_tiles((logits[0] >= 0) | free[:, None, None], tile, False).any(-1)  # (Q, n_tiles)
     tkeys = tile[0] * tile[1]
     groups = plan_groups(seen, tkeys)
-    assert c.scored == heads * sum(n * len(t) for t, n in groups) * tkeys
-    assert c.scored <= (1 + sa.GROUP_SLACK) * heads * int(seen.sum()) * tkeys
-    assert c.projected_keys == int(seen.any(0).sum()) * tkeys
-    assert c.dense == heads * nq * h * w and c.total_keys == seen.shape[1] * tkeys
+    # real keys per tile (37 x 45 fills no tile shape exactly: the last row / column is partial)
+    real = to_tiles(torch.ones(1, h, w), tile, 0.0)[0].sum(-1).long()
+    assert real.sum() == h * w and (real < tkeys).any()
+    assert c.scored == heads * sum(n * int(real[t].sum()) for t, n in groups)
+    assert c.padding == heads * sum(n * len(t) for t, n in groups) * tkeys - c.scored
+    # the plan's bound, in whole tiles: at most the slack over the tiles' own pairs
+    assert c.scored + c.padding <= (1 + sa.GROUP_SLACK) * heads * int(seen.sum()) * tkeys
+    assert c.projected_keys == int(real[seen.any(0)].sum())
+    assert c.dense == heads * nq * h * w and c.total_keys == h * w
+    assert c.scored < c.dense  # the hidden tiles are skipped
 
 
 def test_tiles_no_query_sees_are_never_projected():

@@ -1,0 +1,19 @@
+"""Settings every test shares."""
+import os
+
+import pytest
+import torch
+
+# Every test runs with this many torch threads (MSM_TEST_THREADS, default 1): the tests use
+# tiny tensors, where threads cost more than they save, and a test's thread count (so its
+# float reduction order) does not depend on which files were collected with it.
+THREADS = int(os.environ.get("MSM_TEST_THREADS", "1"))
+
+
+@pytest.fixture(autouse=True)
+def torch_threads():
+    """The torch thread count of the test (restored after it)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(THREADS)
+    yield THREADS
+    torch.set_num_threads(before)
