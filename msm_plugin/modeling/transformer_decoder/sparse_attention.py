@@ -52,7 +52,9 @@ def fixed_shift_ok(kappa: float, dtype: torch.dtype) -> bool:
 class ScoreCounter:
     """Counts what the sparse paths compute while active (``with ScoreCounter() as c:``):
     ``scored`` (query, key) pairs per head against ``dense`` = heads x Q x K per call, and
-    ``projected_keys`` against ``total_keys``. Operation counts, not time, for tests."""
+    ``projected_keys`` against ``total_keys``, all over the real keys; ``padding``: the pairs
+    scored on the padding that fills the last row / column of tiles (work, but no key of the
+    dense problem). Operation counts, not time, for tests."""
 
     _active: List["ScoreCounter"] = []
     _lock = threading.Lock()
@@ -62,6 +64,7 @@ class ScoreCounter:
         self.dense = 0
         self.projected_keys = 0
         self.total_keys = 0
+        self.padding = 0
 
     def __enter__(self) -> "ScoreCounter":
         with ScoreCounter._lock:
@@ -73,13 +76,14 @@ class ScoreCounter:
             ScoreCounter._active.remove(self)
 
     @classmethod
-    def add(cls, scored: int, dense: int, projected_keys: int = 0, total_keys: int = 0) -> None:
+    def add(cls, scored: int, dense: int, projected_keys: int = 0, total_keys: int = 0, padding: int = 0) -> None:
         with cls._lock:
             for c in cls._active:
                 c.scored += scored
                 c.dense += dense
                 c.projected_keys += projected_keys
                 c.total_keys += total_keys
+                c.padding += padding
 
 
 def _popcount(x: int) -> int:
@@ -277,6 +281,8 @@ def sparse_cross_attention(
     h, w = size
     nty, ntx = -(-h // th), -(-w // tw)
     n_tiles, tkeys = nty * ntx, th * tw
+    # real (not padding) keys per tile: the last tile row / column may be partial
+    real_keys = [min(th, h - ty * th) * min(tw, w - tx * tw) for ty in range(nty) for tx in range(ntx)]
     # position terms per tile row / column, transposed (the padding's keys are never seen)
     pos_y = pos_y_term.new_zeros((embed, nty * th))
     pos_y[:, :h] = pos_y_term.t()
@@ -310,7 +316,8 @@ def sparse_cross_attention(
             workers = max(1, min(workers, len(groups)))
             acc_f = qs.new_zeros((workers, heads, nq, c_in + 1))  # weighted features + sums
             acc_v = qs.new_zeros((workers, heads, nq, d + 1))  # weighted values + sums
-            counts = [0] * workers
+            counts = [0] * workers  # scored pairs on real keys, per worker
+            padded = [0] * workers  # scored pairs on the padding
 
             def job(group, wid):
                 tile_ids, n = group
@@ -352,12 +359,14 @@ def sparse_cross_attention(
                     target.add_(part)
                 else:
                     target.index_add_(1, rows, part)
-                counts[wid] += heads * n * keys_n
+                real = sum(real_keys[t] for t in tile_ids)
+                counts[wid] += heads * n * real
+                padded[wid] += heads * n * (keys_n - real)
 
             _run_spread([lambda wid, grp=grp: job(grp, wid) for grp in groups], workers)
         acc_f, acc_v = acc_f.sum(0), acc_v.sum(0)
-        projected = sum(len(t) for t, _ in groups) * tkeys
-        ScoreCounter.add(sum(counts), heads * nq * h * w, projected, n_tiles * tkeys)
+        projected = sum(real_keys[t] for tile_ids, _ in groups for t in tile_ids)
+        ScoreCounter.add(sum(counts), heads * nq * h * w, projected, h * w, sum(padded))
         # sum_k w_k V_k = W_v (sum_k w_k F_k) + bias_v sum_k w_k, per head
         num = torch.bmm(acc_f[..., :c_in], w_v_heads.transpose(1, 2))
         num = num + acc_f[..., c_in:] * bias_v.view(heads, 1, d) + acc_v[..., :d]
