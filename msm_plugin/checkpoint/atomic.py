@@ -6,10 +6,10 @@ import logging
 import os
 import re
 import shutil
-import tempfile
 from typing import Callable, List, Optional
 
 from ..utils.errors import UserFacingError
+from ..utils.file_io import write_through_temporary
 
 __all__ = ["NoSpaceLeftError", "atomic_write", "remove_stale_temporaries"]
 
@@ -59,23 +59,12 @@ def atomic_write(path: str, write_fn: Callable, *, if_no_space: str = _KEPT) -> 
     removes the temporary; a full disk raises ``NoSpaceLeftError`` naming ``path``, followed
     by ``if_no_space`` (what the user should do).
     """
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=folder)
     try:
-        with os.fdopen(fd, "wb") as f:
-            write_fn(f)
-            f.flush()
-            os.fsync(f.fileno())
-        # mkstemp creates the file as 0600; give it the mode a plain open() would.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
+        write_through_temporary(path, write_fn)
     except BaseException as e:
-        if os.path.exists(tmp):
-            os.remove(tmp)
         reason = _no_space_reason(e)
         if reason is not None:
+            folder = os.path.dirname(os.path.abspath(path))
             raise NoSpaceLeftError(
                 errno.ENOSPC,
                 f"no space left writing {path} ({reason}; {_free_space(folder)}): {if_no_space}",

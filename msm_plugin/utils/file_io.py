@@ -18,14 +18,13 @@ class OutputWriteError(UserFacingError, OSError):
     """A file or folder that could not be written; the message names it."""
 
 
-def atomic_write(path: str, write_fn: Callable[[IO[bytes]], Any]) -> None:
-    """Write ``path`` through ``write_fn(binary file)`` into a temporary file, then rename it."""
+def write_through_temporary(path: str, write_fn: Callable[[IO[bytes]], Any]) -> None:
+    """Write ``path`` through ``write_fn(binary file)`` into a temporary beside it (fsynced),
+    then rename it over ``path`` (atomic on POSIX). On any error the temporary is removed,
+    ``path`` is unchanged and the error is raised as it is (callers translate it)."""
     path = str(path)
     folder = os.path.dirname(os.path.abspath(path))
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=folder)
-    except OSError as e:
-        raise OutputWriteError(f"cannot write {path!r}: {e.strerror or e}") from e
+    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=folder)
     try:
         with os.fdopen(fd, "wb") as fh:
             write_fn(fh)
@@ -35,14 +34,23 @@ def atomic_write(path: str, write_fn: Callable[[IO[bytes]], Any]) -> None:
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
-    except BaseException as e:
+    except BaseException:
         try:
             os.remove(tmp)
         except OSError:
             pass
-        if isinstance(e, OSError) and not isinstance(e, OutputWriteError):
-            raise OutputWriteError(f"cannot write {path!r}: {e.strerror or e}") from e
         raise
+
+
+def atomic_write(path: str, write_fn: Callable[[IO[bytes]], Any]) -> None:
+    """Write ``path`` through ``write_fn(binary file)`` into a temporary file, then rename it;
+    an OS error raises OutputWriteError naming ``path``."""
+    try:
+        write_through_temporary(path, write_fn)
+    except OSError as e:
+        if isinstance(e, OutputWriteError):
+            raise
+        raise OutputWriteError(f"cannot write {str(path)!r}: {e.strerror or e}") from e
 
 
 def write_image(path: str, image: np.ndarray) -> None:
