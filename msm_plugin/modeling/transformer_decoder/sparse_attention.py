@@ -340,7 +340,10 @@ def sparse_cross_attention(
                         q_g = q_g.index_select(1, rows)
                     # no mask needed where each query of the group sees every key of it
                     if not (full[:, tid] if rows is None else full.index_select(0, rows)[:, tid]).all():
-                        lg_g = logit_tiles[:, tid] if rows is None else logit_tiles.index_select(0, rows)[:, tid]
+                        # the group's tiles first: selecting rows first would copy every tile
+                        lg_g = logit_tiles.index_select(1, tid)
+                        if rows is not None:
+                            lg_g = lg_g.index_select(0, rows)
                         keep = (~(lg_g.view(n, keys_n) < 0)).to(qs.dtype)
                 wts = torch.bmm(q_g, unit).exp_()  # (heads, n, keys)
                 if keep is not None:
