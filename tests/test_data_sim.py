@@ -295,3 +295,33 @@ def test_cli_generator_options(tmp_path, capsys):
 
     d = cv2.imread(str(out / "disparity" / "test0.png"), cv2.IMREAD_UNCHANGED)
     assert d.shape == (60, 80) and (d[:, -1] == 0).all()  # Kinect's 8 invalid columns at 640: 1 at 80
+
+
+@pytest.mark.parametrize("container", ["procedural bowl", "024_bowl", "025_mug"])
+def test_things_rest_inside_open_containers(container):
+    """A bowl or mug collides as convex pieces: a ball dropped into it comes to rest inside,
+    below the rim (one convex hull would hold it on top, at the rim)."""
+    from msm_plugin.data.sim import assets
+
+    mesh = assets.bowl(0.08, 0.05, 0.005) if container == "procedural bowl" else assets.ycb_mesh(container)
+    assert mesh.collision == "pieces" and len(assets.convex_pieces(mesh)) > 8
+    world = World()
+    try:
+        p, c = world.p, world.client
+        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        p.setPhysicsEngineParameter(fixedTimeStep=1.0 / 240, numSolverIterations=30, physicsClientId=c)
+        world._add(assets.box(0.5, 0.5, 0.01, "table"), mass=0.0, position=(0, 0, -0.01))
+        half = mesh.half_extents
+        body = world._add(mesh, mass=0.3, position=(0, 0, half[2] + 0.002))
+        r = 0.25 * float(min(half[:2]))
+        ball = world._add(assets.ellipsoid(r, r, r), mass=0.02, position=(0, 0, 2 * half[2] + 0.05))
+        for _ in range(720):
+            p.stepSimulation(physicsClientId=c)
+        pos, rot = world.pose_of(body)
+        ball_pos, _ = world.pose_of(ball)
+        rim = pos[2] + half[2]
+        assert rot[2, 2] > 0.99  # still upright
+        assert 0.0 < ball_pos[2] - r < rim - 0.5 * half[2]  # inside, on its floor, not on the rim
+        assert np.linalg.norm(ball_pos[:2] - pos[:2]) < float(half[:2].max())
+    finally:
+        world.close()

@@ -100,10 +100,29 @@ class World:
                                              physicsClientId=c)
             elif mesh.collision == "sphere":
                 col = p.createCollisionShape(p.GEOM_SPHERE, radius=float(he[0]), physicsClientId=c)
+            elif mesh.collision == "pieces":
+                pieces = [p.createCollisionShape(p.GEOM_MESH, vertices=x.tolist(), physicsClientId=c)
+                          for x in assets.convex_pieces(mesh)]
             else:
                 col = p.createCollisionShape(p.GEOM_MESH, vertices=mesh.vertices.tolist(), physicsClientId=c)
         vis = p.createVisualShape(p.GEOM_MESH, vertices=mesh.vertices.tolist(),
                                   indices=mesh.faces.reshape(-1).tolist(), physicsClientId=c)
+        if collide and mesh.collision == "pieces" and len(pieces) > 1:
+            # pybullet builds no compound from vertex lists: one fixed link per further piece,
+            # all in the body's frame; the mass is shared out
+            n = len(pieces) - 1
+            share = mass / (n + 1)
+            return p.createMultiBody(
+                baseMass=share, baseCollisionShapeIndex=pieces[0], baseVisualShapeIndex=vis,
+                basePosition=list(position), baseOrientation=list(orientation),
+                linkMasses=[share] * n, linkCollisionShapeIndices=pieces[1:], linkVisualShapeIndices=[-1] * n,
+                linkPositions=[[0, 0, 0]] * n, linkOrientations=[[0, 0, 0, 1]] * n,
+                linkInertialFramePositions=[[0, 0, 0]] * n, linkInertialFrameOrientations=[[0, 0, 0, 1]] * n,
+                linkParentIndices=[0] * n, linkJointTypes=[p.JOINT_FIXED] * n, linkJointAxis=[[0, 0, 1]] * n,
+                physicsClientId=c)
+        if collide and mesh.collision == "pieces":
+            col = pieces[0] if pieces else p.createCollisionShape(p.GEOM_MESH, vertices=mesh.vertices.tolist(),
+                                                                 physicsClientId=c)
         return p.createMultiBody(baseMass=mass, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
                                  basePosition=list(position), baseOrientation=list(orientation), physicsClientId=c)
 
@@ -236,9 +255,11 @@ class World:
                 vol = float(np.prod(2 * he))
                 mass = float(np.clip(vol * rng.uniform(150, 700), 0.01, 2.0))
                 uid = self._add(mesh, mass=mass, position=(xy[0], xy[1], z), orientation=q)
-                p.changeDynamics(uid, -1, lateralFriction=float(rng.uniform(0.5, 1.0)), rollingFriction=0.002,
-                                 spinningFriction=0.002, restitution=0.0, linearDamping=0.1, angularDamping=0.3,
-                                 physicsClientId=c)
+                friction = float(rng.uniform(0.5, 1.0))
+                for link in range(-1, p.getNumJoints(uid, physicsClientId=c)):  # the base and any pieces
+                    p.changeDynamics(uid, link, lateralFriction=friction, rollingFriction=0.002,
+                                     spinningFriction=0.002, restitution=0.0, linearDamping=0.1,
+                                     angularDamping=0.3, physicsClientId=c)
                 dropped.append(Body(uid, 0, mesh, random_appearance(rng, period=(0.02, 0.2))))
             moving = dropped
             start = steps
