@@ -91,7 +91,7 @@ class World:
              collide: bool = True) -> int:
         p, c = self.p, self.client
         he = mesh.half_extents
-        col = -1
+        col, pieces = -1, []
         if collide:
             if mesh.collision == "box":
                 col = p.createCollisionShape(p.GEOM_BOX, halfExtents=he.tolist(), physicsClientId=c)
@@ -100,14 +100,14 @@ class World:
                                              physicsClientId=c)
             elif mesh.collision == "sphere":
                 col = p.createCollisionShape(p.GEOM_SPHERE, radius=float(he[0]), physicsClientId=c)
-            elif mesh.collision == "pieces":
-                pieces = [p.createCollisionShape(p.GEOM_MESH, vertices=x.tolist(), physicsClientId=c)
-                          for x in assets.convex_pieces(mesh)]
+            elif mesh.collision == "pieces" and (parts := assets.convex_pieces(mesh)):
+                pieces = [p.createCollisionShape(p.GEOM_MESH, vertices=x.tolist(), physicsClientId=c) for x in parts]
+                col = pieces[0]
             else:
                 col = p.createCollisionShape(p.GEOM_MESH, vertices=mesh.vertices.tolist(), physicsClientId=c)
         vis = p.createVisualShape(p.GEOM_MESH, vertices=mesh.vertices.tolist(),
                                   indices=mesh.faces.reshape(-1).tolist(), physicsClientId=c)
-        if collide and mesh.collision == "pieces" and len(pieces) > 1:
+        if len(pieces) > 1:
             # pybullet builds no compound from vertex lists: one fixed link per further piece,
             # all in the body's frame; the mass is shared out
             n = len(pieces) - 1
@@ -120,9 +120,6 @@ class World:
                 linkInertialFramePositions=[[0, 0, 0]] * n, linkInertialFrameOrientations=[[0, 0, 0, 1]] * n,
                 linkParentIndices=[0] * n, linkJointTypes=[p.JOINT_FIXED] * n, linkJointAxis=[[0, 0, 1]] * n,
                 physicsClientId=c)
-        if collide and mesh.collision == "pieces":
-            col = pieces[0] if pieces else p.createCollisionShape(p.GEOM_MESH, vertices=mesh.vertices.tolist(),
-                                                                 physicsClientId=c)
         return p.createMultiBody(baseMass=mass, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
                                  basePosition=list(position), baseOrientation=list(orientation), physicsClientId=c)
 
