@@ -113,7 +113,6 @@ class MSMFormer(nn.Module):
         self.freeze_backbone = freeze_backbone
         if freeze_backbone:
             self.backbone.requires_grad_(False)
-        self.compile_backbone = bool(compile_backbone)
         # a plain attribute, not a submodule: state-dict keys stay the backbone's
         self._compiled_backbone = CompiledForward(module=backbone, name="backbone") if compile_backbone else None
         # not saved in checkpoints (the published ones have no such keys)
