@@ -173,6 +173,7 @@ def test_a_tabletop_layout_is_scored_with_each_scenes_camera(sf, tmp_path):
     from msm_plugin.baselines import PlaneComponents
     from msm_plugin.data.datasets.tabletop import load_tabletop
     from msm_plugin.data.frame import read_rgbd_frame
+    from msm_plugin.data.io import read_label
     from msm_plugin.data.synthetic.formats import generate_dataset
     from msm_plugin.evaluation import uois_metrics
 
@@ -186,8 +187,6 @@ def test_a_tabletop_layout_is_scored_with_each_scenes_camera(sf, tmp_path):
     # the numbers of the baseline on each view, with the table label as background
     r = records[-1]
     _, xyz = read_rgbd_frame(color=r["file_name"], depth=r["depth_file_name"], camera=r["camera"])
-    from msm_plugin.data.io import read_label
-
     gt = read_label(r["label_file_name"])
     gt[np.isin(gt, [0, *r["background_labels"]])] = 0
     expected = uois_metrics(PlaneComponents()(xyz), gt)

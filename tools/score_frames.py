@@ -40,6 +40,7 @@ from msm_plugin.data.datasets.tabletop import load_tabletop
 from msm_plugin.data.io import read_label
 from msm_plugin.evaluation import METRIC_KEYS, uois_metrics
 from msm_plugin.geometry import filter_label_map_off_table
+from msm_plugin.structures import contiguous_labels
 from msm_plugin.tools.demo import Frame, build_predictor, build_table_refiner, find_frames, load_frame, segment_frame
 from msm_plugin.utils.file_io import atomic_write
 from msm_plugin.utils.visualize import overlay, side_by_side
@@ -177,8 +178,7 @@ def _labelled_frames(args: argparse.Namespace, jobs: List[dict], camera: Optiona
             frame = load_frame(color=job["file_name"], depth=job["depth_file_name"], camera=job["camera"])
             scene = os.path.basename(os.path.dirname(job["file_name"]))
             frame = Frame(f"{scene}-{frame.name}", frame.bgr, frame.xyz)
-            gt = read_label(job["label_file_name"])
-            gt = np.where(np.isin(gt, [0, *job.get("background_labels", [])]), 0, gt)
+            gt = contiguous_labels(read_label(job["label_file_name"]), job.get("background_labels", ()))
             lpath = job["label_file_name"]
         else:
             frame = load_frame(camera=None if "pcd" in job else camera, **job)
@@ -193,8 +193,6 @@ def _labelled_frames(args: argparse.Namespace, jobs: List[dict], camera: Optiona
 def run(args: argparse.Namespace) -> dict:
     """Segment and score every frame; write the outputs; returns the scores.json content."""
     methods = _parse_methods(args.methods, args.table_filter)
-    if bool(args.input_dir) == bool(args.tabletop):
-        raise ValueError("give one of --input-dir (a folder of frames) and --tabletop (a Tabletop layout root)")
     if args.tabletop:
         jobs, camera = load_tabletop(args.tabletop, split=args.split), None
         if not jobs:
