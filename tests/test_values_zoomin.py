@@ -5,7 +5,7 @@ import torch
 from torch import nn
 
 from msm_plugin.modeling.zoom_in import ZoomInRefiner
-from msm_plugin.structures import label_map_to_masks
+from test_zoomin_refiner import GroundTruthStage, contract_output
 from tolerance import assert_close_scaled
 
 H, W = 40, 48
@@ -13,17 +13,6 @@ CROP = 16
 # object: rows 10..17, cols 12..21 (tight box x 12..21, y 10..17: width 9, height 7 as
 # x_max - x_min, the published convention)
 Y0, Y1, X0, X1 = 10, 17, 12, 21
-
-
-def _contract(label_map):
-    masks = label_map_to_masks(label_map)
-    return {"instances": {"masks": masks, "scores": torch.ones(masks.shape[0])}, "label_map": label_map,
-            "confidence": (label_map > 0).float()}
-
-
-class FirstStage(nn.Module):
-    def forward(self, batched_inputs):
-        return [_contract(x["label"].long()) for x in batched_inputs]
 
 
 class Recorder(nn.Module):
@@ -35,7 +24,7 @@ class Recorder(nn.Module):
 
     def forward(self, batched_inputs):
         self.inputs += batched_inputs
-        return [_contract(torch.zeros(x["image"].shape[-2:], dtype=torch.long)) for x in batched_inputs]
+        return [contract_output(torch.zeros(x["image"].shape[-2:], dtype=torch.long)) for x in batched_inputs]
 
 
 def _coordinate_frame():
@@ -68,7 +57,7 @@ CASES = {
 def test_second_stage_sees_the_padded_box(padding):
     x0, y0, x1, y1 = CASES[padding]
     second = Recorder()
-    model = ZoomInRefiner(first_stage=FirstStage(), second_stage=second, crop_size=CROP, padding=padding,
+    model = ZoomInRefiner(first_stage=GroundTruthStage(), second_stage=second, crop_size=CROP, padding=padding,
                           depth_filter_threshold=None).eval()
     model([_coordinate_frame()])
     (crop,) = second.inputs
@@ -86,11 +75,11 @@ def test_padding_changes_what_is_pasted_back():
     # the overlap filter keeps only while the object fills >= half of it
     class WholeCrop(nn.Module):
         def forward(self, batched_inputs):
-            return [_contract(torch.ones(x["image"].shape[-2:], dtype=torch.long)) for x in batched_inputs]
+            return [contract_output(torch.ones(x["image"].shape[-2:], dtype=torch.long)) for x in batched_inputs]
 
     refined = {}
     for padding in (0.0, 0.1):
-        model = ZoomInRefiner(first_stage=FirstStage(), second_stage=WholeCrop(), crop_size=CROP, padding=padding,
+        model = ZoomInRefiner(first_stage=GroundTruthStage(), second_stage=WholeCrop(), crop_size=CROP, padding=padding,
                               depth_filter_threshold=None).eval()
         (out,) = model([_coordinate_frame()])
         refined[padding] = out["refined_label_map"]
