@@ -72,7 +72,7 @@ def test_masked_entries_get_zero_weight():
 
 def test_attention_rejects_bad_arguments():
     x = torch.randn(1, 1, 2, 3)
-    with pytest.raises(KeyError, match="unknown impl"):
+    with pytest.raises(ValueError, match="unknown attention_impl .nope."):
         hypersphere_attention(x, x, x, 1.0, impl="nope")
     with pytest.raises(TypeError, match="bool"):
         hypersphere_attention(x, x, x, 1.0, attn_mask=torch.zeros(1, 1, 2, 2))

@@ -31,7 +31,7 @@ def _inputs(b=2, heads=4, q=5, k=37, d=8, seed=0, masked=True):
 
 def test_default_is_a_fast_impl():
     assert ha.DEFAULT_IMPL in FAST
-    assert MeanShiftAttention(embed_dim=8, num_heads=2).impl == ha.DEFAULT_IMPL
+    assert MeanShiftAttention(embed_dim=8, num_heads=2).impl is ha.ATTENTION_IMPLS[ha.DEFAULT_IMPL]
 
 
 @pytest.mark.parametrize("impl", FAST)
@@ -82,5 +82,5 @@ def test_module_impls_agree(impl):
 
 
 def test_unknown_impl_is_rejected():
-    with pytest.raises(KeyError, match="unknown impl 'fast'"):
+    with pytest.raises(ValueError, match="unknown attention_impl 'fast'"):
         MeanShiftAttention(embed_dim=8, num_heads=2, impl="fast")

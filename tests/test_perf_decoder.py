@@ -181,7 +181,7 @@ def test_nothing_is_stale_after_a_weight_change_or_a_new_resolution(impl):
 
 
 def test_unknown_attention_impl_is_rejected():
-    with pytest.raises(KeyError, match="unknown attention_impl 'flash'"):
+    with pytest.raises(ValueError, match="unknown attention_impl .flash.; valid: .chunked., .reference., .sdpa., .sparse."):
         MSDecoder(in_channels=6, hidden_dim=C, nheads=4, attention_impl="flash")
 
 

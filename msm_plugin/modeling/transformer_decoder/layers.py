@@ -5,15 +5,15 @@ published models use dropout 0). Attribute names follow the published checkpoint
 ``meanshift_attn`` (hypersphere cross-attention) / ``multihead_attn`` (standard, as in
 Mask2Former), ``self_attn``, ``norm``, ``linear1``, ``linear2``, ``layers``.
 """
-from typing import Optional
+from typing import Optional, Union
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .hypersphere_attention import DEFAULT_IMPL, MeanShiftAttention
+from .hypersphere_attention import DEFAULT_IMPL, AttentionImpl, MeanShiftAttention, get_attention_impl
 from .memory_projection import PixelMemory, folded_projections, position_terms
-from .sparse_attention import TILE_SHAPE, fixed_shift_ok, sparse_cross_attention
+from .sparse_attention import TILE_SHAPE, sparse_cross_attention
 
 
 def _with_pos(x: torch.Tensor, pos: Optional[torch.Tensor]) -> torch.Tensor:
@@ -26,7 +26,7 @@ def _xavier_(module: nn.Module) -> None:
             nn.init.xavier_uniform_(p)
 
 
-def _make_attention(d_model: int, nhead: int, hypersphere: bool, kappa: float, impl: str) -> nn.Module:
+def _make_attention(d_model: int, nhead: int, hypersphere: bool, kappa: float, impl: AttentionImpl) -> nn.Module:
     if hypersphere:
         return MeanShiftAttention(embed_dim=d_model, num_heads=nhead, kappa=kappa, impl=impl)
     return nn.MultiheadAttention(d_model, nhead, dropout=0.0, batch_first=True)
@@ -54,8 +54,9 @@ class CrossAttentionLayer(nn.Module):
     """Queries attend to the memory (pixel features): ``norm(tgt + attn(tgt + qpos, mem + pos, mem))``,
     masked by the previous prediction.
 
-    The layer decides how to turn the memory (the features before ``input_proj``, see
-    ``PixelMemory``) into keys and values; every way gives the same result up to float
+    The attention implementation decides how to turn the memory (the features before
+    ``input_proj``, see ``PixelMemory``) into keys and values
+    (``AttentionImpl.memory_projection``); every way gives the same result up to float
     rounding (``projection_for`` names the one taken):
       - "straightforward": build ``mem = input_proj(F) + level_embed`` and ``pos``, project
         both (standard attention, ``attention_impl="reference"``);
@@ -71,33 +72,30 @@ class CrossAttentionLayer(nn.Module):
         hypersphere: hypersphere (mean-shift) attention, stored as ``meanshift_attn``;
             else standard attention, stored as ``multihead_attn``.
         kappa: hypersphere concentration.
-        attention_impl: implementation key of the hypersphere attention.
+        attention_impl: the hypersphere attention's ``AttentionImpl`` or its name.
     """
 
     def __init__(self, *, d_model: int, nhead: int, hypersphere: bool = True, kappa: float = 30.0,
-                 attention_impl: str = DEFAULT_IMPL):
+                 attention_impl: Union[str, AttentionImpl] = DEFAULT_IMPL):
         super().__init__()
-        attn = _make_attention(d_model, nhead, hypersphere, kappa, attention_impl)
+        attn = _make_attention(d_model, nhead, hypersphere, kappa, get_attention_impl(attention_impl))
         if hypersphere:
             self.meanshift_attn = attn
         else:
             self.multihead_attn = attn
-        self.attention_impl = attention_impl
         self.norm = nn.LayerNorm(d_model)
         _xavier_(self)
 
     def projection_for(self, memory: PixelMemory) -> str:
         """"straightforward", "folded" or "tiled": how ``forward`` projects ``memory`` now."""
-        if not hasattr(self, "meanshift_attn") or self.attention_impl == "reference":
+        if not hasattr(self, "meanshift_attn"):
             return "straightforward"
         attn = self.meanshift_attn
         records = torch.is_grad_enabled() and (
             memory.feats.requires_grad or any(p.requires_grad for p in self.parameters())
             or memory.level_embed.requires_grad or any(p.requires_grad for p in memory.input_proj.parameters())
         )
-        if self.attention_impl == "sparse" and not records and fixed_shift_ok(attn.kappa, memory.feats.dtype):
-            return "tiled"
-        return "folded"
+        return attn.impl.memory_projection(kappa=attn.kappa, dtype=memory.feats.dtype, records=records)
 
     def forward(
         self,
@@ -162,13 +160,13 @@ class SelfAttentionLayer(nn.Module):
         hypersphere: hypersphere (mean-shift) attention instead of the standard one;
             either way stored as ``self_attn``.
         kappa: hypersphere concentration.
-        attention_impl: implementation key of the hypersphere attention.
+        attention_impl: the hypersphere attention's ``AttentionImpl`` or its name.
     """
 
     def __init__(self, *, d_model: int, nhead: int, hypersphere: bool = True, kappa: float = 30.0,
-                 attention_impl: str = DEFAULT_IMPL):
+                 attention_impl: Union[str, AttentionImpl] = DEFAULT_IMPL):
         super().__init__()
-        self.self_attn = _make_attention(d_model, nhead, hypersphere, kappa, attention_impl)
+        self.self_attn = _make_attention(d_model, nhead, hypersphere, kappa, get_attention_impl(attention_impl))
         self.norm = nn.LayerNorm(d_model)
         _xavier_(self)
 

@@ -14,7 +14,7 @@ from torch import nn
 from msm_plugin.registry import TRANSFORMER_DECODER_REGISTRY
 
 from ..position_encoding import PositionEmbeddingSine
-from .hypersphere_attention import ATTENTION_IMPLS, DEFAULT_IMPL
+from .hypersphere_attention import DEFAULT_IMPL, get_attention_impl
 from .layers import MLP, CrossAttentionLayer, FFNLayer, SelfAttentionLayer
 from .memory_projection import PixelMemory
 
@@ -75,10 +75,7 @@ class MSDecoder(nn.Module):
         attention_impl: str = DEFAULT_IMPL,
     ):
         super().__init__()
-        if attention_impl not in ATTENTION_IMPLS:
-            raise KeyError(
-                f"{type(self).__name__}: unknown attention_impl {attention_impl!r}; known: {sorted(ATTENTION_IMPLS)}"
-            )
+        impl = get_attention_impl(attention_impl)
         if num_layers < 1:
             raise ValueError(f"{type(self).__name__}: num_layers must be >= 1, got {num_layers}")
         if hidden_dim % 2 != 0:
@@ -89,7 +86,7 @@ class MSDecoder(nn.Module):
         self.num_feature_levels = num_feature_levels
         self.block_norm = block_norm
         self.use_attention_mask = use_attention_mask
-        self.attention_impl = attention_impl
+        self.attention_impl = impl.name
 
         self.pe_layer = PositionEmbeddingSine(hidden_dim // 2, normalize=True)
         self.transformer_self_attention_layers = nn.ModuleList()
@@ -99,13 +96,13 @@ class MSDecoder(nn.Module):
             self.transformer_cross_attention_layers.append(
                 CrossAttentionLayer(
                     d_model=hidden_dim, nhead=nheads, hypersphere=meanshift_cross_attention,
-                    kappa=kappa, attention_impl=attention_impl,
+                    kappa=kappa, attention_impl=impl,
                 )
             )
             self.transformer_self_attention_layers.append(
                 SelfAttentionLayer(
                     d_model=hidden_dim, nhead=nheads, hypersphere=meanshift_self_attention,
-                    kappa=kappa, attention_impl=attention_impl,
+                    kappa=kappa, attention_impl=impl,
                 )
             )
             self.transformer_ffn_layers.append(FFNLayer(d_model=hidden_dim, dim_feedforward=dim_feedforward))
