@@ -3,7 +3,7 @@ import torch
 from torch import nn
 
 from msm_plugin.utils.compile import CompiledForward
-from test_model_meta_arch import frame, tiny_model
+from tiny_msmformer import frame, tiny_model
 
 
 class _Affine(nn.Module):

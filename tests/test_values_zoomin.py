@@ -5,7 +5,7 @@ import torch
 from torch import nn
 
 from msm_plugin.modeling.zoom_in import ZoomInRefiner
-from test_zoomin_refiner import GroundTruthStage, contract_output
+from zoomin_stages import GroundTruthStage, contract_output
 from tolerance import assert_close_scaled
 
 H, W = 40, 48
