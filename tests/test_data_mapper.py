@@ -9,7 +9,7 @@ from msm_plugin.data import DataFileError, RGBDDatasetMapper, contiguous_labels
 from msm_plugin.data.synthetic import generate_dataset
 from msm_plugin.data.datasets import load_tabletop
 from msm_plugin.data.transforms import (chromatic_jitter, depth_to_xyz, ellipse_dropout,
-                                        gamma_depth_noise, gaussian_process_noise, square_box_around, zoom_in_crop)
+                                        gamma_depth_noise, gaussian_process_noise, zoom_in_crop)
 from tolerance import assert_close_scaled
 
 H, W = 48, 64
@@ -76,15 +76,6 @@ def test_zoom_in_crop_keeps_masks_aligned():
     assert inside.sum() > 100
     assert_close_scaled(img[inside], palette[lab[inside]], 1 / 255, floor=255)  # one grey level (uint8 rounding)
     assert_close_scaled(xz[inside][:, 2], 0.8 - 0.05 * lab[inside], 1e-5)
-
-
-def test_square_box_padding():
-    mask = np.zeros((100, 100), bool)
-    mask[40:50, 30:60] = True  # 30 wide, 10 high
-    x0, y0, x1, y1 = square_box_around(mask, 0.5, (100, 100))
-    assert (x1 - x0, y1 - y0) == (60, 60) and (x0 + x1) / 2 == 45 and (y0 + y1) / 2 == 45
-    x0, y0, x1, y1 = square_box_around(mask, 0.5, (60, 70))  # clipped to the image
-    assert x1 <= 70 and y1 <= 60
 
 
 @pytest.fixture(scope="module")

@@ -1,10 +1,10 @@
 """Pure augmentation functions on numpy arrays; randomness from a numpy Generator argument."""
 from .color import chromatic_jitter
-from .crop import crop_resize, square_box_around, zoom_in_crop
+from .crop import crop_resize, zoom_in_box, zoom_in_crop
 from .depth import ellipse_dropout, gamma_depth_noise, gaussian_process_noise
 from .geometry import depth_to_xyz, resize_rgbd, resize_sample
 
 __all__ = [
-    "chromatic_jitter", "crop_resize", "square_box_around", "zoom_in_crop", "ellipse_dropout",
+    "chromatic_jitter", "crop_resize", "zoom_in_box", "zoom_in_crop", "ellipse_dropout",
     "gamma_depth_noise", "gaussian_process_noise", "depth_to_xyz", "resize_rgbd", "resize_sample",
 ]

@@ -1,5 +1,7 @@
-"""Zoom-in refinement: crop each first-stage object, segment the crop, paste back."""
-from .geometry import crop_and_resize, pad_boxes, tight_boxes
+"""Zoom-in refinement: crop each first-stage object, segment the crop, paste back (the crop
+geometry, shared with the training crops, is ``msm_plugin.structures.crops``)."""
+from msm_plugin.structures.crops import crop_and_resize, pad_boxes, tight_boxes
+
 from .paste import filter_crop_labels, paste_crop_labels, paste_order
 from .refiner import ZoomInRefiner
 

@@ -14,8 +14,8 @@ from msm_plugin.structures import (
     renumber_labels,
     resize_nearest,
 )
+from msm_plugin.structures.crops import crop_rgbd, pad_boxes, tight_boxes
 
-from .geometry import crop_and_resize, pad_boxes, tight_boxes
 from .paste import filter_crop_labels, paste_crop_labels, paste_order
 
 
@@ -122,11 +122,8 @@ class ZoomInRefiner(nn.Module):
         label_map = renumber_labels(label_map)
         masks = label_map_to_masks(label_map)
         boxes = pad_boxes(tight_boxes(masks), padding=self.padding, height=height, width=width)
-        size = self.crop_size
-        rgb = crop_and_resize(image, boxes, size=size, mode="bilinear").round().clamp(0, 255).to(torch.uint8)
-        ids = torch.arange(1, masks.shape[0] + 1, device=device).view(-1, 1, 1)
-        crop_masks = crop_and_resize(label_map[None], boxes, size=size, mode="nearest")[:, 0] == ids
-        crop_xyz = crop_and_resize(xyz, boxes, size=size, mode="bilinear") if xyz is not None else None
+        rgb, crop_xyz, crop_labels = crop_rgbd(image, xyz, label_map, boxes, size=self.crop_size)
+        crop_masks = crop_labels == torch.arange(1, masks.shape[0] + 1, device=device).view(-1, 1, 1)
         return {
             "rgb": rgb,
             "xyz": crop_xyz,

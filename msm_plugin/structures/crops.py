@@ -1,8 +1,20 @@
-"""Zoom-in geometry: padded boxes around objects and batched crop-and-resize.
+"""Zoom-in crops: padded boxes around objects and batched crop-and-resize, the one crop
+convention of zoom-in training (``msm_plugin.data.transforms.crop``) and inference
+(``msm_plugin.modeling.zoom_in``).
 
-Boxes are (x_min, y_min, x_max, y_max) with inclusive pixel bounds, as the published
-pipeline uses them.
+The convention is the published zoom-in stage's at inference, which its checkpoints were
+evaluated with: boxes (x_min, y_min, x_max, y_max) with inclusive pixel bounds, a box's
+"width" being x_max - x_min; padding rounded per axis; RGB and XYZ resized bilinear with
+align_corners=True; the first-stage mask nearest (source index floor(j * crop_len / size)).
+The training crops use the same boxes (made square first) and the same RGB and XYZ
+resampling, so a zoom-in model trained here sees at training the pixels it gets at test
+time; their labels, the targets, take the source pixel nearest to where the bilinear crop
+samples ("nearest_aligned"), so that they stay aligned with the image (the published
+floor-nearest is up to half a source pixel off at the crop's edges; it is kept for the
+first-stage mask at inference, whose published outputs depend on it).
 """
+from typing import Optional, Tuple
+
 import torch
 from torch import Tensor
 
@@ -63,6 +75,33 @@ def pad_boxes(boxes: Tensor, *, padding: float, height: int, width: int) -> Tens
     )
 
 
+def square_boxes(boxes: Tensor) -> Tensor:
+    """Grow the shorter side of inclusive boxes to the longer one (as x_max - x_min and
+    y_max - y_min), about the centre; the extra pixel of an odd difference goes to the
+    bottom / right. Not clipped: ``pad_boxes`` clips.
+
+    Args:
+        boxes: (N, 4) int64 inclusive boxes (x_min, y_min, x_max, y_max).
+
+    Returns:
+        (N, 4) int64 boxes with x_max - x_min == y_max - y_min.
+    """
+    boxes = boxes.long()
+    w = boxes[:, 2] - boxes[:, 0]
+    h = boxes[:, 3] - boxes[:, 1]
+    side = torch.maximum(w, h)
+    grow_x, grow_y = side - w, side - h
+    return torch.stack(
+        [
+            boxes[:, 0] - grow_x // 2,
+            boxes[:, 1] - grow_y // 2,
+            boxes[:, 2] + grow_x - grow_x // 2,
+            boxes[:, 3] + grow_y - grow_y // 2,
+        ],
+        dim=1,
+    )
+
+
 def _bilinear_coords(start: Tensor, length: Tensor, size: int, limit: int):
     # align_corners=True sampling of [start, start + length - 1] at `size` points, which is
     # what the published crop code (F.upsample_bilinear) does.
@@ -84,8 +123,11 @@ def crop_and_resize(
         tensor: (C, H, W) image-like tensor (any dtype; bilinear computes in float32).
         boxes: (N, 4) int64 inclusive boxes inside the image.
         size: output side length.
-        mode: "bilinear" (align_corners=True, as the published crops) or "nearest"
-            (source index floor(j * crop_len / size), as torch's "nearest").
+        mode: "bilinear" (align_corners=True, as the published crops), "nearest" (source
+            index floor(j * crop_len / size), as torch's "nearest" and the published crop of
+            the first-stage mask) or "nearest_aligned" (the source pixel nearest to where
+            "bilinear" samples, ties up: labels aligned with the bilinear crops, which
+            "nearest" is not by up to half a source pixel at the crop's edges).
 
     Returns:
         (N, C, size, size) tensor; float32 for bilinear, the input dtype for nearest.
@@ -103,11 +145,15 @@ def crop_and_resize(
         cols = x0[:, None] + (j[None, :] * crop_w[:, None]) // size
         out = tensor[:, rows[:, :, None], cols[:, None, :]]  # (C, N, S, S)
         return out.permute(1, 0, 2, 3).contiguous()
-    if mode != "bilinear":
-        raise ValueError(f"mode must be 'bilinear' or 'nearest', got {mode!r}")
-    src = tensor.float()
+    if mode not in ("bilinear", "nearest_aligned"):
+        raise ValueError(f"mode must be 'bilinear', 'nearest' or 'nearest_aligned', got {mode!r}")
     y_lo, y_hi, wy = _bilinear_coords(y0, crop_h, size, h)
     x_lo, x_hi, wx = _bilinear_coords(x0, crop_w, size, w)
+    if mode == "nearest_aligned":
+        rows = torch.where(wy >= 0.5, y_hi, y_lo)
+        cols = torch.where(wx >= 0.5, x_hi, x_lo)
+        return tensor[:, rows[:, :, None], cols[:, None, :]].permute(1, 0, 2, 3).contiguous()
+    src = tensor.float()
 
     def gather(r, c):
         return src[:, r[:, :, None], c[:, None, :]]  # (C, N, S, S)
@@ -118,3 +164,30 @@ def crop_and_resize(
     bottom = gather(y_hi, x_lo) * (1 - wx) + gather(y_hi, x_hi) * wx
     out = top * (1 - wy) + bottom * wy
     return out.permute(1, 0, 2, 3).contiguous()
+
+
+def crop_rgbd(
+    image: Tensor, xyz: Optional[Tensor], label: Tensor, boxes: Tensor, *, size: int, label_mode: str = "nearest"
+) -> Tuple[Tensor, Optional[Tensor], Tensor]:
+    """The zoom-in crops of one frame: each box resized to size x size.
+
+    Args:
+        image: (3, H, W) uint8 BGR; bilinear, rounded back to uint8.
+        xyz: (3, H, W) float XYZ or None; bilinear.
+        label: (H, W) integer label map; ``label_mode``.
+        boxes: (N, 4) int64 inclusive boxes inside the image.
+        size: output side length.
+        label_mode: "nearest" (the published inference's crop of the first-stage mask) or
+            "nearest_aligned" (training targets, aligned with the image crop); see
+            ``crop_and_resize``.
+
+    Returns:
+        (N, 3, size, size) uint8 image crops, (N, 3, size, size) float32 XYZ crops (or None)
+        and (N, size, size) label crops (the label's dtype).
+    """
+    rgb = crop_and_resize(image, boxes, size=size, mode="bilinear").round().clamp(0, 255).to(torch.uint8)
+    crop_xyz = crop_and_resize(xyz, boxes, size=size, mode="bilinear") if xyz is not None else None
+    if label_mode not in ("nearest", "nearest_aligned"):
+        raise ValueError(f"label_mode must be 'nearest' or 'nearest_aligned', got {label_mode!r}")
+    crop_label = crop_and_resize(label[None], boxes, size=size, mode=label_mode)[:, 0]
+    return rgb, crop_xyz, crop_label
