@@ -12,6 +12,7 @@ import pytest
 from msm_plugin.data import (DataFileError, DepthUnitWarning, PCDError, check_depth_units, check_intrinsics,
                              read_camera_json, read_depth_m, read_pcd_xyz, read_rgbd_frame, write_pcd)
 from msm_plugin.data.transforms import depth_to_xyz, resize_rgbd, resize_sample
+from msm_plugin.structures import CameraError
 from msm_plugin.utils.file_io import OutputWriteError, check_writable_dir, write_image, write_json
 
 H, W = 48, 64
@@ -37,10 +38,10 @@ def test_camera_json_uses_the_authors_keys_and_names_file_and_key(tmp_path):
     with pytest.raises(ValueError, match="cam.json.*fy"):
         read_camera_json(str(p))
     p.write_text(json.dumps({"fx": "abc", "fy": 600.0, "cx": 320, "cy": 240}))
-    with pytest.raises(DataFileError, match=r"cam.json.*'fx' is 'abc', not a number"):
+    with pytest.raises(CameraError, match=r"cam.json.*'fx' is 'abc', not a number"):
         read_camera_json(str(p))
     p.write_text("{not json")
-    with pytest.raises(DataFileError, match="cannot parse camera file.*cam.json"):
+    with pytest.raises(CameraError, match="cannot parse camera file.*cam.json"):
         read_camera_json(str(p))
     with pytest.raises(FileNotFoundError, match="nope.json"):
         read_camera_json(str(tmp_path / "nope.json"))
@@ -51,9 +52,9 @@ def test_bad_intrinsics_are_refused_naming_the_key(tmp_path, key, value):
     cam = {"fx": 600.0, "fy": 600.0, "cx": 320.0, "cy": 240.0, key: value}
     p = tmp_path / "cam.json"
     p.write_text(json.dumps(cam))  # json writes NaN / Infinity, and reads them back
-    with pytest.raises(DataFileError, match=rf"cam.json.*camera {key} ="):
+    with pytest.raises(CameraError, match=rf"cam.json.*camera {key} ="):
         read_camera_json(str(p))
-    with pytest.raises(DataFileError, match=rf"frame.png.*camera {key} ="):
+    with pytest.raises(CameraError, match=rf"frame.png.*camera {key} ="):
         check_intrinsics(cam, "frame.png")
 
 
@@ -61,9 +62,9 @@ def test_intrinsics_are_checked_against_the_frame_size():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         check_intrinsics({**CAM, "width": W, "height": H}, "d.png", height=H, width=W)
-    with pytest.raises(DataFileError, match=r"d.png.*frame is 64x48.*for 640x480 images"):
+    with pytest.raises(CameraError, match=r"d.png.*frame is 64x48.*for 640x480 images"):
         check_intrinsics({**CAM, "width": 640, "height": 480}, "d.png", height=H, width=W)
-    with pytest.raises(DataFileError, match=r"d.png.*principal point.*far outside"):
+    with pytest.raises(CameraError, match=r"d.png.*principal point.*far outside"):
         check_intrinsics({**CAM, "cx": 320.0, "cy": 240.0}, "d.png", height=H, width=W)
     with pytest.warns(UserWarning, match=r"d.png.*principal point.*outside the 64x48 frame"):
         check_intrinsics({**CAM, "cx": -10.0}, "d.png", height=H, width=W)  # a crop of a larger frame

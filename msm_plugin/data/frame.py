@@ -4,14 +4,13 @@ names the file and says what to do."""
 from __future__ import annotations
 
 import os
-from typing import Mapping, Optional, Tuple
+from typing import Mapping, Optional, Tuple, Union
 
 import numpy as np
 
-from .camera import check_intrinsics
+from ..structures import Camera
 from .io import DataFileError, check_depth_units, read_depth_m, read_image_bgr
 from .pcd import read_pcd_xyz
-from .transforms import depth_to_xyz
 
 
 def _read_color(path: str) -> np.ndarray:
@@ -21,12 +20,12 @@ def _read_color(path: str) -> np.ndarray:
 
 
 def read_rgbd_frame(*, color: Optional[str] = None, depth: Optional[str] = None, pcd: Optional[str] = None,
-                    camera: Optional[Mapping[str, float]] = None,
+                    camera: Optional[Union[Camera, Mapping[str, float]]] = None,
                     allow_missing_depth: bool = False) -> Tuple[np.ndarray, np.ndarray]:
     """(bgr (H, W, 3) uint8, xyz (H, W, 3) float32 metres, 0 where depth is missing).
 
     Depth images: uint16 millimetres or floating-point metres (io.read_depth_m), turned into
-    XYZ with ``camera`` {"fx", "fy", "cx", "cy"[, "width", "height"]}. A .pcd is read as
+    XYZ with ``camera`` (a Camera, or its dict {"fx", "fy", "cx", "cy"[, "width", "height"]}). A .pcd is read as
     metres. A frame without any valid depth raises DataFileError unless ``allow_missing_depth``
     (an RGB-D model then segments from colour alone).
     """
@@ -59,8 +58,9 @@ def read_rgbd_frame(*, color: Optional[str] = None, depth: Optional[str] = None,
         if camera is None:
             raise DataFileError(f"no camera intrinsics for {depth!r}: give --camera JSON (fx, fy, x_offset, "
                                 "y_offset), --fx/--fy/--cx/--cy, or put camera_params.json beside the images")
-        check_intrinsics(camera, depth, height=depth_m.shape[0], width=depth_m.shape[1])
-        xyz = depth_to_xyz(depth_m, camera)
+        cam = Camera.from_dict(camera, depth)
+        cam.check_image(depth_m.shape[0], depth_m.shape[1], depth)
+        xyz = cam.backproject(depth_m)
         source = depth
     if not allow_missing_depth and not (xyz[..., 2] > 0).any():
         raise DataFileError(f"{source!r} has no valid depth (every pixel 0 or NaN): an RGB-D model has nothing to go "

@@ -14,11 +14,10 @@ import numpy as np
 import torch
 
 from ..registry import DATASET_MAPPER_REGISTRY
-from ..structures import clean_xyz, contiguous_labels, label_map_to_masks, masks_to_label_map
-from .camera import check_intrinsics
+from ..structures import Camera, clean_xyz, contiguous_labels, label_map_to_masks, masks_to_label_map
 from .io import DataFileError, read_depth_mm, read_image_bgr, read_label
 from .pcd import read_pcd_xyz
-from .transforms import (chromatic_jitter, depth_to_xyz, ellipse_dropout, gamma_depth_noise,
+from .transforms import (chromatic_jitter, ellipse_dropout, gamma_depth_noise,
                          gaussian_process_noise, resize_sample, zoom_in_crop)
 
 
@@ -116,8 +115,9 @@ class RGBDDatasetMapper:
             if not camera:
                 raise DataFileError(f"{d['depth_file_name']!r}: the dataset dict has no 'camera' intrinsics for depth -> XYZ")
             depth = read_depth_mm(d["depth_file_name"])
-            check_intrinsics(camera, d["depth_file_name"], height=depth.shape[0], width=depth.shape[1])
-            xyz = depth_to_xyz(depth.astype(np.float32) / 1000.0, camera)
+            camera = Camera.from_dict(camera, d["depth_file_name"])
+            camera.check_image(depth.shape[0], depth.shape[1], d["depth_file_name"])
+            xyz = camera.backproject(depth.astype(np.float32) / 1000.0)
             src = d["depth_file_name"]
         else:
             raise DataFileError(f"{name!r}: the dataset dict has neither pcd_file_name nor depth_file_name")

@@ -1,5 +1,6 @@
 """The data structures every model and the data side share: the model input batch
-(inputs.py) and integer label maps (label_map.py)."""
+(inputs.py), integer label maps (label_map.py) and the pinhole camera (camera.py)."""
+from .camera import Camera, CameraError
 from .inputs import ImageBatch, batch_inputs, check_inputs, clean_xyz, pad_to, padded_size
 from .label_map import (
     contiguous_labels,
@@ -11,6 +12,8 @@ from .label_map import (
 )
 
 __all__ = [
+    "Camera",
+    "CameraError",
     "ImageBatch",
     "batch_inputs",
     "check_inputs",

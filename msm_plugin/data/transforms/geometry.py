@@ -1,24 +1,18 @@
 """Depth -> XYZ, and resizing of aligned image / XYZ / label arrays."""
 from __future__ import annotations
 
-from typing import Mapping, Tuple
+from typing import Mapping, Tuple, Union
 
 import cv2
 import numpy as np
 
+from ...structures import Camera
 
-def depth_to_xyz(depth_m: np.ndarray, camera: Mapping[str, float]) -> np.ndarray:
-    """(H, W) depth in metres -> (H, W, 3) float32 camera-frame XYZ (y down); 0 where depth is 0.
 
-    x = (u - cx) z / fx, y = (v - cy) z / fy, z = depth, for integer pixel (u, v).
-    """
-    h, w = depth_m.shape
-    z = depth_m.astype(np.float32)
-    u = np.arange(w, dtype=np.float32)[None, :]
-    v = np.arange(h, dtype=np.float32)[:, None]
-    x = (u - np.float32(camera["cx"])) * z / np.float32(camera["fx"])
-    y = (v - np.float32(camera["cy"])) * z / np.float32(camera["fy"])
-    return np.stack([x, y, z], axis=-1)
+def depth_to_xyz(depth_m: np.ndarray, camera: Union[Camera, Mapping[str, float]]) -> np.ndarray:
+    """(H, W) depth in metres -> (H, W, 3) float32 camera-frame XYZ (y down); 0 where depth is 0:
+    ``Camera.backproject`` of ``camera`` (a Camera or a dataset dict's camera dict)."""
+    return Camera.from_dict(camera).backproject(depth_m)
 
 
 def resize_rgbd(image: np.ndarray, xyz: np.ndarray, size: Tuple[int, int]):
