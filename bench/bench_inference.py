@@ -13,7 +13,7 @@ Models (batch 1, seeded random weights, the same for every implementation, unles
   rgb          configs/tabletop/msmformer_rgb.py at --size (ResNet-50, 9 layers)
 
 Input (--input): "scene" (default), a synthetic tabletop scene rendered by
-msm_plugin.data.synthetic (objects on a table, so a trained model's queries each find an
+msm_plugin.scenegen (objects on a table, so a trained model's queries each find an
 object), or "random" (noise colours on a tilted plane). The masks a model predicts decide
 how many keys the sparse attention skips: "scored" is the fraction of (query, key) pairs
 it scored against the dense count, in the first repeat.
@@ -81,10 +81,10 @@ def _make_input(model_name: str, size, seed: int, kind: str = "random") -> List[
     if kind == "scene":
         import numpy as np
 
-        from msm_plugin.data.synthetic import Intrinsics, render_view, sample_pose, sample_scene
-        from msm_plugin.data.synthetic.formats import depth_to_pcd_xyz
+        from msm_plugin.scenegen import depth_to_pcd_xyz, tabletop_camera
+        from msm_plugin.scenegen.raycast import render_view, sample_pose, sample_scene
 
-        intr = Intrinsics.tabletop(height=h, width=w)
+        intr = tabletop_camera(height=h, width=w)
         rng = np.random.default_rng(seed)
         scene = sample_scene(rng, max_objects=8)
         view = render_view(scene, intr, sample_pose(rng, scene.focus, azimuth=scene.azimuth), rng=rng)

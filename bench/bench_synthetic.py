@@ -20,36 +20,24 @@ os.environ.setdefault("MKL_NUM_THREADS", "1")
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from msm_plugin.data.synthetic import Intrinsics, render_view, sample_pose, sample_scene  # noqa: E402
+from msm_plugin.scenegen import make_source, tabletop_camera  # noqa: E402
 
 
-def run(num_views: int, height: int, width: int, *, degrade: bool, max_objects: int) -> tuple:
-    """Ray casting: (views per wall-clock second, views per CPU second of this process)."""
-    intr = Intrinsics.tabletop(height=height, width=width)
-    rng = np.random.default_rng(0)
-    t0, c0 = time.perf_counter(), time.process_time()
-    for _ in range(num_views):
-        scene = sample_scene(rng, max_objects=max_objects)
-        pose = sample_pose(rng, scene.focus, azimuth=scene.azimuth)
-        render_view(scene, intr, pose, degrade=degrade, rng=rng)
-    return num_views / (time.perf_counter() - t0), num_views / (time.process_time() - c0)
-
-
-def run_physics(num_views: int, height: int, width: int, *, degrade: bool, max_objects: int,
-                views_per_scene: int = 7) -> tuple:
-    """The physics generator, ``views_per_scene`` views of each settled scene."""
-    from msm_plugin.data.sim import PhysicsSource
-
-    source = PhysicsSource(objects=(1, max_objects))
-    base = Intrinsics.tabletop(height=height, width=width)
+def run(generator: str, num_views: int, height: int, width: int, *, degrade: bool, max_objects: int,
+        views_per_scene: int) -> tuple:
+    """(views per wall-clock second, views per CPU second of this process) of a scene source,
+    ``views_per_scene`` views of each scene."""
+    options = {"objects": (1, max_objects)} if generator == "pybullet" else {}
+    source = make_source(generator, **options)
+    base = tabletop_camera(height=height, width=width)
     rng = np.random.default_rng(0)
     done = 0
     t0, c0 = time.perf_counter(), time.process_time()
     while done < num_views:
-        scene = source.scene(rng)
-        intr = source.intrinsics(scene, base)
+        scene = source.scene(rng, max_objects=max_objects)
+        camera = source.camera(scene, base)
         for _ in range(min(views_per_scene, num_views - done)):
-            source.render(scene, intr, source.pose(rng, scene), degrade=degrade, rng=rng)
+            source.render(scene, camera, source.pose(rng, scene), degrade=degrade, rng=rng)
             done += 1
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     source.close()
@@ -66,19 +54,21 @@ def main() -> None:
     cv2.setNumThreads(1)
     rows = []
     if a.generator in ("raycast", "both"):
-        run(2, a.height, a.width, degrade=False, max_objects=5)  # warm-up
+        run("raycast", 2, a.height, a.width, degrade=False, max_objects=5, views_per_scene=1)  # warm-up
         for degrade in (False, True):
             for max_obj in (5, 20):
-                wall, cpu = run(a.views, a.height, a.width, degrade=degrade, max_objects=max_obj)
+                wall, cpu = run("raycast", a.views, a.height, a.width, degrade=degrade, max_objects=max_obj,
+                                views_per_scene=1)
                 rows.append(("raycast", f"{a.height}x{a.width}", f"1..{max_obj}", "yes" if degrade else "no",
                              wall, cpu))
     if a.generator in ("pybullet", "both"):
-        from msm_plugin.data.sim import assets
+        from msm_plugin.scenegen.physics import assets
 
         for name in assets.ycb_names():  # warm-up: each process simplifies the meshes once
             assets.ycb_mesh(name)
         for degrade, max_obj in ((True, 5), (True, 20), (False, 20)):
-            wall, cpu = run_physics(a.views, a.height, a.width, degrade=degrade, max_objects=max_obj)
+            wall, cpu = run("pybullet", a.views, a.height, a.width, degrade=degrade, max_objects=max_obj,
+                            views_per_scene=7)
             rows.append(("pybullet", f"{a.height}x{a.width}", f"1..{max_obj}", "yes" if degrade else "no", wall, cpu))
     # CPU-second rates are what one dedicated core gives; wall rates also count other load.
     print(f"{'generator':>9} | {'size':>9} | {'objects':>7} | {'degrade':>7} | {'views/s (wall)':>14} | "

@@ -13,13 +13,13 @@ from msm_plugin.data import (DataFileError, DatasetCatalog, MetadataCatalog, RGB
                              read_pcd, register_all_builtin, register_coco_instances, register_ocid, register_osd,
                              register_tabletop)
 from msm_plugin.data.io import read_palette_png, write_palette_png
-from msm_plugin.data.synthetic import Intrinsics, generate_dataset
+from msm_plugin.scenegen import generate_dataset, tabletop_camera
 from msm_plugin.data.transforms import depth_to_xyz
 from tolerance import assert_close_scaled
 
 REPO = Path(__file__).resolve().parents[1]
 H, W = 60, 80
-INTR = Intrinsics.tabletop(height=H, width=W)
+INTR = tabletop_camera(height=H, width=W)
 
 
 @pytest.fixture(scope="module")

@@ -6,10 +6,11 @@ import torch
 
 from msm_plugin import build_dataset_mapper
 from msm_plugin.data import DataFileError, RGBDDatasetMapper, contiguous_labels
-from msm_plugin.data.synthetic import generate_dataset
 from msm_plugin.data.datasets import load_tabletop
 from msm_plugin.data.transforms import (chromatic_jitter, depth_to_xyz, ellipse_dropout,
                                         gamma_depth_noise, gaussian_process_noise, square_box_around, zoom_in_crop)
+from msm_plugin.scenegen import generate_dataset
+from msm_plugin.structures import CameraError
 from tolerance import assert_close_scaled
 
 H, W = 48, 64
@@ -157,5 +158,5 @@ def test_label_noise_fails_fast_naming_the_file(tod_dicts, tmp_path):
 
 
 def test_mapper_checks_the_dataset_camera(tod_dicts):
-    with pytest.raises(DataFileError, match=r"depth_00002.png.*camera fx = 0"):
+    with pytest.raises(CameraError, match=r"depth_00002.png.*camera fx = 0"):
         RGBDDatasetMapper(is_train=False)({**tod_dicts[0], "camera": {**tod_dicts[0]["camera"], "fx": 0}})

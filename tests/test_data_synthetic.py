@@ -7,9 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from msm_plugin.data.synthetic import Intrinsics, generate_dataset, look_at, render_view, sample_pose, sample_scene
-from msm_plugin.data.synthetic.primitives import INTERSECTORS, intersect_bowl, intersect_box, intersect_sphere
-from msm_plugin.data.synthetic.render import LABEL_FIRST_OBJECT
+from msm_plugin.scenegen import generate_dataset, look_at, tabletop_camera
+from msm_plugin.scenegen.raycast import render_view, sample_pose, sample_scene
+from msm_plugin.scenegen.raycast.primitives import INTERSECTORS, intersect_bowl, intersect_box, intersect_sphere
+from msm_plugin.scenegen.source import LABEL_FIRST_OBJECT
 from file_tree import tree_digest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -47,7 +48,7 @@ def test_scene_is_deterministic_and_populated():
 
 
 def test_render_depth_labels_and_occlusion():
-    intr = Intrinsics.tabletop(height=60, width=80)
+    intr = tabletop_camera(height=60, width=80)
     scene = sample_scene(np.random.default_rng(0), num_objects=6)
     pose = look_at(np.array([0.0, -0.01, 1.0]) + scene.focus, scene.focus)
     view = render_view(scene, intr, pose)
@@ -65,7 +66,7 @@ def test_render_depth_labels_and_occlusion():
 
 
 def test_render_table_plane_depth_is_exact():
-    intr = Intrinsics.tabletop(height=48, width=64)
+    intr = tabletop_camera(height=48, width=64)
     scene = sample_scene(np.random.default_rng(1), num_objects=1)
     pose = look_at(np.array([0.0, 0.0, 0.8]), np.array([0.0, 1e-3, 0.0]))  # straight down, 0.8 m
     v = render_view(scene, intr, pose, objects=[], show_background=False)
@@ -73,7 +74,7 @@ def test_render_table_plane_depth_is_exact():
 
 
 def test_depth_degradation_adds_holes_and_noise():
-    intr = Intrinsics.tabletop(height=60, width=80)
+    intr = tabletop_camera(height=60, width=80)
     scene = sample_scene(np.random.default_rng(5))
     pose = sample_pose(np.random.default_rng(5), scene.focus, azimuth=scene.azimuth)
     clean = render_view(scene, intr, pose)
@@ -85,7 +86,7 @@ def test_depth_degradation_adds_holes_and_noise():
 
 
 def test_intrinsics_scale_with_size():
-    i = Intrinsics.tabletop(height=120, width=160)
+    i = tabletop_camera(height=120, width=160)
     assert (i.fx, i.fy, i.cx, i.cy) == pytest.approx((579.411 / 4, 579.411 / 4, 80.0, 60.0))
 
 

@@ -42,11 +42,12 @@ def tiny_model(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def synthetic_pair(tmp_path_factory):
-    from msm_plugin.data.synthetic import Intrinsics, render_view, sample_pose, sample_scene
+    from msm_plugin.scenegen import tabletop_camera
+    from msm_plugin.scenegen.raycast import render_view, sample_pose, sample_scene
 
     d = tmp_path_factory.mktemp("pair")
     rng = np.random.default_rng(3)
-    intr = Intrinsics.tabletop(height=60, width=80)
+    intr = tabletop_camera(height=60, width=80)
     scene = sample_scene(rng, num_objects=4)
     view = render_view(scene, intr, sample_pose(rng, scene.focus, azimuth=scene.azimuth), rng=rng)
     cv2.imwrite(str(d / "000001-color.png"), view.rgb[..., ::-1])
@@ -104,11 +105,11 @@ def test_demo_on_a_folder_and_on_rgb_depth_subfolders(tiny_model, synthetic_pair
 
 def test_demo_reads_a_pcd(tiny_model, synthetic_pair, tmp_path):
     from msm_plugin.data import write_pcd
-    from msm_plugin.data.synthetic import Intrinsics, depth_to_pcd_xyz
+    from msm_plugin.scenegen import depth_to_pcd_xyz, tabletop_camera
 
     depth = cv2.imread(str(synthetic_pair / "000001-depth.png"), cv2.IMREAD_UNCHANGED)
     rgb = cv2.imread(str(synthetic_pair / "000001-color.png"))[..., ::-1]
-    write_pcd(str(tmp_path / "cloud.pcd"), depth_to_pcd_xyz(depth, Intrinsics.tabletop(height=60, width=80)),
+    write_pcd(str(tmp_path / "cloud.pcd"), depth_to_pcd_xyz(depth, tabletop_camera(height=60, width=80)),
               np.ascontiguousarray(rgb))
     cfg, w = tiny_model
     assert demo.main(["--config-file", cfg, "--weights", w, "--pcd", str(tmp_path / "cloud.pcd"),

@@ -12,9 +12,8 @@ import pytest
 import torch
 
 from msm_plugin.config import LazyConfig, instantiate
-from msm_plugin.data.datasets import synthetic_cached
 from msm_plugin.engine import check_backbone_fits, do_pretrain
-from msm_plugin.data.datasets.synthetic_cached import synthetic_cache_dir, synthetic_tabletop_dicts
+from msm_plugin.scenegen import SyntheticSetSpec, cache, synthetic_tabletop_dicts
 
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -129,18 +128,19 @@ def test_cache_is_keyed_by_parameters_and_reused(tmp_path, monkeypatch):
     assert len(first) == 5 and first[0]["height"] == 24 and first[0]["background_labels"] == [1]
     assert os.path.isfile(first[0]["depth_file_name"])
     calls = []
-    monkeypatch.setattr(synthetic_cached, "_generate", lambda *a: calls.append(a))
+    monkeypatch.setattr(cache, "_generate", lambda *a: calls.append(a))
     assert synthetic_tabletop_dicts(**kw) == first and not calls  # cached: not generated again
-    kw.pop("progress")
-    assert synthetic_cache_dir(**{**kw, "seed": 6}) != synthetic_cache_dir(**kw)
+    spec = {k: v for k, v in kw.items() if k not in ("progress", "root")}
+    root = kw["root"]
+    assert SyntheticSetSpec(**{**spec, "seed": 6}).cache_dir(root) != SyntheticSetSpec(**spec).cache_dir(root)
     with pytest.raises(ValueError, match="split"):
-        synthetic_cache_dir(**{**kw, "split": "val"})
+        SyntheticSetSpec(**{**spec, "split": "val"})
 
 
 def test_an_interrupted_generation_is_redone_not_used(tmp_path, monkeypatch):
     kw = dict(split="train", num_scenes=1, seed=0, height=24, width=32, root=str(tmp_path), progress=False)
-    final = synthetic_cache_dir(**{k: v for k, v in kw.items() if k != "progress"})
-    import msm_plugin.data.synthetic as synth
+    final = SyntheticSetSpec(split="train", num_scenes=1, seed=0, height=24, width=32).cache_dir(str(tmp_path))
+    import msm_plugin.scenegen.cache as synth
 
     real = synth.generate_dataset
 

@@ -174,7 +174,7 @@ def test_a_tabletop_layout_is_scored_with_each_scenes_camera(sf, tmp_path):
     from msm_plugin.data.datasets.tabletop import load_tabletop
     from msm_plugin.data.frame import read_rgbd_frame
     from msm_plugin.data.io import read_label
-    from msm_plugin.data.synthetic.formats import generate_dataset
+    from msm_plugin.scenegen import generate_dataset
     from msm_plugin.evaluation import uois_metrics
 
     root = tmp_path / "tod"

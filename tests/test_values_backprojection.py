@@ -10,10 +10,10 @@ import pytest
 from msm_plugin.data import DatasetCatalog, RGBDDatasetMapper, register_coco_instances, register_ocid, register_osd, \
     register_tabletop
 from msm_plugin.data import read_camera_json
-from msm_plugin.data.synthetic import Intrinsics, camera_rays, depth_to_pcd_xyz, generate_dataset, look_at, \
-    render_view, sample_scene
-from msm_plugin.data.synthetic.formats import COCO_JSON
-from msm_plugin.data.synthetic.render import _normals_from_depth
+from msm_plugin.scenegen import Camera, camera_rays, depth_to_pcd_xyz, generate_dataset, look_at
+from msm_plugin.scenegen.raycast import render_view, sample_scene
+from msm_plugin.scenegen.shading import normals_from_depth
+from msm_plugin.scenegen.writers import COCO_JSON
 from msm_plugin.data.transforms import depth_to_xyz
 from msm_plugin.tools import demo
 from tolerance import assert_close_scaled
@@ -52,7 +52,7 @@ def test_depth_to_xyz_on_hand_values():
 
 
 def test_synthetic_pcd_points_on_hand_values():
-    intr = Intrinsics(fx=CAMERA["fx"], fy=CAMERA["fy"], cx=CAMERA["cx"], cy=CAMERA["cy"], height=H, width=W)
+    intr = Camera(fx=CAMERA["fx"], fy=CAMERA["fy"], cx=CAMERA["cx"], cy=CAMERA["cy"], height=H, width=W)
     depth_mm = _depth_mm(seed=1)
     xyz = depth_to_pcd_xyz(depth_mm, intr)
     expected = _hand_xyz(depth_mm / 1000.0, CAMERA)
@@ -61,7 +61,7 @@ def test_synthetic_pcd_points_on_hand_values():
 
 
 def test_camera_rays_on_hand_values():
-    intr = Intrinsics(fx=CAMERA["fx"], fy=CAMERA["fy"], cx=CAMERA["cx"], cy=CAMERA["cy"], height=H, width=W)
+    intr = Camera(fx=CAMERA["fx"], fy=CAMERA["fy"], cx=CAMERA["cx"], cy=CAMERA["cy"], height=H, width=W)
     rays = camera_rays(intr)
     assert rays.shape == (H, W, 3)
     # a ray's parameter is depth: the ray is the back-projection at z = 1
@@ -75,22 +75,22 @@ def _plane_depth(normal, offset, intr):
 
 
 def test_normals_from_depth_of_a_tilted_plane():
-    intr = Intrinsics(fx=60.0, fy=90.0, cx=7.5, cy=4.0, height=12, width=16)
+    intr = Camera(fx=60.0, fy=90.0, cx=7.5, cy=4.0, height=12, width=16)
     normal = np.array([0.3, -0.2, -1.0])
     normal /= np.linalg.norm(normal)  # faces the camera (negative z)
     depth = _plane_depth(normal, -1.0, intr)
     assert (depth > 0).all()
-    n = _normals_from_depth(depth, intr)
+    n = normals_from_depth(depth, intr)
     # finite differences of a plane's depth: exact up to O(dz / f) (1.3e-3 here)
     assert_close_scaled(n, np.broadcast_to(normal, n.shape), 1e-2)
-    swapped = Intrinsics(fx=90.0, fy=60.0, cx=7.5, cy=4.0, height=12, width=16)
-    assert np.abs(_normals_from_depth(depth, swapped) - normal).max() > 5e-2  # 0.13: the check can fail
+    swapped = Camera(fx=90.0, fy=60.0, cx=7.5, cy=4.0, height=12, width=16)
+    assert np.abs(normals_from_depth(depth, swapped) - normal).max() > 5e-2  # 0.13: the check can fail
 
 
 def test_rendered_table_back_projects_onto_the_table_plane():
     # the renderer casts rays through camera_rays; depth_to_xyz must invert them: the table
     # top is the world plane z = 0
-    intr = Intrinsics(fx=70.0, fy=110.0, cx=19.0, cy=10.0, height=24, width=32)
+    intr = Camera(fx=70.0, fy=110.0, cx=19.0, cy=10.0, height=24, width=32)
     scene = sample_scene(np.random.default_rng(1), num_objects=1)
     pose = look_at(np.array([0.05, -0.25, 0.45]), np.array([0.0, 0.02, 0.0]))  # tilted, close
     view = render_view(scene, intr, pose, objects=[], show_background=False)
@@ -136,7 +136,7 @@ def test_mapper_xyz_from_a_depth_png_on_hand_values(tmp_path):
 
 
 # generated sets in each layout with a non-square camera, through their loaders and the mapper
-GEN = Intrinsics(fx=52.0, fy=41.0, cx=33.5, cy=22.0, height=44, width=64)
+GEN = Camera(fx=52.0, fy=41.0, cx=33.5, cy=22.0, height=44, width=64)
 
 
 def _register_fmt(fmt, root):

@@ -14,8 +14,10 @@ from collections import Counter
 import numpy as np
 from tqdm import tqdm
 
+import msm_plugin.scenegen  # noqa: F401  (registers the synthetic set names)
 from msm_plugin.data import DatasetCatalog, MetadataCatalog, RGBDDatasetMapper, register_all_builtin
 from msm_plugin.data.datasets.builtin import datasets_root
+from msm_plugin.utils.errors import UserFacingError, UserInputError, report_user_errors
 
 
 def check(name: str, limit: int = 0, *, max_instances: int = 255, debug: bool = False) -> int:
@@ -23,8 +25,8 @@ def check(name: str, limit: int = 0, *, max_instances: int = 255, debug: bool = 
     if not dicts:
         meta = MetadataCatalog.get(name)
         folder = meta.get("root") or meta.get("json_file") or os.path.join(datasets_root(), meta.get("root_folder", ""))
-        raise ValueError(f"dataset {name!r} has no samples in {folder!r}: check --root (or $MSM_DATASETS) and the "
-                         "folder layout (datasets/README.md)")
+        raise UserInputError(f"dataset {name!r} has no samples in {folder!r}: check --root (or $MSM_DATASETS) and the "
+                             "folder layout (datasets/README.md)")
     if limit:
         dicts = dicts[:limit]
     mapper = RGBDDatasetMapper(is_train=False, max_instances=max_instances)
@@ -66,13 +68,13 @@ def main(argv=None) -> int:
         register_all_builtin(a.root)
     if a.name not in DatasetCatalog:
         p.error(f"unknown dataset {a.name!r}; registered: {', '.join(DatasetCatalog.list())}")
-    try:
-        return check(a.name, a.limit, max_instances=a.max_instances, debug=a.debug)
-    except (OSError, ValueError) as e:
-        if a.debug:
-            raise
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    with report_user_errors("check_dataset", debug=a.debug):
+        try:
+            return check(a.name, a.limit, max_instances=a.max_instances, debug=a.debug)
+        except (OSError, ValueError) as e:  # a loader's unreadable index file: its message names the file
+            if isinstance(e, (UserFacingError, FileNotFoundError)):
+                raise
+            raise UserInputError(str(e)) from e
 
 
 if __name__ == "__main__":

@@ -21,8 +21,9 @@ import argparse
 import sys
 import time
 
-from msm_plugin.data.synthetic import FORMATS, Intrinsics, generate_dataset
-from msm_plugin.data.synthetic.formats import GENERATORS
+from msm_plugin.scenegen import FORMATS, GENERATORS, Camera, generate_dataset, tabletop_camera
+from msm_plugin.scenegen.physics import CAMERA_CHOICES
+from msm_plugin.utils.errors import report_user_errors
 
 
 def main(argv=None) -> int:
@@ -48,10 +49,11 @@ def main(argv=None) -> int:
     p.add_argument("--generator", choices=GENERATORS, default="raycast")
     p.add_argument("--objects", type=int, nargs=2, default=(1, 20), metavar=("MIN", "MAX"),
                    help="pybullet: objects dropped per scene")
-    p.add_argument("--camera", choices=("mixed", "realsense", "kinect"), default="mixed",
+    p.add_argument("--camera", choices=CAMERA_CHOICES, default="mixed",
                    help="pybullet: camera model (mixed: RealSense or Kinect v1 per scene)")
     p.add_argument("--focal-scale", type=float, default=1.0, help="pybullet: multiplies the camera's focal length")
     p.add_argument("--workers", type=int, default=1, help="processes writing scenes (same output)")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
     a = p.parse_args(argv)
     if a.scenes < 1 or a.height < 8 or a.width < 8:
         p.error("--scenes must be >= 1 and --height/--width >= 8")
@@ -59,16 +61,17 @@ def main(argv=None) -> int:
     options = None
     if a.generator == "pybullet":
         options = {"objects": tuple(a.objects), "camera": a.camera, "focal_scale": a.focal_scale}
-    intr = None
-    if a.generator == "raycast" or given:
-        base = Intrinsics.tabletop(height=a.height, width=a.width)
-        intr = Intrinsics(a.fx or base.fx, a.fy or base.fy, base.cx if a.cx is None else a.cx,
+    with report_user_errors("make_synthetic_tabletop", debug=a.debug):
+        intr = None
+        if a.generator == "raycast" or given:
+            base = tabletop_camera(height=a.height, width=a.width)
+            intr = Camera(a.fx or base.fx, a.fy or base.fy, base.cx if a.cx is None else a.cx,
                           base.cy if a.cy is None else a.cy, a.height, a.width)
-    t0 = time.time()
-    n = generate_dataset(a.out, fmt=a.format, num_scenes=a.scenes, seed=a.seed, intrinsics=intr, height=a.height,
-                         width=a.width, degrade=a.degrade, split=a.split or "train",
-                         frames_per_sequence=a.frames_per_sequence, pcd_data=a.pcd_data, progress=True,
-                         generator=a.generator, generator_options=options, num_workers=a.workers)
+        t0 = time.time()
+        n = generate_dataset(a.out, fmt=a.format, num_scenes=a.scenes, seed=a.seed, intrinsics=intr,
+                             height=a.height, width=a.width, degrade=a.degrade, split=a.split or "train",
+                             frames_per_sequence=a.frames_per_sequence, pcd_data=a.pcd_data, progress=True,
+                             generator=a.generator, generator_options=options, num_workers=a.workers)
     print(f"wrote {n} images ({a.format}, {a.scenes} scenes, {a.height}x{a.width}) to {a.out} "
           f"in {time.time() - t0:.1f} s")
     return 0

@@ -7,7 +7,7 @@ backbone with UCN's metric-learning loss (configs/synthetic/ucn_rgbd.py, 800 ite
 into <output_dir>/pretrain); stage 2 trains the whole MSMFormer (backbone fine-tuned at the
 full learning rate, MS decoder from random weights) from it for 1,000 iterations. The training
 and the held-out test sets are generated on first use and cached under
-$MSM_DATASETS/synthetic_tabletop/ (msm_plugin.data.datasets.synthetic_cached). Training ends
+$MSM_DATASETS/synthetic_tabletop/ (msm_plugin.scenegen.cache). Training ends
 with the UOIS evaluation on the test set; the output folder gets model_final.pth,
 synthetic_test_uois_metrics.json and overlays/*.png. Measured numbers: docs/RESULTS.md.
 

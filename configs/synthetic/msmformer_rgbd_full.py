@@ -17,7 +17,7 @@ import os
 from fvcore.common.param_scheduler import CosineParamScheduler
 
 from msm_plugin.config import LazyCall as L
-from msm_plugin.data.datasets.synthetic_cached import synthetic_tabletop_dicts
+from msm_plugin.scenegen import synthetic_tabletop_dicts
 
 from ..tabletop.msmformer_rgbd import dataloader, lr_multiplier, model, optimizer, train
 

@@ -1,5 +1,5 @@
 """The default model of msm-segment: MSMFormer RGB-D for real camera frames, trained on the
-physics scenes (msm_plugin.data.sim: YCB meshes, primitives and random meshes dropped with
+physics scenes (msm_plugin.scenegen.physics: YCB meshes, primitives and random meshes dropped with
 pybullet, RealSense / Kinect cameras, a depth-sensor model) at 240 x 320, on a CPU.
 
     python tools/train_net.py --config-file configs/synthetic/msmformer_rgbd_real.py
@@ -15,7 +15,7 @@ with the table plane (msm_plugin.geometry.table_refine, the `demo.table_refine` 
 model decides which pixels form which object, the depth decides where an object ends.
 """
 from msm_plugin.config import LazyCall as L
-from msm_plugin.data.datasets.synthetic_cached import synthetic_tabletop_dicts
+from msm_plugin.scenegen import synthetic_tabletop_dicts
 from msm_plugin.geometry.table_refine import TableRefiner
 from msm_plugin.model_zoo import MAIN_JOB_WEIGHTS
 

@@ -5,22 +5,22 @@ floating-point depth (float32 TIFF, or EXR where OpenCV was built with it), whic
 read_depth_m takes as metres, as depth cameras' SDKs write it.
 
 Label PNGs may be palette ("indexed") PNGs, as in the Tabletop Object Dataset; cv2 would
-expand those to colours, so palette PNGs are decoded here (zlib + PNG row filters) to their
-indices. A writer for palette PNGs is here too, for the synthetic generator.
+expand those to colours, so palette PNGs are read with Pillow, as their indices. A writer for
+palette PNGs is here too, for the scene generator.
 """
 from __future__ import annotations
 
+import io
 import logging
 import os
-import struct
 import warnings
-import zlib
 from typing import Optional
 
 import cv2
 import numpy as np
 
 from msm_plugin.utils.errors import UserFacingError
+from msm_plugin.utils.file_io import atomic_write
 
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
 _EXR_SIG = b"\x76\x2f\x31\x01"
@@ -126,84 +126,29 @@ def read_depth_m(path: str) -> np.ndarray:
     return depth_m
 
 
-def _png_chunks(data: bytes):
-    pos = 8
-    while pos + 8 <= len(data):
-        (length,) = struct.unpack(">I", data[pos:pos + 4])
-        kind = data[pos + 4:pos + 8]
-        yield kind, data[pos + 8:pos + 8 + length]
-        pos += 12 + length
-
-
-def _unfilter(raw: bytes, height: int, stride: int, bpp: int, path: str) -> np.ndarray:
-    rows = np.frombuffer(raw, dtype=np.uint8)
-    if rows.size < height * (stride + 1):
-        raise DataFileError(f"label PNG {path!r} has truncated image data")
-    rows = rows[: height * (stride + 1)].reshape(height, stride + 1)
-    out = np.zeros((height, stride), dtype=np.uint8)
-    prev = np.zeros(stride, dtype=np.int32)
-    for r in range(height):
-        ftype, line = rows[r, 0], rows[r, 1:].astype(np.int32)
-        if ftype == 0:
-            cur = line
-        elif ftype == 2:
-            cur = (line + prev) & 255
-        elif ftype == 1 and bpp == 1:
-            cur = np.cumsum(line) & 255
-        elif ftype in (1, 3, 4):
-            cur = line.copy()
-            for i in range(stride):
-                a = cur[i - bpp] if i >= bpp else 0
-                b = prev[i]
-                if ftype == 1:
-                    pred = a
-                elif ftype == 3:
-                    pred = (a + b) >> 1
-                else:
-                    c = prev[i - bpp] if i >= bpp else 0
-                    p = a + b - c
-                    pa, pb, pc = abs(p - a), abs(p - b), abs(p - c)
-                    pred = a if (pa <= pb and pa <= pc) else (b if pb <= pc else c)
-                cur[i] = (cur[i] + pred) & 255
-        else:
-            raise DataFileError(f"label PNG {path!r} uses unknown row filter {ftype}")
-        out[r] = cur
-        prev = cur
-    return out
-
-
 def read_palette_png(path: str) -> np.ndarray:
     """Decode a palette PNG to its (H, W) uint8 index array (not colours)."""
+    from PIL import Image
+
     with open(path, "rb") as fh:
-        data = fh.read()
-    if not data.startswith(_PNG_SIG):
-        raise DataFileError(f"{path!r} is not a PNG file")
-    header, idat = None, []
-    for kind, body in _png_chunks(data):
-        if kind == b"IHDR":
-            header = struct.unpack(">IIBBBBB", body[:13])
-        elif kind == b"IDAT":
-            idat.append(body)
-    if header is None:
-        raise DataFileError(f"PNG {path!r} lacks an IHDR chunk")
-    width, height, depth, ctype, _, _, interlace = header
-    if ctype != 3 or interlace != 0 or depth not in (1, 2, 4, 8):
-        raise DataFileError(f"PNG {path!r}: expected a non-interlaced palette PNG, got colour type {ctype}")
-    stride = (width * depth + 7) // 8
+        if fh.read(8) != _PNG_SIG:
+            raise DataFileError(f"{path!r} is not a PNG file")
     try:
-        raw = zlib.decompress(b"".join(idat))
-    except zlib.error as e:
+        with Image.open(path) as im:
+            if im.mode != "P":
+                raise DataFileError(f"PNG {path!r}: expected a palette PNG, got mode {im.mode}")
+            return np.array(im, dtype=np.uint8)
+    except (OSError, SyntaxError, ValueError) as e:  # truncated or corrupt image data
+        if isinstance(e, DataFileError):
+            raise
         raise DataFileError(f"PNG {path!r} has corrupt image data ({e})") from None
-    packed = _unfilter(raw, height, stride, 1, path)
-    if depth == 8:
-        return packed
-    bits = np.unpackbits(packed, axis=1).reshape(height, -1, depth)
-    weights = (1 << np.arange(depth - 1, -1, -1)).astype(np.uint8)
-    return (bits * weights).sum(-1).astype(np.uint8)[:, :width]
 
 
 def write_palette_png(path: str, index: np.ndarray, palette: Optional[np.ndarray] = None) -> None:
-    """Write (H, W) integer ids in 0..255 as an 8-bit palette PNG (palette: (256, 3) uint8 RGB)."""
+    """Write (H, W) integer ids in 0..255 as an 8-bit palette PNG (palette: (256, 3) uint8 RGB),
+    atomically."""
+    from PIL import Image
+
     index = np.asarray(index)
     if index.ndim != 2 or index.min(initial=0) < 0 or index.max(initial=0) > 255:
         raise ValueError(f"write_palette_png: need (H, W) ids in 0..255, got {index.shape}")
@@ -211,18 +156,11 @@ def write_palette_png(path: str, index: np.ndarray, palette: Optional[np.ndarray
         rng = np.random.default_rng(0)
         palette = rng.integers(0, 256, size=(256, 3), dtype=np.uint8)
         palette[0] = 0
-    h, w = index.shape
-    rows = np.zeros((h, w + 1), dtype=np.uint8)
-    rows[:, 1:] = index.astype(np.uint8)
-
-    def chunk(kind: bytes, body: bytes) -> bytes:
-        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
-
-    png = _PNG_SIG + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 3, 0, 0, 0))
-    png += chunk(b"PLTE", np.asarray(palette, dtype=np.uint8).tobytes())
-    png += chunk(b"IDAT", zlib.compress(rows.tobytes(), 6)) + chunk(b"IEND", b"")
-    with open(path, "wb") as fh:
-        fh.write(png)
+    im = Image.fromarray(index.astype(np.uint8), mode="P")
+    im.putpalette(np.asarray(palette, dtype=np.uint8).tobytes())
+    buf = io.BytesIO()
+    im.save(buf, format="PNG", compress_level=6)
+    atomic_write(path, lambda fh: fh.write(buf.getvalue()))
 
 
 def read_label(path: str) -> np.ndarray:

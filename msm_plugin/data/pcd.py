@@ -16,6 +16,7 @@ from typing import Optional, Tuple
 import numpy as np
 
 from msm_plugin.utils.errors import UserFacingError
+from msm_plugin.utils.file_io import atomic_write
 
 try:  # liblzf's C codec (the python-lzf package)
     import lzf as _clzf
@@ -309,7 +310,7 @@ def read_pcd_xyz(path: str) -> Tuple[np.ndarray, Optional[np.ndarray]]:
 
 
 def write_pcd(path: str, xyz: np.ndarray, rgb: Optional[np.ndarray] = None, *, data: str = "binary") -> None:
-    """Write an organised cloud.
+    """Write an organised cloud (atomically: a failed write leaves no file).
 
     Args:
         xyz: (H, W, 3) float metres; NaN for invalid points.
@@ -340,7 +341,8 @@ def write_pcd(path: str, xyz: np.ndarray, rgb: Optional[np.ndarray] = None, *, d
         f"COUNT {' '.join(['1'] * k)}\nWIDTH {wid}\nHEIGHT {hgt}\nVIEWPOINT 0 0 0 1 0 0 0\n"
         f"POINTS {n}\nDATA {data}\n"
     ).encode("ascii")
-    with open(path, "wb") as fh:
+
+    def write(fh) -> None:
         fh.write(header)
         if data == "ascii":
             cols = [np.char.mod("%.9g", pts[:, i].astype(np.float64)) for i in range(3)]
@@ -362,3 +364,5 @@ def write_pcd(path: str, xyz: np.ndarray, rgb: Optional[np.ndarray] = None, *, d
                 comp = lzf_compress(raw)
                 fh.write(struct.pack("<II", len(comp), len(raw)))
                 fh.write(comp)
+
+    atomic_write(path, write)

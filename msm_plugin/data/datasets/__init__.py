@@ -4,13 +4,9 @@ from .coco import load_coco_json, register_coco_instances
 from .ocid import load_ocid, ocid_scene_type, register_ocid
 from .osd import load_osd, register_osd
 from .tabletop import load_tabletop, register_tabletop
-from .synthetic_cached import register_synthetic_main_job_sets, register_synthetic_tabletop, synthetic_tabletop_dicts
 
 __all__ = [
     "BUILTIN_NAMES", "datasets_root", "register_all_builtin", "load_coco_json", "register_coco_instances",
     "load_ocid", "ocid_scene_type", "register_ocid", "load_osd", "register_osd", "load_tabletop",
-    "register_tabletop", "register_synthetic_main_job_sets", "register_synthetic_tabletop",
-    "synthetic_tabletop_dicts",
+    "register_tabletop",
 ]
-
-register_synthetic_main_job_sets()

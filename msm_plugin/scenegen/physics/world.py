@@ -10,9 +10,11 @@ from dataclasses import dataclass, field
 from typing import List, Optional, Tuple
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
+from ..appearance import Appearance
 from . import assets
-from .appearance import Appearance, random_appearance
+from .textures import random_appearance
 
 _FAR_AWAY = (0.0, 0.0, -100.0)  # where hidden bodies wait (under the floor, out of every view)
 
@@ -52,7 +54,7 @@ class PhysicsScene:
     azimuth: float
     light_dir: np.ndarray
     ambient: float
-    camera: object = None
+    camera: object = None  # the DepthCamera its views use (PhysicsSource.scene sets it)
     steps: int = 0
     removed: int = 0
     info: dict = field(default_factory=dict)
@@ -134,7 +136,7 @@ class World:
 
     def show(self, bodies: List[Body]) -> None:
         for b in bodies:
-            q = _quat_from_matrix(b.rotation)
+            q = Rotation.from_matrix(b.rotation).as_quat().tolist()  # (x, y, z, w), as pybullet
             self.p.resetBasePositionAndOrientation(b.uid, b.position.tolist(), q, physicsClientId=self.client)
 
     # ------------------------------------------------------------ scenes
@@ -181,7 +183,7 @@ class World:
                     static(assets.box(leg, leg, leg_h, "table_leg"), 2,
                            (sx * (half[0] - inset), sy * (half[1] - inset), -thick - leg_h), leg_app)
             table = {"half_size": half.round(4).tolist(), "height": round(float(height), 4),
-                     "thickness": round(float(thick), 4), "texture": top_app.kind}
+                     "thickness": round(float(thick), 4), "texture": top_app.texture}
         floor_app = random_appearance(rng, period=(0.2, 1.0), gloss_p=0.2, dark_p=0.05)
         static(assets.box(6.0, 6.0, 0.01, "floor"), 1, (0, 0, floor_z - 0.01), floor_app)
         azimuth = rng.uniform(0, 2 * np.pi)  # the side the cameras look from
@@ -292,24 +294,6 @@ class World:
         lin, ang = self.p.getBaseVelocity(uid, physicsClientId=self.client)
         # angular speed weighted by a 5 cm lever: what a point on the surface moves
         return max(float(np.linalg.norm(lin)), 0.05 * float(np.linalg.norm(ang)))
-
-
-def _quat_from_matrix(r: np.ndarray) -> list:
-    """(x, y, z, w) quaternion of a rotation matrix."""
-    tr = np.trace(r)
-    if tr > 0:
-        s = np.sqrt(tr + 1.0) * 2
-        q = [(r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, 0.25 * s]
-    else:
-        i = int(np.argmax(np.diag(r)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = np.sqrt(1.0 + r[i, i] - r[j, j] - r[k, k]) * 2
-        q = [0.0, 0.0, 0.0, (r[k, j] - r[j, k]) / s]
-        q[i] = 0.25 * s
-        q[j] = (r[j, i] + r[i, j]) / s
-        q[k] = (r[k, i] + r[i, k]) / s
-    q = np.asarray(q)
-    return (q / np.linalg.norm(q)).tolist()
 
 
 def _random_object(rng: np.random.Generator, *, ycb_p: float, primitive_p: float) -> assets.Mesh:

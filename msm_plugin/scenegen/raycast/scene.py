@@ -1,5 +1,6 @@
-"""Random tabletop scenes: a table on a floor (sometimes a wall), 1-20 primitive objects that
-rest on it, touch, stack and occlude each other. Sampling only; rendering is in render.py."""
+"""Random tabletop scenes of the ray caster: a table on a floor (sometimes a wall), 1-20
+primitive objects that rest on it, touch, stack and occlude each other. Sampling only;
+rendering is in render.py."""
 from __future__ import annotations
 
 import colorsys
@@ -9,20 +10,10 @@ from typing import List, Optional
 import cv2
 import numpy as np
 
+from ..appearance import PATTERNS, Appearance
 from .primitives import FAMILIES
 
-TEXTURES = ("solid", "stripes", "checker", "noise")
-
-
-@dataclass
-class Appearance:
-    """Albedo = mix(color1, color2, pattern(texture coordinates)); colours RGB in 0..255."""
-
-    color1: np.ndarray
-    color2: np.ndarray
-    texture: str = "solid"
-    frequency: float = 10.0
-    gloss: float = 0.0
+TEXTURES = PATTERNS
 
 
 @dataclass
@@ -91,7 +82,7 @@ def _appearance(rng, base: np.ndarray, textures=TEXTURES, gloss_p=0.3) -> Appear
     tex = textures[rng.integers(len(textures))]
     second = np.clip(base * rng.uniform(0.5, 0.85) + rng.normal(0, 12, 3), 0, 255)
     gloss = rng.uniform(0.3, 1.0) if rng.uniform() < gloss_p else 0.0
-    return Appearance(base, second, tex, float(rng.uniform(4, 30)), float(gloss))
+    return Appearance(tex, color1=base, color2=second, frequency=float(rng.uniform(4, 30)), gloss=float(gloss))
 
 
 def _rot_z(a: float) -> np.ndarray:

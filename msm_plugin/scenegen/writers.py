@@ -2,11 +2,9 @@
 OCID, OSD and COCO-format JSON. Scene i is drawn from numpy.random.default_rng([seed, i]),
 so the output is a pure function of the arguments.
 
-Scenes, camera poses and views come from a view source: ``RaycastSource`` (the ray-casting
-generator of this package, the default) or the physics generator of ``msm_plugin.data.sim``
-(``generator="pybullet"``). A source has ``scene(rng, on_floor=, max_objects=)``,
-``intrinsics(scene, intr)``, ``pose(rng, scene, distance_range=, elevation_deg=)`` and
-``render(scene, intr, pose, show_table=, objects=, degrade=, rng=)`` -> RenderedView."""
+Scenes, cameras, poses and views come from a scene source (source.SceneSource): the ray
+caster (``generator="raycast"``, the default) or the physics generator (``"pybullet"``).
+Every file is written atomically (msm_plugin.utils.file_io)."""
 from __future__ import annotations
 
 import json
@@ -16,74 +14,52 @@ from typing import Optional
 import cv2
 import numpy as np
 
-from ..io import write_palette_png
-from ..pcd import write_pcd
-from .camera import Intrinsics, sample_pose
-from .render import LABEL_FIRST_OBJECT, RenderedView, render_view
-from .scene import sample_scene
+from ..data.io import write_palette_png
+from ..data.pcd import write_pcd
+from ..structures import Camera
+from ..utils.errors import UserInputError
+from ..utils.file_io import atomic_write, write_image, write_json
+from .cameras import tabletop_camera
+from .physics import PhysicsSource
+from .raycast import RaycastSource
+from .source import GENERATORS, LABEL_FIRST_OBJECT, RenderedView, SceneSource
 
 FORMATS = ("tod", "ocid", "osd", "coco")
-GENERATORS = ("raycast", "pybullet")
 TOD_SPLIT_DIRS = {"train": "training_set", "test": "test_set"}
 COCO_JSON = "annotations/coco_anns_synthetic_{split}.json"
 
 
-def depth_to_pcd_xyz(depth_mm: np.ndarray, intr: Intrinsics) -> np.ndarray:
-    """(H, W, 3) float32 camera-frame points from uint16 mm depth; NaN where depth is 0."""
-    z = depth_mm.astype(np.float32) / 1000.0
-    u = np.arange(depth_mm.shape[1], dtype=np.float32)[None, :]
-    v = np.arange(depth_mm.shape[0], dtype=np.float32)[:, None]
-    xyz = np.stack([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z], axis=-1).astype(np.float32)
+def make_source(generator: str = "raycast", **options) -> SceneSource:
+    """A scene source by name: "raycast" (no options) or "pybullet" (options of
+    physics.PhysicsSource: objects, camera, focal_scale, intrinsics)."""
+    if generator == "raycast":
+        if options:
+            raise UserInputError(f"the raycast generator takes no options, got {sorted(options)}")
+        return RaycastSource()
+    if generator == "pybullet":
+        return PhysicsSource(**options)
+    raise UserInputError(f"unknown generator {generator!r}; expected one of {GENERATORS}")
+
+
+def depth_to_pcd_xyz(depth_mm: np.ndarray, intr: Camera) -> np.ndarray:
+    """(H, W, 3) float32 camera-frame points from uint16 mm depth; NaN where depth is 0 (a .pcd's
+    missing points)."""
+    xyz = intr.backproject(depth_mm.astype(np.float32) / 1000.0)
     xyz[depth_mm == 0] = np.nan
     return xyz
 
 
-class RaycastSource:
-    """The ray-casting generator (scene.py, render.py) as a view source."""
-
-    name = "raycast"
-
-    def scene(self, rng, *, on_floor: bool = False, max_objects: int = 20):
-        return sample_scene(rng, on_floor=on_floor, max_objects=max_objects)
-
-    def intrinsics(self, scene, intr: Intrinsics) -> Intrinsics:
-        return intr
-
-    def pose(self, rng, scene, **kw):
-        return sample_pose(rng, scene.focus, azimuth=scene.azimuth, **{k: v for k, v in kw.items() if v is not None})
-
-    def render(self, scene, intr: Intrinsics, pose, **kw) -> RenderedView:
-        return render_view(scene, intr, pose, **kw)
-
-
-def make_source(generator: str = "raycast", **options):
-    """A view source by name: "raycast" (no options) or "pybullet" (options of
-    msm_plugin.data.sim.PhysicsSource: objects, camera, focal_scale, intrinsics)."""
-    if generator == "raycast":
-        if options:
-            raise ValueError(f"the raycast generator takes no options, got {sorted(options)}")
-        return RaycastSource()
-    if generator == "pybullet":
-        from ..sim.source import PhysicsSource
-
-        return PhysicsSource(**options)
-    raise ValueError(f"unknown generator {generator!r}; expected one of {GENERATORS}")
-
-
 def _write_rgb(path: str, view: RenderedView) -> None:
-    params = [cv2.IMWRITE_JPEG_QUALITY, 95] if path.endswith(".jpeg") else []
-    if not cv2.imwrite(path, view.rgb[..., ::-1], params):
-        raise OSError(f"could not write {path}")
+    write_image(path, view.rgb[..., ::-1])  # JPEG at OpenCV's default quality, 95
 
 
 def _write_png(path: str, array: np.ndarray) -> None:
-    if not cv2.imwrite(path, array):
-        raise OSError(f"could not write {path}")
+    write_image(path, array)
 
 
-def _write_tod_scene(root: str, i: int, rng, intr: Intrinsics, degrade: bool, source) -> int:
+def _write_tod_scene(root: str, i: int, rng, intr: Camera, degrade: bool, source) -> int:
     scene = source.scene(rng)
-    intr = source.intrinsics(scene, intr)
+    intr = source.camera(scene, intr)
     d = os.path.join(root, f"scene_{i:05d}")
     os.makedirs(d, exist_ok=True)
     views = []
@@ -98,14 +74,14 @@ def _write_tod_scene(root: str, i: int, rng, intr: Intrinsics, degrade: bool, so
         write_palette_png(os.path.join(d, f"segmentation_{v:05d}.png"), seg)
         views.append({"view_num": v, "camera_pos": pose.position.round(5).tolist(),
                       "lookat_pos": pose.lookat().round(5).tolist()})
-    desc = {"views": views, "camera_intrinsics": {**intr.as_dict(), "height": intr.height, "width": intr.width}}
+    desc = {"views": views, "camera_intrinsics": intr.as_dict(with_size=True)}
     desc.update(scene.describe())
-    with open(os.path.join(d, "scene_description.txt"), "w") as fh:
-        json.dump(desc, fh, indent=1)
+    text = json.dumps(desc, indent=1).encode()
+    atomic_write(os.path.join(d, "scene_description.txt"), lambda fh: fh.write(text))
     return 7
 
 
-def _write_ocid_sequence(root: str, i: int, rng, intr: Intrinsics, degrade: bool, frames: int, pcd_data: str,
+def _write_ocid_sequence(root: str, i: int, rng, intr: Camera, degrade: bool, frames: int, pcd_data: str,
                          source) -> int:
     kind = "table" if i % 2 == 0 else "floor"
     level = "top" if (i // 2) % 2 == 0 else "bottom"
@@ -113,7 +89,7 @@ def _write_ocid_sequence(root: str, i: int, rng, intr: Intrinsics, degrade: bool
     for sub in ("rgb", "depth", "label", "pcd"):
         os.makedirs(os.path.join(seq, sub), exist_ok=True)
     scene = source.scene(rng, on_floor=kind == "floor", max_objects=12)
-    intr = source.intrinsics(scene, intr)
+    intr = source.camera(scene, intr)
     elev = (50.0, 70.0) if level == "top" else (20.0, 45.0)
     pose = source.pose(rng, scene, distance_range=(0.6, 1.3), elevation_deg=elev)
     n = len(scene.objects)
@@ -136,9 +112,9 @@ def _osd_names(num: int) -> list:
     return [f"learn{i}" if i < n_learn else f"test{i - n_learn}" for i in range(num)]
 
 
-def _write_osd_scene(root: str, name: str, rng, intr: Intrinsics, degrade: bool, pcd_data: str, source) -> int:
+def _write_osd_scene(root: str, name: str, rng, intr: Camera, degrade: bool, pcd_data: str, source) -> int:
     scene = source.scene(rng, max_objects=15)
-    intr = source.intrinsics(scene, intr)
+    intr = source.camera(scene, intr)
     pose = source.pose(rng, scene, distance_range=(0.6, 1.3))
     r = source.render(scene, intr, pose, degrade=degrade, rng=rng)
     lab = np.zeros_like(r.label)
@@ -153,12 +129,12 @@ def _write_osd_scene(root: str, name: str, rng, intr: Intrinsics, degrade: bool,
     return 1
 
 
-def _coco_scene(root: str, split: str, i: int, rng, intr: Intrinsics, degrade: bool, source) -> tuple:
+def _coco_scene(root: str, split: str, i: int, rng, intr: Camera, degrade: bool, source) -> tuple:
     """Writes the images of scene i; returns (image record, annotations without their "id")."""
     from pycocotools import mask as mask_utils
 
     scene = source.scene(rng)
-    intr = source.intrinsics(scene, intr)
+    intr = source.camera(scene, intr)
     pose = source.pose(rng, scene)
     r = source.render(scene, intr, pose, degrade=degrade, rng=rng)
     rel_rgb, rel_depth = f"{split}/color/{i:06d}.png", f"{split}/depth/{i:06d}.png"
@@ -212,7 +188,7 @@ def generate_dataset(
     seed: int = 0,
     height: int = 480,
     width: int = 640,
-    intrinsics: Optional[Intrinsics] = None,
+    intrinsics: Optional[Camera] = None,
     degrade: Optional[bool] = None,
     split: str = "train",
     frames_per_sequence: int = 3,
@@ -237,16 +213,16 @@ def generate_dataset(
     Returns the number of images written.
     """
     if fmt not in FORMATS:
-        raise ValueError(f"unknown format {fmt!r}; expected one of {FORMATS}")
+        raise UserInputError(f"unknown format {fmt!r}; expected one of {FORMATS}")
     options = dict(generator_options or {})
     if generator == "pybullet" and intrinsics is not None:
         options["intrinsics"] = intrinsics
     make_source(generator, **options)  # checks the generator and its options before any work
-    intr = intrinsics or Intrinsics.tabletop(height=height, width=width)
+    intr = intrinsics or tabletop_camera(height=height, width=width)
     if degrade is None:
         degrade = fmt in ("ocid", "osd") or generator == "pybullet"
     if fmt == "tod" and split not in TOD_SPLIT_DIRS:
-        raise ValueError(f"tod split must be one of {tuple(TOD_SPLIT_DIRS)}, got {split!r}")
+        raise UserInputError(f"tod split must be one of {tuple(TOD_SPLIT_DIRS)}, got {split!r}")
     os.makedirs(out, exist_ok=True)
     extra = {"split": split, "frames": frames_per_sequence, "pcd_data": pcd_data}
     if fmt == "osd":
@@ -281,7 +257,6 @@ def generate_dataset(
         anns.extend({"id": len(anns) + 1, **a} for a in scene_anns)
     path = os.path.join(out, COCO_JSON.format(split=split))
     os.makedirs(os.path.dirname(path), exist_ok=True)
-    with open(path, "w") as fh:
-        json.dump({"images": images, "annotations": anns,
-                   "categories": [{"id": 1, "name": "object", "supercategory": "object"}]}, fh)
+    write_json(path, {"images": images, "annotations": anns,
+                      "categories": [{"id": 1, "name": "object", "supercategory": "object"}]})
     return len(images)

@@ -9,21 +9,24 @@ from typing import Optional, Sequence
 import cv2
 import numpy as np
 
-from ..synthetic.camera import CameraPose, Intrinsics
-from ..synthetic.render import LABEL_FIRST_OBJECT, RenderedView, _cached_rays, _normals_from_depth
-from .appearance import sample_albedo
-from .cameras import CAMERAS, linearize_depth, projection_matrix, view_matrix
-from .physics import PhysicsScene, World
+from ...structures import Camera
+from ..appearance import triplanar_albedo
+from ..cameras import CameraPose, cached_rays
+from ..shading import lambert_shade, normals_from_depth, specular
+from ..source import LABEL_FIRST_OBJECT, RenderedView
+from .depth_cameras import CAMERAS, linearize_depth, projection_matrix, view_matrix
 from .sensor import SensorOptions, apply_sensor
+from .world import PhysicsScene, World
 
 NEAR, FAR = 0.05, 12.0
+SPECULAR_EXPONENT = 30
 _LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
 
 
 def render_physics_view(
     world: World,
     scene: PhysicsScene,
-    intr: Intrinsics,
+    intr: Camera,
     pose: CameraPose,
     *,
     show_background: bool = True,
@@ -33,7 +36,7 @@ def render_physics_view(
     rng: Optional[np.random.Generator] = None,
     sensor_options: SensorOptions = SensorOptions(),
 ) -> RenderedView:
-    """Render one view (labels as synthetic.render: 0 background, 1 floor, 2 table, 3 + k object k).
+    """Render one view (labels as RenderedView: 0 background, 1 floor, 2 table, 3 + k object k).
 
     Args:
         show_background: floor, walls and furniture; show_table: the table.
@@ -64,10 +67,10 @@ def render_physics_view(
     depth = np.where(hit, depth, 0).astype(np.float32)
 
     # world points and normals
-    rays = _cached_rays(intr)
+    rays = cached_rays(intr)
     cam = (rays * depth[..., None]).reshape(-1, 3)
     pts = cam @ pose.rotation.T.astype(np.float32) + pose.position.astype(np.float32)
-    normals_c = _normals_from_depth(depth, intr)
+    normals_c = normals_from_depth(depth, intr)
     normals_w = normals_c.reshape(-1, 3) @ pose.rotation.T.astype(np.float32)
     albedo = np.zeros((h * w, 3), dtype=np.float32)
     gloss = np.zeros(h * w, dtype=np.float32)
@@ -82,15 +85,14 @@ def render_physics_view(
         m = order[s0:s0 + n]
         rot = b.rotation.astype(np.float32)
         local = (pts[m] - b.position.astype(np.float32)) @ rot
-        albedo[m] = sample_albedo(b.appearance, local, normals_w[m] @ rot)
+        albedo[m] = triplanar_albedo(b.appearance, local, normals_w[m] @ rot)
         gloss[m] = b.appearance.gloss
         dark[m] = b.appearance.dark
     albedo = albedo.reshape(h, w, 3)
     gloss, dark = gloss.reshape(h, w), dark.reshape(h, w)
 
     light = (pose.rotation.T @ scene.light_dir).astype(np.float32)
-    lambert = np.clip(normals_c @ light, 0, None)
-    shade = scene.ambient + (1.0 - scene.ambient) * lambert
+    shade = lambert_shade(normals_c, light, scene.ambient)
     # soft contact shadows: the object silhouettes, pushed away from the light and blurred,
     # darken what lies beside them
     obj = (label >= LABEL_FIRST_OBJECT).astype(np.float32)
@@ -102,13 +104,7 @@ def render_physics_view(
         k = max(3, int(round(10 * s)) | 1)
         cast = cv2.GaussianBlur(cast, (k, k), 0)
         shade = shade * (1.0 - 0.5 * cast * (1.0 - obj))
-    spec = np.zeros((h, w), dtype=np.float32)
-    shiny = gloss > 0
-    if shiny.any():
-        view = -rays[shiny] / np.linalg.norm(rays[shiny], axis=-1, keepdims=True)
-        half = view + light[None, :]
-        half /= np.maximum(np.linalg.norm(half, axis=-1, keepdims=True), 1e-6)
-        spec[shiny] = gloss[shiny] * np.clip(np.einsum("nc,nc->n", normals_c[shiny], half), 0, None) ** 30
+    spec = specular(normals_c, rays, light, gloss, SPECULAR_EXPONENT)
     rgb = albedo * shade[..., None] + 255.0 * spec[..., None]
     if rng is not None:
         # a light gradient across the image, white balance, sensor noise

@@ -1,6 +1,6 @@
-"""Real depth cameras for the physics generator: intrinsics at 640 x 480 (scaled to the asked
-size), the stereo geometry the sensor model needs, poses around the objects, and the OpenGL
-view / projection matrices pybullet renders with."""
+"""Real depth cameras for the physics generator: each a Camera at 640 x 480 (scaled to the
+asked size) with the stereo geometry the sensor model needs, poses around the objects, and
+the OpenGL view / projection matrices pybullet renders with."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -8,14 +8,15 @@ from typing import Optional
 
 import numpy as np
 
-from ..synthetic.camera import CameraPose, Intrinsics, look_at
+from ...structures import Camera
+from ..cameras import CameraPose, look_at
 
 REF_WIDTH, REF_HEIGHT = 640, 480
 
 
 @dataclass(frozen=True)
-class CameraModel:
-    """A depth camera at 640 x 480.
+class DepthCamera:
+    """A depth camera model: its intrinsics ``camera`` at 640 x 480 and its sensor.
 
     baseline: metres between the depth camera and its second view (the other imager of a
     stereo camera, the projector of a structured-light one); second_view_side: where that
@@ -29,10 +30,7 @@ class CameraModel:
     """
 
     name: str
-    fx: float
-    fy: float
-    cx: float
-    cy: float
+    camera: Camera
     baseline: float
     second_view_side: str
     disparity_step: float
@@ -43,30 +41,30 @@ class CameraModel:
     max_depth: float
 
     def intrinsics(self, *, height: int, width: int, rng: Optional[np.random.Generator] = None,
-                   focal_scale: float = 1.0) -> Intrinsics:
+                   focal_scale: float = 1.0) -> Camera:
         """Scaled to height x width; with ``rng``, focal length within 2 % and the principal
         point within 6 px (at 640) of the nominal, as between units of one model."""
-        sx, sy = width / REF_WIDTH, height / REF_HEIGHT
+        c = self.camera
         f, dc = 1.0, np.zeros(2)
         if rng is not None:
             f = rng.uniform(0.98, 1.02)
             dc = rng.uniform(-6, 6, 2)
-        return Intrinsics(self.fx * f * sx * focal_scale, self.fy * f * sy * focal_scale,
-                          (self.cx + dc[0]) * sx, (self.cy + dc[1]) * sy, int(height), int(width))
+        unit = Camera(c.fx * f, c.fy * f, c.cx + dc[0], c.cy + dc[1], c.height, c.width)
+        return unit.resized(height, width).zoomed(focal_scale)
 
 
 # Intel RealSense D435 depth (aligned to the left imager; 50 mm stereo baseline) and Kinect v1
 # (structured light, 75 mm projector baseline, 1/8 px disparity steps: about 3 mm at 1 m).
 CAMERAS = {
-    "realsense": CameraModel("realsense", 615.0, 615.0, 320.0, 244.0, 0.050, "right", 1.0 / 16, 0.08,
-                             0.75, (("top", 2),), 0.2, 8.0),
-    "kinect": CameraModel("kinect", 525.0, 525.0, 319.5, 239.5, 0.075, "right", 1.0 / 8, 0.05,
-                          0.0, (("right", 8),), 0.45, 8.0),
+    "realsense": DepthCamera("realsense", Camera(615.0, 615.0, 320.0, 244.0, REF_HEIGHT, REF_WIDTH), 0.050, "right",
+                             1.0 / 16, 0.08, 0.75, (("top", 2),), 0.2, 8.0),
+    "kinect": DepthCamera("kinect", Camera(525.0, 525.0, 319.5, 239.5, REF_HEIGHT, REF_WIDTH), 0.075, "right",
+                          1.0 / 8, 0.05, 0.0, (("right", 8),), 0.45, 8.0),
 }
 CAMERA_CHOICES = ("mixed",) + tuple(CAMERAS)
 
 
-def pick_camera(kind: str, rng: np.random.Generator) -> CameraModel:
+def pick_camera(kind: str, rng: np.random.Generator) -> DepthCamera:
     """``kind``: a name of CAMERAS, or "mixed" (each scene draws one, half and half)."""
     if kind == "mixed":
         return CAMERAS["realsense" if rng.uniform() < 0.5 else "kinect"]
@@ -111,7 +109,7 @@ def view_matrix(pose: CameraPose) -> list:
     return m.T.reshape(-1).tolist()
 
 
-def projection_matrix(intr: Intrinsics, near: float, far: float) -> list:
+def projection_matrix(intr: Camera, near: float, far: float) -> list:
     """pybullet's projection matrix (16 floats, column-major) of a pinhole camera whose integer
     pixel (u, v) centre sees x = (u - cx) z / fx, y = (v - cy) z / fy; image row 0 at the top."""
     w, h = intr.width, intr.height

@@ -18,8 +18,8 @@ from typing import Optional
 import cv2
 import numpy as np
 
-from ..synthetic.camera import Intrinsics
-from .cameras import REF_HEIGHT, REF_WIDTH, CameraModel
+from ...structures import Camera
+from .depth_cameras import REF_HEIGHT, REF_WIDTH, DepthCamera
 
 
 @dataclass(frozen=True)
@@ -38,7 +38,7 @@ class SensorOptions:
     quantize: bool = True
 
 
-def shadow_mask(depth: np.ndarray, intr: Intrinsics, camera: CameraModel, band: float = 1.0) -> tuple:
+def shadow_mask(depth: np.ndarray, intr: Camera, camera: DepthCamera, band: float = 1.0) -> tuple:
     """(occluded, outside) boolean (H, W): pixels the second view cannot see because a nearer
     surface hides them, and pixels outside its image (the stereo left band; ``band``: the
     fraction of its width f b / z that counts)."""
@@ -92,8 +92,8 @@ def _blobs(rng: np.random.Generator, h: int, w: int, cells: int = 24) -> np.ndar
 def apply_sensor(
     depth: np.ndarray,
     *,
-    intr: Intrinsics,
-    camera: CameraModel,
+    intr: Camera,
+    camera: DepthCamera,
     rng: np.random.Generator,
     dark: Optional[np.ndarray] = None,
     specular: Optional[np.ndarray] = None,

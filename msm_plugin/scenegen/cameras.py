@@ -1,35 +1,24 @@
-"""Pinhole cameras for the synthetic generator: intrinsics, look-at poses, per-pixel rays."""
+"""Cameras of both scene sources: the Tabletop camera, look-at poses, per-pixel rays, the
+pixel box a sphere projects to. Intrinsics are msm_plugin.structures.Camera."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Optional
 
 import numpy as np
 
+from ..structures import Camera
+
 # Tabletop Object Dataset camera: 640 x 480, 45 degree vertical field of view.
 TOD_FX = TOD_FY = 579.411
 TOD_HEIGHT, TOD_WIDTH = 480, 640
+TOD_CAMERA = Camera(TOD_FX, TOD_FY, 320.0, 240.0, TOD_HEIGHT, TOD_WIDTH)
 
 
-@dataclass(frozen=True)
-class Intrinsics:
-    """Pinhole intrinsics in pixels; x = (u - cx) z / fx, y = (v - cy) z / fy for integer pixel (u, v)."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    height: int
-    width: int
-
-    @classmethod
-    def tabletop(cls, *, height: int = TOD_HEIGHT, width: int = TOD_WIDTH) -> "Intrinsics":
-        """The Tabletop Object Dataset camera, scaled to ``height`` x ``width``."""
-        sx, sy = width / TOD_WIDTH, height / TOD_HEIGHT
-        return cls(TOD_FX * sx, TOD_FY * sy, 320.0 * sx, 240.0 * sy, int(height), int(width))
-
-    def as_dict(self) -> dict:
-        return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy}
+def tabletop_camera(*, height: int = TOD_HEIGHT, width: int = TOD_WIDTH) -> Camera:
+    """The Tabletop Object Dataset camera, scaled to ``height`` x ``width``."""
+    return TOD_CAMERA.resized(height, width)
 
 
 @dataclass(frozen=True)
@@ -57,27 +46,7 @@ def look_at(position: np.ndarray, target: np.ndarray) -> CameraPose:
     return CameraPose(position, np.stack([right, down, forward], axis=1))
 
 
-def sample_pose(
-    rng: np.random.Generator,
-    target: np.ndarray,
-    *,
-    azimuth: float,
-    distance_range: tuple = (0.5, 1.5),
-    elevation_deg: tuple = (20.0, 70.0),
-    azimuth_jitter_deg: float = 45.0,
-    target_jitter: float = 0.05,
-) -> CameraPose:
-    """A camera ``distance_range`` metres from a jittered ``target``, looking down at
-    ``elevation_deg`` degrees, azimuth within ``azimuth_jitter_deg`` of ``azimuth`` (radians)."""
-    dist = rng.uniform(*distance_range)
-    elev = np.deg2rad(rng.uniform(*elevation_deg))
-    az = azimuth + np.deg2rad(rng.uniform(-azimuth_jitter_deg, azimuth_jitter_deg))
-    tgt = np.asarray(target, dtype=np.float64) + np.r_[rng.uniform(-target_jitter, target_jitter, 2), 0.0]
-    offset = dist * np.array([np.cos(elev) * np.cos(az), np.cos(elev) * np.sin(az), np.sin(elev)])
-    return look_at(tgt + offset, tgt)
-
-
-def camera_rays(intr: Intrinsics) -> np.ndarray:
+def camera_rays(intr: Camera) -> np.ndarray:
     """(H, W, 3) float32 camera-frame ray directions with z = 1, so a ray's parameter is depth."""
     u = (np.arange(intr.width, dtype=np.float32) - np.float32(intr.cx)) / np.float32(intr.fx)
     v = (np.arange(intr.height, dtype=np.float32) - np.float32(intr.cy)) / np.float32(intr.fy)
@@ -88,7 +57,15 @@ def camera_rays(intr: Intrinsics) -> np.ndarray:
     return rays
 
 
-def project_sphere_bbox(intr: Intrinsics, pose: CameraPose, center: np.ndarray, radius: float) -> Optional[tuple]:
+@lru_cache(maxsize=8)
+def cached_rays(intr: Camera) -> np.ndarray:
+    """camera_rays, computed once per camera and read-only."""
+    rays = camera_rays(intr)
+    rays.setflags(write=False)
+    return rays
+
+
+def project_sphere_bbox(intr: Camera, pose: CameraPose, center: np.ndarray, radius: float) -> Optional[tuple]:
     """Conservative pixel box (v0, v1, u0, u1), end-exclusive, covering a world sphere; None when
     it is out of view. The whole image when the camera is inside or near the sphere."""
     p = pose.rotation.T @ (np.asarray(center) - pose.position)

@@ -5,39 +5,21 @@ nearest hit per pixel wins (z-buffer), so occlusion and labels are exact.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from functools import lru_cache
 from typing import Optional, Sequence
 
 import cv2
 import numpy as np
 
-from .camera import CameraPose, Intrinsics, camera_rays, project_sphere_bbox
+from ...structures import Camera
+from ..appearance import pattern_albedo
+from ..cameras import CameraPose, cached_rays, project_sphere_bbox
+from ..shading import lambert_shade, normals_from_depth, specular
+from ..source import RenderedView
 from .primitives import INF, intersect_box, intersect_bowl, INTERSECTORS
-from .scene import Appearance, Scene
+from .scene import Scene
 
-# Label codes of render_view's "label": datasets' writers map these to their conventions.
-LABEL_BACKGROUND, LABEL_FLOOR, LABEL_TABLE, LABEL_FIRST_OBJECT = 0, 1, 2, 3
 _FAR = 8.0  # metres; nothing further is seen (no reading)
-
-
-@dataclass
-class RenderedView:
-    """rgb: (H, W, 3) uint8 RGB; depth: (H, W) float32 metres, 0 = no reading (after
-    degradation, if any); depth_mm: the same as uint16 millimetres; label: (H, W) int32 with
-    0 background (wall, nothing), 1 floor, 2 table, 3 + k object k of scene.objects."""
-
-    rgb: np.ndarray
-    depth: np.ndarray
-    depth_mm: np.ndarray
-    label: np.ndarray
-
-
-@lru_cache(maxsize=8)
-def _cached_rays(intr: Intrinsics) -> np.ndarray:
-    rays = camera_rays(intr)
-    rays.setflags(write=False)
-    return rays
+SPECULAR_EXPONENT = 40
 
 
 class _ZBuffer:
@@ -58,55 +40,6 @@ def _local_ray(pose: CameraPose, center, rotation, scale, dirs_world):
     rs = (rotation / scale[None, :]).astype(np.float32)  # q = R^T (p - c) / s
     o = (rotation.T @ (pose.position - center)) / scale
     return [float(x) for x in o], dirs_world @ rs
-
-
-def _pattern(app: Appearance, a: np.ndarray, b: np.ndarray, noise: np.ndarray) -> np.ndarray:
-    f = app.frequency
-    if app.texture == "stripes":
-        return 0.5 + 0.5 * np.sin(f * 2 * np.pi * a)
-    if app.texture == "checker":
-        return ((np.floor(f * a) + np.floor(f * b)) % 2).astype(np.float32)
-    if app.texture == "noise":
-        n = noise.shape[0]
-        return noise[(np.abs(a * f * 8).astype(np.int64)) % n, (np.abs(b * f * 8).astype(np.int64)) % n]
-    return np.zeros_like(a)
-
-
-def _albedo(app: Appearance, a, b, noise) -> np.ndarray:
-    c1, c2 = app.color1.astype(np.float32), app.color2.astype(np.float32)
-    if app.texture == "solid":
-        return np.broadcast_to(c1, (a.shape[0], 3))
-    p = _pattern(app, a, b, noise).astype(np.float32)[:, None]
-    return c1[None, :] + (c2 - c1)[None, :] * p
-
-
-def _depth_slopes(z: np.ndarray, axis: int) -> np.ndarray:
-    """dz per pixel along ``axis``: of the two one-sided differences, the one with the smaller
-    magnitude, so that depth edges do not bend the normals of the surfaces beside them."""
-    d = np.diff(z, axis=axis)
-    pad_lo = [(0, 0), (0, 0)]
-    pad_lo[axis] = (1, 0)
-    pad_hi = [(0, 0), (0, 0)]
-    pad_hi[axis] = (0, 1)
-    bwd = np.pad(d, pad_lo, mode="edge")
-    fwd = np.pad(d, pad_hi, mode="edge")
-    return np.where(np.abs(bwd) < np.abs(fwd), bwd, fwd)
-
-
-def _normals_from_depth(depth: np.ndarray, intr: Intrinsics) -> np.ndarray:
-    """(H, W, 3) unit camera-frame normals facing the camera. For P = z (x', y', 1) the cross
-    product of dP/dv and dP/du is proportional to
-    (-fx z_u, -fy z_v, z + (u - cx) z_u + (v - cy) z_v)."""
-    zu, zv = _depth_slopes(depth, 1), _depth_slopes(depth, 0)
-    u = np.arange(intr.width, dtype=np.float32)[None, :] - np.float32(intr.cx)
-    v = np.arange(intr.height, dtype=np.float32)[:, None] - np.float32(intr.cy)
-    n = np.empty(depth.shape + (3,), dtype=np.float32)
-    n[..., 0] = -np.float32(intr.fx) * zu
-    n[..., 1] = -np.float32(intr.fy) * zv
-    n[..., 2] = depth + u * zu + v * zv
-    sign = np.where(n[..., 2] > 0, -1.0, 1.0).astype(np.float32)  # face the camera (negative z)
-    n *= (sign / np.maximum(np.sqrt(np.einsum("hwc,hwc->hw", n, n)), 1e-12))[..., None]
-    return n
 
 
 def _degrade(depth: np.ndarray, albedo_lum: np.ndarray, spec: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -133,7 +66,7 @@ def _degrade(depth: np.ndarray, albedo_lum: np.ndarray, spec: np.ndarray, rng: n
 
 def render_view(
     scene: Scene,
-    intr: Intrinsics,
+    intr: Camera,
     pose: CameraPose,
     *,
     show_background: bool = True,
@@ -151,7 +84,7 @@ def render_view(
         degrade: add sensor-like noise and holes to the depth (needs ``rng``).
     """
     h, w = intr.height, intr.width
-    rays = _cached_rays(intr)
+    rays = cached_rays(intr)
     dirs = rays @ pose.rotation.T.astype(np.float32)  # world directions, camera z component 1
     zb = _ZBuffer(h, w)
     full = (0, h, 0, w)
@@ -229,22 +162,15 @@ def render_view(
             label[win][m] = 3 + k
             q = ((p - ob.center[None, :].astype(np.float32)) @ ob.rotation.astype(np.float32))
             app, a, b = ob.appearance, q[:, 0] + q[:, 2], q[:, 1] + 0.5 * q[:, 2]
-        albedo[win][m] = _albedo(app, a, b, scene.noise_texture)
+        albedo[win][m] = pattern_albedo(app, a, b, scene.noise_texture)
         if app.gloss:
             gloss[win][m] = app.gloss
 
-    normals = _normals_from_depth(depth, intr)
+    normals = normals_from_depth(depth, intr)
     light = (pose.rotation.T @ scene.light_dir).astype(np.float32)
-    lambert = np.clip(normals @ light, 0, None)
-    spec = np.zeros_like(gloss)
+    spec = specular(normals, rays, light, gloss, SPECULAR_EXPONENT)
     shiny = gloss > 0
-    if shiny.any():
-        view = -rays[shiny]
-        view /= np.linalg.norm(view, axis=-1, keepdims=True)
-        half = view + light[None, :]
-        half /= np.maximum(np.linalg.norm(half, axis=-1, keepdims=True), 1e-6)
-        spec[shiny] = gloss[shiny] * np.clip(np.einsum("nc,nc->n", normals[shiny], half), 0, None) ** 40
-    shade = scene.ambient + (1.0 - scene.ambient) * lambert
+    shade = lambert_shade(normals, light, scene.ambient)
     rgb = np.multiply(albedo, shade[..., None], out=albedo)
     if shiny.any():
         rgb[shiny] += 255.0 * spec[shiny][:, None]

@@ -1,32 +1,17 @@
-"""Random surface appearance: procedural textures (solid, stripes, checker, patches, print-like
+"""Random surface appearance of the physics generator: procedural texture images (solid, stripes, checker, patches, print-like
 detail, text-like blocks) drawn from one colour distribution for objects, table, floor and
 walls alike, so neither colour nor pattern tells an object from its support."""
 from __future__ import annotations
 
 import colorsys
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from ..appearance import Appearance
+
 TEXTURE_KINDS = ("solid", "stripes", "checker", "patches", "print", "text", "noise")
 _TEX = 64  # texture image side in texels
-
-
-@dataclass
-class Appearance:
-    """image: (T, T, 3) float32 RGB albedo in 0..255, tiled; period: metres per tile;
-    gloss: 0..1 specular strength; dark: a dark or shiny surface the depth sensor may not see."""
-
-    kind: str
-    image: np.ndarray
-    period: float
-    gloss: float
-    dark: bool
-
-    def describe(self) -> dict:
-        return {"texture": self.kind, "mean_color": self.image.reshape(-1, 3).mean(0).round(1).tolist(),
-                "period": round(self.period, 4), "gloss": round(self.gloss, 3)}
 
 
 def random_color(rng: np.random.Generator) -> np.ndarray:
@@ -105,19 +90,5 @@ def random_appearance(rng: np.random.Generator, *, period=(0.03, 0.25), gloss_p:
     if dark:
         image = image * rng.uniform(0.15, 0.35)
     gloss = float(rng.uniform(0.2, 1.0)) if rng.uniform() < gloss_p else 0.0
-    return Appearance(kind, image.astype(np.float32), float(rng.uniform(*period)), gloss, bool(dark))
-
-
-def sample_albedo(app: Appearance, local: np.ndarray, normal_local: np.ndarray) -> np.ndarray:
-    """(N, 3) float32 albedo at points ``local`` (N, 3) metres (object frame) with normals
-    ``normal_local`` (N, 3): the texture projected along the normal's dominant axis (tri-planar)."""
-    n = len(local)
-    if app.kind == "solid":
-        return np.broadcast_to(app.image[0, 0], (n, 3)).astype(np.float32)
-    axis = np.abs(normal_local).argmax(1)
-    a = np.where(axis == 0, local[:, 1], local[:, 0])
-    b = np.where(axis == 2, local[:, 1], local[:, 2])
-    s = _TEX / app.period
-    i = np.floor(b * s).astype(np.int64) % _TEX
-    j = np.floor(a * s).astype(np.int64) % _TEX
-    return app.image[i, j]
+    return Appearance(kind, image=image.astype(np.float32), period=float(rng.uniform(*period)), gloss=gloss,
+                      dark=bool(dark))

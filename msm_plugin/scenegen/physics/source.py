@@ -1,23 +1,25 @@
-"""The physics generator as a view source for the dataset-layout writers
-(synthetic.formats): scenes built and settled with pybullet, cameras like real ones,
-rendered with TinyRenderer depth and ids and numpy shading, depth through the sensor model."""
+"""The physics generator as a scene source: scenes built and settled with pybullet, cameras
+like real ones, rendered with TinyRenderer depth and ids and numpy shading, depth through the
+sensor model."""
 from __future__ import annotations
 
 from typing import Optional, Sequence
 
 import numpy as np
 
-from ..synthetic.camera import CameraPose, Intrinsics
-from ..synthetic.render import RenderedView
-from .cameras import CAMERA_CHOICES, pick_camera, sample_view
-from .physics import PhysicsScene, World
+from ...structures import Camera
+from ...utils.errors import UserInputError
+from ..cameras import CameraPose
+from ..source import RenderedView, SceneSource
+from .depth_cameras import CAMERA_CHOICES, pick_camera, sample_view
 from .render import render_physics_view
 from .sensor import SensorOptions
+from .world import PhysicsScene, World
 
 DEFAULT_OBJECTS = (1, 20)
 
 
-class PhysicsSource:
+class PhysicsSource(SceneSource):
     """Scene / pose / render functions of the physics generator (one pybullet client, opened
     on first use).
 
@@ -32,16 +34,16 @@ class PhysicsSource:
     name = "pybullet"
 
     def __init__(self, *, objects: Sequence[int] = DEFAULT_OBJECTS, camera: str = "mixed",
-                 focal_scale: float = 1.0, intrinsics: Optional[Intrinsics] = None,
+                 focal_scale: float = 1.0, intrinsics: Optional[Camera] = None,
                  sensor_options: SensorOptions = SensorOptions(), max_steps: int = 1200):
         lo, hi = (int(x) for x in objects)
         if not 1 <= lo <= hi:
-            raise ValueError(f"objects must be (min, max) with 1 <= min <= max, got {tuple(objects)}")
+            raise UserInputError(f"objects must be (min, max) with 1 <= min <= max, got {tuple(objects)}")
         if camera not in CAMERA_CHOICES:
-            raise ValueError(f"unknown camera {camera!r}; expected one of {CAMERA_CHOICES}")
+            raise UserInputError(f"unknown camera {camera!r}; expected one of {CAMERA_CHOICES}")
         if not float(focal_scale) > 0:
-            raise ValueError(f"focal_scale must be > 0, got {focal_scale}")
-        self.objects, self.camera, self.focal_scale = (lo, hi), camera, float(focal_scale)
+            raise UserInputError(f"focal_scale must be > 0, got {focal_scale}")
+        self.objects, self.camera_choice, self.focal_scale = (lo, hi), camera, float(focal_scale)
         self.fixed_intrinsics = intrinsics
         self.sensor_options = sensor_options
         self.max_steps = int(max_steps)
@@ -61,7 +63,7 @@ class PhysicsSource:
     def scene(self, rng: np.random.Generator, *, on_floor: bool = False, max_objects: int = 20) -> PhysicsScene:
         lo, hi = self.objects
         hi = max(lo, min(hi, int(max_objects)))
-        camera = pick_camera(self.camera, rng)
+        camera = pick_camera(self.camera_choice, rng)
         jitter_seed = int(rng.integers(2 ** 32))  # this unit's intrinsics jitter
         scene = self.world.build(rng, num_objects=int(rng.integers(lo, hi + 1)), on_floor=on_floor,
                                  max_steps=self.max_steps)
@@ -69,12 +71,13 @@ class PhysicsSource:
         scene.info["intrinsics_seed"] = jitter_seed
         return scene
 
-    def intrinsics(self, scene: PhysicsScene, intr: Intrinsics) -> Intrinsics:
-        """The scene's camera at ``intr``'s size (or the fixed intrinsics)."""
+    def camera(self, scene: PhysicsScene, camera: Camera) -> Camera:
+        """The scene's depth camera at ``camera``'s size (or the fixed intrinsics)."""
         if self.fixed_intrinsics is not None:
             return self.fixed_intrinsics
         rng = np.random.default_rng(scene.info["intrinsics_seed"])
-        return scene.camera.intrinsics(height=intr.height, width=intr.width, rng=rng, focal_scale=self.focal_scale)
+        return scene.camera.intrinsics(height=camera.height, width=camera.width, rng=rng,
+                                       focal_scale=self.focal_scale)
 
     def pose(self, rng: np.random.Generator, scene: PhysicsScene, *, distance_range=None,
              elevation_deg=None) -> CameraPose:
@@ -88,5 +91,5 @@ class PhysicsSource:
         return sample_view(rng, scene.focus, target_jitter=min(0.08, 0.3 * scene.info.get("spread", 0.1) + 0.02),
                            azimuth=scene.azimuth, azimuth_range_deg=100.0, **kw)
 
-    def render(self, scene: PhysicsScene, intr: Intrinsics, pose: CameraPose, **kw) -> RenderedView:
-        return render_physics_view(self.world, scene, intr, pose, sensor_options=self.sensor_options, **kw)
+    def render(self, scene: PhysicsScene, camera: Camera, pose: CameraPose, **kw) -> RenderedView:
+        return render_physics_view(self.world, scene, camera, pose, sensor_options=self.sensor_options, **kw)

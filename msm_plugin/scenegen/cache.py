@@ -1,0 +1,182 @@
+"""Synthetic tabletop sets generated on first use and cached on disk.
+
+A set is a pure function of its ``SyntheticSetSpec`` (the generator draws scene i from
+``default_rng([seed, i])``), so it is cached under
+``<root>/synthetic_tabletop/<split>_<hash of the spec's parameters>/`` (root: $MSM_DATASETS,
+default ./datasets). Generation writes into a private ``<folder>.partial-<pid>`` folder and
+renames it into place when complete: an interrupted run leaves no half-written cache, and the
+next run starts again (stale partial folders of dead processes are removed).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+from dataclasses import dataclass
+from typing import Optional, Tuple
+
+from ..data.datasets.builtin import datasets_root
+from ..utils.errors import UserInputError
+from .cameras import tabletop_camera
+from .physics.depth_cameras import CAMERA_CHOICES
+from .physics.source import DEFAULT_OBJECTS
+from .source import GENERATORS
+from .writers import generate_dataset
+
+__all__ = ["SyntheticSetSpec", "ensure_cached", "CACHE_FOLDER", "GENERATOR_VERSION", "SIM_VERSION"]
+
+logger = logging.getLogger(__name__)
+
+CACHE_FOLDER = "synthetic_tabletop"
+# Bump when the generator's output changes for the same parameters (invalidates caches).
+GENERATOR_VERSION = 1
+# Bump when the physics generator's output changes (only its caches carry it).
+SIM_VERSION = 3
+_DONE = "COMPLETE.json"
+
+
+def _fail(message: str):
+    raise UserInputError(f"synthetic tabletop: {message}")
+
+
+@dataclass(frozen=True)
+class SyntheticSetSpec:
+    """The parameters of a synthetic Tabletop-layout set (checked on construction).
+
+    Args:
+        num_scenes: scenes; each gives 7 Tabletop views.
+        split: "train" or "test" (use different seeds for a held-out test set).
+        seed: scene i is drawn from default_rng([seed, i]).
+        height, width: image size; the Tabletop camera (raycast) or each scene's depth camera
+            (pybullet) is scaled to it.
+        degrade: sensor-like depth (raycast: noise and holes, default off; pybullet: the
+            sensor model of its camera, default on); None resolves to the generator's default.
+        focal_scale: multiplies the focal length: 2 renders the central half of the view, i.e.
+            a centre crop of a 2x larger image, so objects cover 4x more pixels at the same cost.
+        generator: "raycast" (primitives, ray cast) or "pybullet" (physics with YCB meshes, real
+            cameras, a sensor model; needs the "sim" extra).
+        objects: pybullet: (min, max) objects dropped per scene.
+        camera: pybullet: "mixed" (RealSense or Kinect v1 per scene), "realsense" or "kinect".
+    """
+
+    num_scenes: int
+    split: str = "train"
+    seed: int = 0
+    height: int = 96
+    width: int = 128
+    degrade: Optional[bool] = None
+    focal_scale: float = 1.0
+    generator: str = "raycast"
+    objects: Tuple[int, int] = DEFAULT_OBJECTS
+    camera: str = "mixed"
+
+    def __post_init__(self):
+        if self.split not in ("train", "test"):
+            _fail(f"split must be 'train' or 'test', got {self.split!r}")
+        if int(self.num_scenes) < 1:
+            _fail(f"num_scenes must be >= 1, got {self.num_scenes}")
+        if int(self.height) < 8 or int(self.width) < 8:
+            _fail(f"height/width must be >= 8, got {self.height}x{self.width}")
+        if not float(self.focal_scale) > 0:
+            _fail(f"focal_scale must be > 0, got {self.focal_scale}")
+        if self.generator not in GENERATORS:
+            _fail(f"generator must be 'raycast' or 'pybullet', got {self.generator!r}")
+        lo, hi = (int(x) for x in self.objects)
+        if self.generator == "pybullet":  # the raycast generator ignores both
+            if not 1 <= lo <= hi:
+                _fail(f"objects must be (min, max) with 1 <= min <= max, got {self.objects}")
+            if self.camera not in CAMERA_CHOICES:
+                _fail(f"camera must be mixed, realsense or kinect, got {self.camera!r}")
+        degrade = self.generator == "pybullet" if self.degrade is None else bool(self.degrade)
+        for name, value in (("num_scenes", int(self.num_scenes)), ("seed", int(self.seed)),
+                            ("height", int(self.height)), ("width", int(self.width)), ("degrade", degrade),
+                            ("focal_scale", float(self.focal_scale)), ("objects", (lo, hi))):
+            object.__setattr__(self, name, value)
+
+    def params(self) -> dict:
+        """What names the cache: the defaults of the later options add no key, so adding an
+        option kept the names (and the caches) of the sets made before it."""
+        params = {"split": self.split, "num_scenes": self.num_scenes, "seed": self.seed, "height": self.height,
+                  "width": self.width, "degrade": self.degrade, "version": GENERATOR_VERSION}
+        if self.focal_scale != 1.0:
+            params["focal_scale"] = self.focal_scale
+        if self.generator != "raycast":
+            params["generator"] = self.generator
+            params["sim_version"] = SIM_VERSION
+            if self.objects != tuple(DEFAULT_OBJECTS):
+                params["objects"] = list(self.objects)
+            if self.camera != "mixed":
+                params["camera"] = self.camera
+        return params
+
+    def cache_dir(self, root: Optional[str] = None) -> str:
+        """The set's cache folder under datasets root ``root`` (it may not exist yet)."""
+        digest = hashlib.sha1(json.dumps(self.params(), sort_keys=True).encode()).hexdigest()[:12]
+        return os.path.join(datasets_root(root), CACHE_FOLDER, f"{self.split}_{digest}")
+
+    def generate(self, out: str, *, progress: bool = False, num_workers: int = 1) -> int:
+        """Write the set (Tabletop layout) under ``out``; returns the number of images."""
+        if self.generator == "raycast":
+            kw = dict(intrinsics=tabletop_camera(height=self.height, width=self.width).zoomed(self.focal_scale))
+        else:  # the depth camera of each scene, at height x width
+            options = {"objects": self.objects, "camera": self.camera, "focal_scale": self.focal_scale}
+            kw = dict(height=self.height, width=self.width, generator=self.generator, generator_options=options)
+        return generate_dataset(out, fmt="tod", num_scenes=self.num_scenes, seed=self.seed, degrade=self.degrade,
+                                split=self.split, progress=progress, num_workers=num_workers, **kw)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _remove_stale_partials(final: str) -> None:
+    parent, base = os.path.split(final)
+    if not os.path.isdir(parent):
+        return
+    for name in os.listdir(parent):
+        if not name.startswith(base + ".partial-"):
+            continue
+        try:
+            pid = int(name.rsplit("-", 1)[1])
+        except ValueError:
+            continue
+        if pid != os.getpid() and not _pid_alive(pid):
+            shutil.rmtree(os.path.join(parent, name), ignore_errors=True)
+
+
+def _generate(spec: SyntheticSetSpec, final: str, progress: bool, num_workers: int) -> None:
+    _remove_stale_partials(final)
+    partial = f"{final}.partial-{os.getpid()}"
+    shutil.rmtree(partial, ignore_errors=True)
+    logger.info(f"Generating synthetic tabletop set {spec.params()} into {final}")
+    spec.generate(partial, progress=progress, num_workers=num_workers)
+    with open(os.path.join(partial, _DONE), "w") as fh:  # the folder is renamed into place below
+        json.dump(spec.params(), fh, indent=1)
+    try:
+        os.rename(partial, final)
+    except OSError:
+        # another process finished the same set first: use theirs
+        if not os.path.isfile(os.path.join(final, _DONE)):
+            raise
+        shutil.rmtree(partial, ignore_errors=True)
+
+
+def ensure_cached(spec: SyntheticSetSpec, *, root: Optional[str] = None, progress: bool = True,
+                  num_workers: int = 1) -> str:
+    """The cache folder of ``spec`` under datasets root ``root``, generated first if it is not
+    there (``num_workers`` processes; the output does not depend on it)."""
+    final = spec.cache_dir(root)
+    if not os.path.isfile(os.path.join(final, _DONE)):
+        if os.path.isdir(final):  # a folder without the marker was not made by us: do not use it
+            raise FileExistsError(f"{final!r} exists but is not a complete synthetic set (no {_DONE}); remove it")
+        os.makedirs(os.path.dirname(final), exist_ok=True)
+        _generate(spec, final, progress, num_workers)
+    return final
