@@ -256,3 +256,16 @@ def test_coco_annotation_without_image_id_names_file_index_and_key(tmp_path):
     assert re.search(msg, r.stderr) and len(r.stderr.strip().splitlines()) == 1, r.stderr
     r = _check_dataset("uoais_sim_train", "--root", str(tmp_path), "--debug")
     assert r.returncode != 0 and "Traceback" in r.stderr
+
+
+def test_low_bit_depth_palette_pngs_are_read_as_indices(tmp_path):
+    from PIL import Image
+
+    lab = (np.arange(H * W).reshape(H, W) % 5).astype(np.uint8)
+    im = Image.fromarray(lab, mode="P")
+    im.putpalette(bytes(range(48)))
+    im.save(str(tmp_path / "p4.png"), bits=4)  # a 4-bit palette PNG, as some labelling tools write
+    np.testing.assert_array_equal(read_label(str(tmp_path / "p4.png")), lab)
+    with pytest.raises(DataFileError, match="not a PNG"):
+        (tmp_path / "x.png").write_bytes(b"not a png")
+        read_palette_png(str(tmp_path / "x.png"))

@@ -16,7 +16,8 @@ from msm_plugin.data.datasets.osd import load_osd  # noqa: E402
 from msm_plugin.data.datasets.tabletop import load_tabletop  # noqa: E402
 from msm_plugin.scenegen import SyntheticSetSpec, camera_rays, generate_dataset  # noqa: E402
 from msm_plugin.scenegen.physics import CAMERAS, SensorOptions, apply_sensor, assets  # noqa: E402
-from msm_plugin.scenegen.physics.depth_cameras import linearize_depth, projection_matrix, sample_view, view_matrix  # noqa: E402,E501
+from msm_plugin.scenegen.physics.depth_cameras import (linearize_depth, projection_matrix, sample_view,  # noqa: E402
+                                                      view_matrix)
 from msm_plugin.scenegen.physics.sensor import shadow_mask  # noqa: E402
 from msm_plugin.scenegen.physics.world import World  # noqa: E402
 from file_tree import tree_digest

@@ -1,6 +1,7 @@
-"""Random surface appearance of the physics generator: procedural texture images (solid, stripes, checker, patches, print-like
-detail, text-like blocks) drawn from one colour distribution for objects, table, floor and
-walls alike, so neither colour nor pattern tells an object from its support."""
+"""Random surface appearance of the physics generator: procedural texture images (solid,
+stripes, checker, patches, print-like detail, text-like blocks) drawn from one colour
+distribution for objects, table, floor and walls alike, so neither colour nor pattern tells
+an object from its support."""
 from __future__ import annotations
 
 import colorsys

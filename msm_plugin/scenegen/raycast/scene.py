@@ -82,7 +82,8 @@ def _appearance(rng, base: np.ndarray, textures=TEXTURES, gloss_p=0.3) -> Appear
     tex = textures[rng.integers(len(textures))]
     second = np.clip(base * rng.uniform(0.5, 0.85) + rng.normal(0, 12, 3), 0, 255)
     gloss = rng.uniform(0.3, 1.0) if rng.uniform() < gloss_p else 0.0
-    return Appearance(tex, color1=base, color2=second, frequency=float(rng.uniform(4, 30)), gloss=float(gloss))
+    return Appearance(tex, color1=base, color2=second, frequency=float(rng.uniform(4, 30)),
+                      gloss=float(gloss))
 
 
 def _rot_z(a: float) -> np.ndarray:
