@@ -121,3 +121,13 @@ def test_cli(tmp_path):
                        env={**os.environ, "PYTHONPATH": str(REPO)})
     assert r.returncode == 0, r.stderr
     assert sorted(p.name for p in (out / "image_color").iterdir()) == ["learn0.png", "test0.png"]
+
+
+def test_cli_reports_a_bad_camera_in_one_line(tmp_path):
+    r = subprocess.run([sys.executable, str(REPO / "tools" / "make_synthetic_tabletop.py"), "--out", str(tmp_path),
+                        "--format", "tod", "--scenes", "1", "--height", "24", "--width", "32", "--fy", "-5"],
+                       capture_output=True, text=True, cwd=str(REPO), timeout=120,
+                       env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.strip() == ("make_synthetic_tabletop: error: --fx/--fy/--cx/--cy: camera fy = -5.0 must be a "
+                                "focal length in pixels, > 0")

@@ -64,9 +64,10 @@ def main(argv=None) -> int:
     with report_user_errors("make_synthetic_tabletop", debug=a.debug):
         intr = None
         if a.generator == "raycast" or given:
-            base = tabletop_camera(height=a.height, width=a.width)
-            intr = Camera(a.fx or base.fx, a.fy or base.fy, base.cx if a.cx is None else a.cx,
-                          base.cy if a.cy is None else a.cy, a.height, a.width)
+            base = tabletop_camera(height=a.height, width=a.width).as_dict()
+            given_values = {k: v for k, v in (("fx", a.fx), ("fy", a.fy), ("cx", a.cx), ("cy", a.cy)) if v is not None}
+            intr = Camera.from_dict({**base, **given_values, "height": a.height, "width": a.width},
+                                    "--fx/--fy/--cx/--cy")
         t0 = time.time()
         n = generate_dataset(a.out, fmt=a.format, num_scenes=a.scenes, seed=a.seed, intrinsics=intr,
                              height=a.height, width=a.width, degrade=a.degrade, split=a.split or "train",
