@@ -30,6 +30,7 @@ from msm_plugin.engine import (
     launch,
     pretrain_if_needed,
 )
+from msm_plugin.modeling.test_time import trained_model
 from msm_plugin.utils.errors import report_user_errors
 
 logger = logging.getLogger("msm_plugin.train_net")
@@ -54,6 +55,7 @@ def main(args) -> Any:
     if args.eval_only:
         Checkpointer(model, strict=cfg.train.get("init_strict", True)).load(cfg.train.init_checkpoint)
         return do_test(cfg, model)
+    model = trained_model(model)  # a TestTimeWrapper's segmenter (the wrapper has no tensors of its own)
     from_stage_1 = pretrain_if_needed(cfg, model, resume=args.resume)  # a two-stage config
     do_train(cfg, model, resume=args.resume, init_backbone_only=from_stage_1)
     return None

@@ -10,16 +10,25 @@ on the physics scenes: same architecture, 2.5x the input size. The training and 
 test sets are generated on first use and cached under $MSM_DATASETS/synthetic_tabletop/.
 `--resume` continues an interrupted run. Measured time and metrics: docs/RESULTS.md.
 
-At test time (msm-segment) the frame is segmented at 240 x 320 and its masks are refined
-with the table plane (msm_plugin.geometry.table_refine, the `demo.table_refine` entry): the
-model decides which pixels form which object, the depth decides where an object ends.
+At test time the frame is segmented at 240 x 320 and its masks are refined with the table
+plane at the frame's own resolution (the model is a TestTimeWrapper around the MSMFormer;
+msm_plugin.geometry.table_refine.TableRefiner): the model decides which pixels form which
+object, the depth decides where an object ends. msm-segment writes the refined masks, and
+`--eval-only` scores them as "uois+" (the MSMFormer's own as "uois"):
+
+    python tools/train_net.py --config-file configs/synthetic/msmformer_rgbd_real.py --eval-only \
+        --weights msm_plugin/model_zoo/real_msmformer_rgbd.pth
+
+Training trains the wrapped MSMFormer (its checkpoints have the MSMFormer's tensor names).
 """
 from msm_plugin.config import LazyCall as L
 from msm_plugin.data.datasets.synthetic_cached import synthetic_tabletop_dicts
 from msm_plugin.geometry.table_refine import TableRefiner
 from msm_plugin.model_zoo import MAIN_JOB_WEIGHTS
+from msm_plugin.modeling.test_time import TestTimeWrapper
 
-from .msmformer_rgbd import dataloader, lr_multiplier, model, optimizer, train
+from .msmformer_rgbd import dataloader, lr_multiplier, optimizer, train
+from .msmformer_rgbd import model as _msmformer
 
 HEIGHT, WIDTH = 240, 320
 TRAIN_SCENES, TEST_SCENES = 320, 20  # x 5 views each
@@ -42,7 +51,11 @@ train.max_iter = ITERS
 train.checkpointer = dict(period=100, max_to_keep=2)
 optimizer.lr = 3e-4  # fine-tuning: 1e-3 is the main job's rate from random weights
 
-# msm-segment: the frame at the training size, the masks refined with the table plane at
+# At test time: the frame at the training size, the masks refined with the table plane at
 # full resolution (msm-segment --no-table-refine keeps the model's own). Physical settings
 # (1 cm over the table, 1.5 cm between neighbouring points), not tuned on any frame.
-demo = dict(input_size=[HEIGHT, WIDTH], table_refine=L(TableRefiner)(min_support=0.3, min_share=0.2))
+model = L(TestTimeWrapper)(
+    model=_msmformer,
+    input_size=[HEIGHT, WIDTH],
+    table_refiner=L(TableRefiner)(min_support=0.3, min_share=0.2),
+)

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from ..registry import DATASET_MAPPER_REGISTRY
-from ..structures import clean_xyz, contiguous_labels, label_map_to_masks, masks_to_label_map
+from ..structures import clean_xyz, contiguous_labels, label_map_to_masks, masks_to_label_map, model_input
 from .camera import check_intrinsics
 from .io import DataFileError, read_depth_mm, read_image_bgr, read_label
 from .pcd import read_pcd_xyz
@@ -175,14 +175,10 @@ class RGBDDatasetMapper:
             label = np.where(np.isin(label, small), 0, label)
         label = torch.from_numpy(contiguous_labels(label))
         masks = label_map_to_masks(label)
-        h, w = label.shape
         return {
-            "image": torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1))),
-            "xyz": torch.from_numpy(np.ascontiguousarray(xyz.transpose(2, 0, 1), dtype=np.float32)),
+            **model_input(image, xyz),
             "instances": {"masks": masks, "classes": torch.ones(masks.shape[0], dtype=torch.long)},
             "label": label,
-            "height": h,
-            "width": w,
             "file_name": dataset_dict["file_name"],
             "image_id": dataset_dict.get("image_id"),
         }

@@ -40,7 +40,7 @@ import numpy as np
 from scipy import ndimage
 
 from msm_plugin.baselines.plane_components import PlaneComponents
-from msm_plugin.geometry.table_plane import valid_points
+from msm_plugin.geometry.table_plane import TablePlane, valid_points
 
 __all__ = ["TableRefiner"]
 
@@ -135,19 +135,29 @@ class TableRefiner:
             out[np.isin(split, members)] = keep
         return out
 
-    def __call__(self, label_map: np.ndarray, xyz: np.ndarray,
-                 scores: Optional[Dict[int, float]] = None) -> Tuple[np.ndarray, Dict[int, float]]:
+    def fit_plane(self, xyz: np.ndarray) -> Optional[TablePlane]:
+        """The table plane of (H, W, 3) ``xyz`` with this refiner's RANSAC settings, or None
+        when the frame has none (too few valid points)."""
+        try:
+            return self.components.fit_plane(xyz)
+        except ValueError:
+            return None
+
+    def __call__(self, label_map: np.ndarray, xyz: np.ndarray, scores: Optional[Dict[int, float]] = None, *,
+                 plane: Optional[TablePlane] = None) -> Tuple[np.ndarray, Dict[int, float]]:
         """label_map: (H, W) int ids (0 background, 1..N by decreasing confidence); xyz: (H, W, 3)
-        metres at the same size; scores: id -> score. Returns the refined (H, W) int64 label map
-        (kept instances first, in their order, then the added ones) and its id -> score (0.0 for
-        an object added from depth alone; a split-off part keeps its instance's score)."""
+        metres at the same size; scores: id -> score; plane: the frame's table plane, fitted
+        once and shared (:meth:`fit_plane`; None: fitted here). Returns the refined
+        (H, W) int64 label map (kept instances first, in their order, then the added ones) and
+        its id -> score (0.0 for an object added from depth alone; a split-off part keeps its
+        instance's score). A frame without a plane comes back as it is."""
         label_map = np.asarray(label_map)
         if label_map.shape != xyz.shape[:2]:
             raise ValueError(f"TableRefiner: label map {label_map.shape} and xyz {xyz.shape[:2]} differ in size")
         scores = dict(scores or {})
-        try:
-            plane = self.components.fit_plane(xyz)
-        except ValueError:  # no plane in the frame (too few valid points): nothing to refine with
+        if plane is None:
+            plane = self.fit_plane(xyz)
+        if plane is None:  # no plane in the frame: nothing to refine with
             return label_map.astype(np.int64), scores
         comps = self.components.components(xyz, self.components.object_mask(xyz, plane))
         support = comps > 0  # components under the minimum area are no support either

@@ -1,5 +1,6 @@
-"""Shipped models, so that ``msm-segment`` runs before any training; each config (the model and
-the ``demo`` entry: input size, test-time refinement) is stored beside it as YAML.
+"""Shipped models, so that ``msm-segment`` runs before any training; each config (its ``model``
+entry, with the test-time input size and refinement when the model is a TestTimeWrapper) is
+stored beside it as YAML.
 
 - ``real_msmformer_rgbd``: msm-segment's default, for real camera frames: a small MSMFormer
   RGB-D at 240 x 320 fine-tuned on the physics scenes (configs/synthetic/msmformer_rgbd_real.py),
@@ -12,7 +13,8 @@ import os
 
 import torch
 
-__all__ = ["MODEL_ZOO_DIR", "DEFAULT_CONFIG", "DEFAULT_WEIGHTS", "MAIN_JOB_CONFIG", "MAIN_JOB_WEIGHTS", "export_model"]
+__all__ = ["MODEL_ZOO_DIR", "DEFAULT_CONFIG", "DEFAULT_WEIGHTS", "MAIN_JOB_CONFIG", "MAIN_JOB_WEIGHTS", "export_config",
+           "export_model"]
 
 MODEL_ZOO_DIR = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_CONFIG = os.path.join(MODEL_ZOO_DIR, "real_msmformer_rgbd.yaml")
@@ -21,15 +23,22 @@ MAIN_JOB_CONFIG = os.path.join(MODEL_ZOO_DIR, "synthetic_msmformer_rgbd.yaml")
 MAIN_JOB_WEIGHTS = os.path.join(MODEL_ZOO_DIR, "synthetic_msmformer_rgbd.pth")
 
 
+def export_config(config_file: str, out_config: str) -> None:
+    """Write the config's ``model`` entry as YAML (and its ``demo`` entry, the test-time
+    settings of a config that predates TestTimeWrapper)."""
+    from msm_plugin.config import LazyConfig
+
+    cfg = LazyConfig.load(config_file)
+    LazyConfig.save(LazyConfig.load(config_file, keys=[k for k in ("model", "demo") if k in cfg]), out_config)
+
+
 def export_model(config_file: str, checkpoint: str, out_weights: str, out_config: str, *, half: bool = True) -> None:
     """Write a training checkpoint's model weights (float16 when ``half``: half the size; they
-    are cast back to float32 on loading) and the config's ``model`` and ``demo`` entries."""
+    are cast back to float32 on loading) and the config (:func:`export_config`)."""
     from msm_plugin.checkpoint.checkpointer import load_checkpoint_file
-    from msm_plugin.config import LazyConfig
 
     state = load_checkpoint_file(checkpoint)["model"]
     if half:
         state = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
     torch.save({"model": state}, out_weights)
-    cfg = LazyConfig.load(config_file)
-    LazyConfig.save(LazyConfig.load(config_file, keys=[k for k in ("model", "demo") if k in cfg]), out_config)
+    export_config(config_file, out_config)

@@ -1,6 +1,6 @@
 """The data structures every model and the data side share: the model input batch
 (inputs.py) and integer label maps (label_map.py)."""
-from .inputs import ImageBatch, batch_inputs, check_inputs, clean_xyz, pad_to, padded_size
+from .inputs import ImageBatch, batch_inputs, check_inputs, clean_xyz, model_input, pad_to, padded_size
 from .label_map import (
     contiguous_labels,
     filter_labels_by_depth,
@@ -19,6 +19,7 @@ __all__ = [
     "filter_labels_by_depth",
     "label_map_to_masks",
     "masks_to_label_map",
+    "model_input",
     "pad_to",
     "padded_size",
     "renumber_labels",

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["ImageBatch", "batch_inputs", "check_inputs", "clean_xyz", "pad_to", "padded_size"]
+__all__ = ["ImageBatch", "batch_inputs", "check_inputs", "clean_xyz", "model_input", "pad_to", "padded_size"]
 
 ArrayT = TypeVar("ArrayT", Tensor, np.ndarray)
 
@@ -39,6 +39,30 @@ def clean_xyz(xyz: ArrayT, *, channel_dim: int = 0) -> ArrayT:
     xyz = np.asarray(xyz)
     valid = np.isfinite(xyz).all(axis=channel_dim, keepdims=True)
     return np.where(valid, xyz, np.zeros((), dtype=xyz.dtype))
+
+
+def model_input(image: np.ndarray, xyz: Optional[np.ndarray] = None, *, height: Optional[int] = None,
+                width: Optional[int] = None, device: Union[str, torch.device, None] = None) -> dict:
+    """One model input dict (docs/CONTRACTS.md, "Model input") from arrays.
+
+    Args:
+        image: (H, W, 3) uint8 BGR.
+        xyz: (H, W, 3) float metres (0 = no depth), or None for an RGB-only input.
+        height, width: the size the outputs are wanted at (default: the image's).
+        device: where the tensors go (default: CPU, sharing memory where the arrays allow).
+
+    Returns:
+        ``{"image": (3, H, W) uint8, "xyz": (3, H, W) float32 (when given), "height", "width"}``.
+    """
+    h, w = image.shape[:2]
+    out = {"image": torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1)))}
+    if xyz is not None:
+        out["xyz"] = torch.from_numpy(np.ascontiguousarray(xyz.transpose(2, 0, 1), dtype=np.float32))
+    if device is not None:
+        out = {k: v.to(device) for k, v in out.items()}
+    out["height"] = h if height is None else int(height)
+    out["width"] = w if width is None else int(width)
+    return out
 
 
 def check_inputs(batched_inputs: Sequence[dict], *, use_xyz: Optional[bool] = True, where: str = "model") -> bool:

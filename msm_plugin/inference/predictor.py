@@ -1,0 +1,256 @@
+"""Predictor: a trained segmenter with its test-time stages, from a config and its weights,
+loaded once; frames in, :class:`Prediction` out (all NumPy, at the frame's size).
+
+In the spirit of detectron2's DefaultPredictor. The model a config describes is run as
+msm-segment runs it: the config's ``model`` is a TestTimeWrapper (the input size, the table
+refiner) around the trained segmenter, optionally with the zoom-in network as a second stage
+(a ZoomInRefiner) in between. Configs exported before the wrapper existed carry the same
+settings in a ``demo`` entry (``input_size``, ``table_refine``); they are read the same way.
+"""
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+from typing import Any, Dict, Optional, Sequence, Tuple
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+from msm_plugin.utils.errors import UserInputError
+
+__all__ = ["Prediction", "Predictor", "build_model"]
+
+logger = logging.getLogger(__name__)
+
+# where configs exported before the TableRefiner moved name it (old `demo.table_refine` entries)
+_LEGACY_TARGETS: Dict[str, str] = {}
+
+
+@dataclass
+class Prediction:
+    """The result of one frame, all NumPy at the frame's size (H, W).
+
+    Attributes:
+        label_map: (H, W) int64, 0 background, ids 1..N: the final masks (refined when a
+            refinement stage ran).
+        scores: {id: score} for every id of ``label_map`` (1.0 after zoom-in, 0.0 for an object
+            the table refiner added from depth alone).
+        confidence: (H, W) float32 in [0, 1], the first stage's per-pixel confidence.
+        masks: (N, H, W) bool, row k is id k + 1 of ``label_map``.
+        model_label_map: (H, W) int64, the first stage's own label map, before any refinement.
+        table_plane: the frame's TablePlane (msm_plugin.geometry), fitted once by the table
+            refiner, or None (no refiner, or no plane in the frame).
+    """
+
+    label_map: np.ndarray
+    scores: Dict[int, float]
+    confidence: np.ndarray
+    masks: np.ndarray
+    model_label_map: np.ndarray
+    table_plane: Any = None
+
+
+def _is_wrapper(node: Any) -> bool:
+    from msm_plugin.config.instantiate import locate
+    from msm_plugin.modeling.test_time import TestTimeWrapper
+
+    target = node.get("_target_") if hasattr(node, "get") else None
+    if isinstance(target, str):
+        try:
+            target = locate(target)
+        except ImportError:
+            return False
+    return target is TestTimeWrapper
+
+
+def _check_file(path: str, what: str) -> None:
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{what} not found: {path!r}")
+
+
+def _legacy_table_refiner(spec: Any, config_file: str):
+    from msm_plugin.config import instantiate
+
+    target = spec.get("_target_") if hasattr(spec, "get") else None
+    if isinstance(target, str) and target in _LEGACY_TARGETS:
+        spec = dict(spec)
+        spec["_target_"] = _LEGACY_TARGETS[target]
+    return instantiate(spec)
+
+
+def build_model(config_file: str, weights: str, *, score_threshold: Optional[float] = None,
+                compile_backbone: bool = False) -> nn.Module:
+    """The config's model with ``weights`` loaded, in eval mode on the CPU, always wrapped in a
+    TestTimeWrapper (its input size and table refiner from the config: the model's own
+    wrapper, or an older export's ``demo`` entry, or none).
+
+    ``score_threshold`` (when given) replaces the segmenter's; ``compile_backbone`` compiles
+    MSMFormer's backbone for inference."""
+    import msm_plugin.modeling  # noqa: F401 - registers the model components (a YAML config names them)
+    from msm_plugin.checkpoint import Checkpointer
+    from msm_plugin.config import LazyConfig, instantiate
+    from msm_plugin.modeling.test_time import TestTimeWrapper, trained_model
+
+    _check_file(config_file, "config file")
+    _check_file(weights, "weights")
+    cfg = LazyConfig.load(config_file)
+    if "model" not in cfg:
+        raise UserInputError(f"{config_file}: no 'model' entry: not a model config")
+    if compile_backbone:
+        (cfg.model.model if _is_wrapper(cfg.model) else cfg.model).compile_backbone = True
+    model = instantiate(cfg.model)
+    Checkpointer(trained_model(model)).load(weights)
+    if not isinstance(model, TestTimeWrapper):
+        demo = cfg.get("demo", None) or {}
+        if demo:
+            logger.info(f"{config_file}: reading its 'demo' entry (an older layout; model_zoo.export_model "
+                        "writes the TestTimeWrapper layout)")
+        size = demo.get("input_size", None)
+        spec = demo.get("table_refine", None)
+        model = TestTimeWrapper(model=model, input_size=list(size) if size else None,
+                                table_refiner=_legacy_table_refiner(spec, config_file) if spec else None)
+    if score_threshold is not None:
+        for m in trained_model(model).modules():
+            if hasattr(m, "score_threshold"):
+                m.score_threshold = float(score_threshold)
+    return model.eval()
+
+
+class Predictor:
+    """Segment frames with a trained model, loaded once.
+
+    Args:
+        config_file, weights: the model (a config of msm_plugin/configs or an exported YAML)
+            and its checkpoint; both None: the shipped model (msm_plugin.model_zoo).
+        device: "cpu" or "cuda".
+        score_threshold: keep instances scoring above it (default: the config's).
+        input_size: (h, w) the model runs at (default: the config's; None there: the frame's).
+        table_refine: None: as the config says; False: off; True: on (an error when the
+            config has no table refiner).
+        zoom_in_config_file, zoom_in_weights: the zoom-in network, run as a ZoomInRefiner's
+            second stage on a crop of each object (both or neither).
+        compile_backbone: torch.compile MSMFormer's backbone (eager where compiling fails).
+    """
+
+    def __init__(self, config_file: Optional[str] = None, weights: Optional[str] = None, *, device: str = "cpu",
+                 score_threshold: Optional[float] = None, input_size: Optional[Sequence[int]] = None,
+                 table_refine: Optional[bool] = None, zoom_in_config_file: Optional[str] = None,
+                 zoom_in_weights: Optional[str] = None, compile_backbone: bool = False):
+        from msm_plugin.model_zoo import DEFAULT_CONFIG, DEFAULT_WEIGHTS
+        from msm_plugin.modeling.test_time import TestTimeWrapper
+        from msm_plugin.modeling.zoom_in import ZoomInRefiner
+
+        if config_file is None:
+            if weights is not None:
+                raise UserInputError("weights given without their config file")
+            if not (os.path.isfile(DEFAULT_CONFIG) and os.path.isfile(DEFAULT_WEIGHTS)):
+                raise FileNotFoundError(f"no shipped model in {os.path.dirname(DEFAULT_CONFIG)!r}: give a config "
+                                        "file and weights (e.g. output/synthetic_msmformer_rgbd/model_final.pth)")
+            config_file, weights = DEFAULT_CONFIG, DEFAULT_WEIGHTS
+        elif weights is None:
+            raise UserInputError(f"the config file {config_file!r} needs its weights")
+        if (zoom_in_config_file is None) != (zoom_in_weights is None):
+            raise UserInputError("zoom-in refinement needs both the zoom-in config file and its weights")
+        _check_device(device)
+        wrapper = build_model(config_file, weights, score_threshold=score_threshold,
+                              compile_backbone=compile_backbone)
+        if zoom_in_config_file is not None:
+            second = build_model(zoom_in_config_file, zoom_in_weights, score_threshold=score_threshold,
+                                 compile_backbone=compile_backbone)
+            wrapper.model = ZoomInRefiner(first_stage=wrapper.model, second_stage=second.model)
+        if table_refine is True and wrapper.table_refiner is None:
+            raise UserInputError(f"{config_file} has no table refiner (its model is not a TestTimeWrapper with "
+                                 "a table_refiner, nor has it a demo.table_refine entry)")
+        self._init(TestTimeWrapper(model=wrapper.model,
+                                   input_size=wrapper.input_size if input_size is None else input_size,
+                                   table_refiner=None if table_refine is False else wrapper.table_refiner), device)
+
+    @classmethod
+    def from_model(cls, model, *, input_size: Optional[Sequence[int]] = None, device: str = "cpu",
+                   table_refine=None) -> "Predictor":
+        """Wrap an already built model of the inference contract (docs/CONTRACTS.md), e.g. an
+        ONNX runner. ``table_refine``: None or False: off; a TableRefiner: refine with it
+        (a TestTimeWrapper ``model`` keeps its own stages unless these say otherwise)."""
+        from msm_plugin.modeling.test_time import TestTimeWrapper
+
+        _check_device(device)
+        if table_refine is True:
+            raise UserInputError("Predictor.from_model: give the TableRefiner to refine with (no config to take it from)")
+        refiner = table_refine if table_refine not in (None, False) else None
+        if isinstance(model, TestTimeWrapper):
+            input_size = model.input_size if input_size is None else input_size
+            refiner = model.table_refiner if table_refine is None else refiner
+            model = model.model
+        self = cls.__new__(cls)
+        self._init(TestTimeWrapper(model=model, input_size=input_size, table_refiner=refiner), device)
+        return self
+
+    def _init(self, wrapper, device: str) -> None:
+        self.model = wrapper.to(device).eval()
+        self.device = device
+
+    @property
+    def input_size(self) -> Optional[Tuple[int, int]]:
+        """(h, w) the model runs at, or None (the frame's own size)."""
+        return self.model.input_size
+
+    @property
+    def table_refiner(self):
+        """The TableRefiner that refines the masks, or None."""
+        return self.model.table_refiner
+
+    def __call__(self, frame) -> Prediction:
+        """Segment a msm_plugin.data.frame.Frame (or anything with ``bgr`` and ``xyz``)."""
+        return self.predict(frame.bgr, frame.xyz)
+
+    def predict(self, bgr: np.ndarray, xyz: Optional[np.ndarray]) -> Prediction:
+        """bgr: (H, W, 3) uint8; xyz: (H, W, 3) float32 metres (0 = no depth), or None for a
+        model without depth input."""
+        from msm_plugin.structures import model_input
+
+        bgr = np.asarray(bgr)
+        if bgr.ndim != 3 or bgr.shape[2] != 3 or bgr.dtype != np.uint8:
+            raise UserInputError(f"Predictor: bgr must be (H, W, 3) uint8, got {bgr.shape} {bgr.dtype}")
+        if xyz is not None and np.asarray(xyz).shape != bgr.shape:
+            raise UserInputError(f"Predictor: xyz {np.asarray(xyz).shape} and bgr {bgr.shape} differ in shape")
+        with torch.no_grad():
+            (out,) = self.model([model_input(bgr, xyz, device=self.device)])
+        return to_prediction(out, bgr.shape[:2])
+
+
+def _check_device(device: str) -> None:
+    if str(device).startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError(f"device {device!r}, but CUDA is not available")
+
+
+def _numpy(x: Any) -> np.ndarray:
+    """A tensor (any device) or array as a NumPy array: the one torch -> NumPy adapter."""
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+def to_prediction(out: Dict[str, Any], size: Tuple[int, int]) -> Prediction:
+    """A :class:`Prediction` from one output dict of the inference contract, at ``size`` (H, W)."""
+    h, w = size
+    model_label = _numpy(out["label_map"]).astype(np.int64)
+    if out.get("refined_label_map") is not None:
+        label = _numpy(out["refined_label_map"]).astype(np.int64)
+        scores = _numpy(out["refined_instances"]["scores"]).tolist()
+    else:
+        label = model_label
+        scores = _numpy(out["instances"]["scores"]).tolist()
+    # id j + 1 is the j-th instance (refined_instances: row k is id k + 1)
+    n = int(label.max(initial=0))
+    score_of = {j + 1: float(s) for j, s in enumerate(scores)}
+    score_map = {i: score_of.get(i, 0.0) for i in range(1, n + 1) if (label == i).any()}
+    conf = out.get("confidence")
+    conf = np.zeros((h, w), np.float32) if conf is None else _numpy(conf).astype(np.float32)
+    if conf.shape != (h, w):
+        conf = cv2.resize(conf, (w, h), interpolation=cv2.INTER_LINEAR)
+    masks = label[None] == np.arange(1, n + 1).reshape(-1, 1, 1)
+    return Prediction(label_map=label, scores=score_map, confidence=conf, masks=masks,
+                      model_label_map=model_label, table_plane=out.get("table_plane"))

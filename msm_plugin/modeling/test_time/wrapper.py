@@ -1,0 +1,132 @@
+"""TestTimeWrapper: run a segmenter at its test-time input size and refine its masks with the
+frame's table plane at the frame's own resolution (msm-segment's default for real frames)."""
+from typing import Any, Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from msm_plugin.data.transforms import resize_rgbd
+from msm_plugin.registry import META_ARCH_REGISTRY
+from msm_plugin.structures import check_inputs, label_map_to_masks, model_input
+
+__all__ = ["TestTimeWrapper", "trained_model"]
+
+_INNER = "model."
+
+
+def _strip_inner_prefix(module, state_dict, prefix, local_metadata) -> None:
+    # the wrapper adds no tensors: its state dict is the wrapped model's, under the same names
+    for key in [k for k in state_dict if k.startswith(prefix + _INNER)]:
+        state_dict[prefix + key[len(prefix + _INNER):]] = state_dict.pop(key)
+
+
+def _add_inner_prefix(module, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                      error_msgs) -> None:
+    for key in [k for k in state_dict if k.startswith(prefix)]:
+        state_dict[prefix + _INNER + key[len(prefix):]] = state_dict.pop(key)
+
+
+def _hwc(x: torch.Tensor) -> np.ndarray:
+    """(C, H, W) tensor -> contiguous (H, W, C) array, as the frame's own arrays are laid out."""
+    return np.ascontiguousarray(x.detach().cpu().numpy().transpose(1, 2, 0))
+
+
+@META_ARCH_REGISTRY.register()
+class TestTimeWrapper(nn.Module):
+    """A trained segmenter as msm-segment runs it: at ``input_size``, then (optionally) its
+    masks refined with the table plane at the input's full resolution.
+
+    ``model`` is any model of the inference contract of docs/CONTRACTS.md (MSMFormer, UCN, a
+    ZoomInRefiner of two of them, an ONNX runner). Per input dict (image and XYZ at the
+    frame's size): image and XYZ are resized to ``input_size`` (bilinear / nearest, as the
+    data mapper resizes training samples), the model runs with outputs at the input's
+    "height" x "width", and with a ``table_refiner`` the model's final label map (its
+    ``refined_label_map`` when it has one, else ``label_map``) is refined with the input's
+    full-resolution XYZ (msm_plugin.geometry.table_refine.TableRefiner).
+
+    Each output dict is the model's, plus, with a table refiner: ``"refined_label_map"``
+    (H, W) int64 and ``"refined_instances"`` ``{"masks": (N, H, W) bool, "scores": (N,)
+    float}`` (row k is id k + 1; replacing a ZoomInRefiner's), and ``"table_plane"``, the
+    frame's TablePlane (fitted once, None without one). The evaluator scores
+    ``refined_label_map`` as "uois+".
+
+    The wrapper has no tensors of its own and its state dict is the model's (same names), so a
+    checkpoint of the model loads into it and vice versa. In training mode it is the model
+    (tools/train_net.py trains :func:`trained_model` of it).
+
+    Args:
+        model: the segmenter.
+        input_size: (h, w) the model runs at, or None for the input's own size.
+        table_refiner: a TableRefiner, or None to keep the model's masks.
+    """
+
+    def __init__(self, *, model: nn.Module, input_size: Optional[Sequence[int]] = None, table_refiner=None):
+        super().__init__()
+        if input_size is not None and (len(input_size) != 2 or min(int(s) for s in input_size) < 1):
+            raise ValueError(f"TestTimeWrapper: input_size must be (h, w) >= 1, got {input_size}")
+        self.model = model
+        self.input_size = None if input_size is None else tuple(int(s) for s in input_size)
+        self.table_refiner = table_refiner
+        self.register_state_dict_post_hook(_strip_inner_prefix)
+        self.register_load_state_dict_pre_hook(_add_inner_prefix)
+
+    def forward(self, batched_inputs: List[Dict[str, Any]]):
+        if self.training:
+            return self.model(batched_inputs)
+        has_xyz = check_inputs(batched_inputs, use_xyz=None, where="TestTimeWrapper")
+        if self.table_refiner is not None and not has_xyz:
+            raise ValueError("TestTimeWrapper: the table refiner needs 'xyz' in every input")
+        with torch.no_grad():
+            outputs = self.model([self._resized(x) for x in batched_inputs])
+            if self.table_refiner is None:
+                return outputs
+            return [self._refine(x, out) for x, out in zip(batched_inputs, outputs)]
+
+    def _resized(self, x: Dict[str, Any]) -> Dict[str, Any]:
+        """The model's input: ``x`` at ``input_size``, outputs asked at x's height x width."""
+        size = tuple(x["image"].shape[-2:])
+        if self.input_size is None or self.input_size == size:
+            return x
+        device = x["image"].device
+        bgr = _hwc(x["image"])
+        xyz = x.get("xyz")
+        if xyz is not None:
+            bgr, xyz = resize_rgbd(bgr, _hwc(xyz), self.input_size)
+        else:
+            bgr, _ = resize_rgbd(bgr, np.zeros(bgr.shape, np.float32), self.input_size)
+        return {**x, **model_input(bgr, xyz, height=x.get("height", size[0]), width=x.get("width", size[1]),
+                                   device=device)}
+
+    def _refine(self, x: Dict[str, Any], out: Dict[str, Any]) -> Dict[str, Any]:
+        if out.get("refined_label_map") is not None:  # a ZoomInRefiner's: refine the final masks
+            label = out["refined_label_map"]
+            scores = out["refined_instances"]["scores"]
+        else:
+            label = out["label_map"]
+            scores = out["instances"]["scores"]
+        xyz = _hwc(x["xyz"])
+        if tuple(label.shape[-2:]) != xyz.shape[:2]:
+            raise ValueError(f"TestTimeWrapper: the table refiner works at the input's size {xyz.shape[:2]}; "
+                             f"the outputs were asked at {tuple(label.shape[-2:])} (height, width)")
+        # id j + 1 is the j-th instance (the model's label map is painted in score order)
+        scores = {j + 1: float(s) for j, s in enumerate(scores.detach().cpu().tolist())}
+        plane = self.table_refiner.fit_plane(xyz)
+        refined = label.detach().cpu().numpy().astype(np.int64)
+        if plane is not None:
+            refined, scores = self.table_refiner(refined, xyz, scores, plane=plane)
+        refined = torch.from_numpy(refined).to(label.device)
+        ids = torch.arange(1, int(refined.max()) + 1 if refined.numel() else 1, device=refined.device)
+        result = dict(out)
+        result["refined_label_map"] = refined
+        result["refined_instances"] = {
+            "masks": refined[None] == ids.view(-1, 1, 1),
+            "scores": torch.tensor([scores.get(int(i), 0.0) for i in ids], dtype=torch.float32, device=refined.device),
+        }
+        result["table_plane"] = plane
+        return result
+
+
+def trained_model(model: nn.Module) -> nn.Module:
+    """The part of ``model`` that training updates: a TestTimeWrapper's model, else ``model``."""
+    return model.model if isinstance(model, TestTimeWrapper) else model
