@@ -11,6 +11,9 @@ import pytest
 import torch
 
 from msm_plugin.config import LazyConfig
+from msm_plugin.data.frame import find_frames, load_frame
+from msm_plugin.data.io import DepthUnitWarning, check_depth_units
+from msm_plugin.model_zoo import DEFAULT_CONFIG, DEFAULT_WEIGHTS
 from msm_plugin.tools import demo
 from msm_plugin.utils.visualize import confidence_heatmap, id_colors, overlay
 
@@ -22,7 +25,7 @@ TINY = ["model.backbone.width=4", "model.backbone.embedding_dim=8", "model.pixel
         "model.pixel_decoder.mask_dim=16", "model.transformer_decoder.in_channels=8",
         "model.transformer_decoder.hidden_dim=16", "model.transformer_decoder.mask_dim=16",
         "model.transformer_decoder.nheads=2", "model.transformer_decoder.dim_feedforward=16",
-        "model.transformer_decoder.num_layers=1", "model.topk=3", "demo.input_size=[48,64]"]
+        "model.transformer_decoder.num_layers=1", "model.topk=3", "demo.input_size=[48,64]"]  # the older layout
 
 
 @pytest.fixture(scope="module")
@@ -128,7 +131,7 @@ def test_demo_on_a_real_realsense_frame(tiny_model, tmp_path):
 
 def test_missing_file_and_size_mismatch_are_clear_errors(synthetic_pair, tmp_path, capsys):
     with pytest.raises(FileNotFoundError, match="nope-depth.png"):
-        demo.load_frame(color=str(synthetic_pair / "000001-color.png"), depth=str(tmp_path / "nope-depth.png"),
+        load_frame(color=str(synthetic_pair / "000001-color.png"), depth=str(tmp_path / "nope-depth.png"),
                         camera={"fx": 1, "fy": 1, "cx": 0, "cy": 0})
     assert demo.main(["--color", str(tmp_path / "x.png"), "--depth", str(tmp_path / "y.png"), "--fx", "1", "--fy",
                       "1", "--cx", "0", "--cy", "0", "--output", str(tmp_path / "o")]) == 2
@@ -136,23 +139,23 @@ def test_missing_file_and_size_mismatch_are_clear_errors(synthetic_pair, tmp_pat
     small = tmp_path / "small-depth.png"
     cv2.imwrite(str(small), np.full((30, 40), 800, np.uint16))
     with pytest.raises(ValueError, match="size mismatch.*80x60.*40x30"):
-        demo.load_frame(color=str(synthetic_pair / "000001-color.png"), depth=str(small),
+        load_frame(color=str(synthetic_pair / "000001-color.png"), depth=str(small),
                         camera={"fx": 1, "fy": 1, "cx": 0, "cy": 0})
     with pytest.raises(ValueError, match="no camera intrinsics"):
-        demo.load_frame(color=str(synthetic_pair / "000001-color.png"),
+        load_frame(color=str(synthetic_pair / "000001-color.png"),
                         depth=str(synthetic_pair / "000001-depth.png"), camera=None)
 
 
 def test_depth_in_metres_or_disparity_warns():
-    with pytest.warns(demo.DepthUnitWarning, match="metres"):
-        demo.check_depth_units(np.full((4, 4), 1, np.uint16), "d.png")
-    with pytest.warns(demo.DepthUnitWarning, match="disparity"):
-        demo.check_depth_units(np.full((4, 4), 40000, np.uint16), "d.png")
+    with pytest.warns(DepthUnitWarning, match="metres"):
+        check_depth_units(np.full((4, 4), 1, np.uint16), "d.png")
+    with pytest.warns(DepthUnitWarning, match="disparity"):
+        check_depth_units(np.full((4, 4), 40000, np.uint16), "d.png")
     import warnings
 
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        demo.check_depth_units(np.full((4, 4), 900, np.uint16), "d.png")
+        check_depth_units(np.full((4, 4), 900, np.uint16), "d.png")
 
 
 def test_overlay_colours_ids_and_draws_contours():
@@ -172,13 +175,13 @@ def test_overlay_colours_ids_and_draws_contours():
     assert heat.shape == (20, 20, 3) and heat.dtype == np.uint8 and not (heat[0, 0] == heat[-1, -1]).all()
 
 
-@pytest.mark.skipif(not os.path.isfile(demo.DEFAULT_WEIGHTS), reason="no shipped model in msm_plugin/model_zoo")
+@pytest.mark.skipif(not os.path.isfile(DEFAULT_WEIGHTS), reason="no shipped model in msm_plugin/model_zoo")
 def test_the_shipped_model_runs_without_a_config(synthetic_pair, tmp_path):
     rc = demo.main(["--input-dir", str(synthetic_pair), "--output", str(tmp_path)])
     assert rc == 0
     _check_outputs(tmp_path, "000001", (60, 80))
-    cfg = LazyConfig.load(demo.DEFAULT_CONFIG)
-    assert list(cfg.demo.input_size) == [240, 320] and cfg.demo.table_refine is not None
+    cfg = LazyConfig.load(DEFAULT_CONFIG)  # a TestTimeWrapper: 240 x 320, refined with the table plane
+    assert list(cfg.model.input_size) == [240, 320] and cfg.model.table_refiner is not None
 
 
 def test_missing_inputs_are_reported_before_the_model_is_built(tmp_path, capsys):
@@ -194,9 +197,8 @@ def test_demo_refine_runs_the_zoom_in_second_stage(tiny_model, synthetic_pair, t
     assert rc == 0
     _, instances = _check_outputs(tmp_path, "000001", (60, 80))
     assert all(inst["score"] == 1.0 for inst in instances)  # refined label maps carry no scores
-    with pytest.raises(ValueError, match="refine-config-file"):
-        demo.build_predictor(demo.argument_parser().parse_args(
-            ["--config-file", cfg, "--weights", w, "--refine", "--output", str(tmp_path)]))
+    assert demo.main(["--config-file", cfg, "--weights", w, "--refine", "--input-dir", str(synthetic_pair),
+                      "--output", str(tmp_path)]) == 2
 
 
 # ------------------------------------------------------------------ command line: bad inputs
@@ -318,11 +320,12 @@ def test_cli_float_depth_colour_only_frames_and_unmatched_files(tiny_model, synt
         _check_outputs(tmp_path / "out", stem, (60, 80))
 
 
-def test_segment_frame_resizes_as_the_mapper_does(synthetic_pair):
+def test_the_predictor_resizes_as_the_mapper_does(synthetic_pair):
+    from msm_plugin.inference import Predictor
     from msm_plugin.data import read_camera_json
     from msm_plugin.data.transforms import resize_rgbd
 
-    frame = demo.load_frame(color=str(synthetic_pair / "000001-color.png"),
+    frame = load_frame(color=str(synthetic_pair / "000001-color.png"),
                             depth=str(synthetic_pair / "000001-depth.png"),
                             camera=read_camera_json(str(synthetic_pair / "camera_params.json")))
     seen = {}
@@ -333,11 +336,11 @@ def test_segment_frame_resizes_as_the_mapper_does(synthetic_pair):
         return [{"label_map": torch.zeros(60, 80, dtype=torch.long),
                  "instances": {"scores": torch.zeros(0)}, "confidence": torch.zeros(h, w)}]
 
-    out = demo.segment_frame(model, frame, input_size=(24, 32))
+    out = Predictor.from_model(model, input_size=(24, 32))(frame)
     bgr, xyz = resize_rgbd(frame.bgr, frame.xyz, (24, 32))
     np.testing.assert_array_equal(seen["image"].numpy().transpose(1, 2, 0), bgr)
     np.testing.assert_array_equal(seen["xyz"].numpy().transpose(1, 2, 0), xyz)
-    assert (seen["height"], seen["width"]) == (60, 80) and out["confidence"].shape == (60, 80)
+    assert (seen["height"], seen["width"]) == (60, 80) and out.confidence.shape == (60, 80)
 
 
 def test_find_frames_warns_about_unmatched_files(synthetic_pair, tmp_path):
@@ -346,7 +349,7 @@ def test_find_frames_warns_about_unmatched_files(synthetic_pair, tmp_path):
     shutil.copy(synthetic_pair / "000001-depth.png", tmp_path / "000009-depth.png")
     (tmp_path / "cloud.pcd").write_text("")
     with pytest.warns(UserWarning) as record:
-        frames = demo.find_frames(str(tmp_path))
+        frames = find_frames(str(tmp_path))
     assert frames == [{"color": str(tmp_path / "000001-color.png"), "depth": str(tmp_path / "000001-depth.png")}]
     text = " | ".join(str(w.message) for w in record)
     assert "skipped 1 colour/depth file(s) without a partner of the same name: 000009-depth.png" in text

@@ -223,7 +223,7 @@ class Predictor:
 
 def _check_device(device: str) -> None:
     if str(device).startswith("cuda") and not torch.cuda.is_available():
-        raise RuntimeError(f"device {device!r}, but CUDA is not available")
+        raise UserInputError(f"device {device!r}, but CUDA is not available")
 
 
 def _numpy(x: Any) -> np.ndarray:

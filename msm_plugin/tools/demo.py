@@ -20,36 +20,19 @@ import logging
 import os
 import sys
 import warnings
-from dataclasses import dataclass
-from typing import List, Optional, Sequence, Tuple
+from typing import List, Optional, Sequence
 
-import cv2
 import numpy as np
-import torch
 
 from msm_plugin.data.camera import check_intrinsics, read_camera_json
-from msm_plugin.data.frame import read_rgbd_frame
-from msm_plugin.data.io import DepthUnitWarning, check_depth_units
-from msm_plugin.data.transforms import resize_rgbd
-from msm_plugin.model_zoo import DEFAULT_CONFIG, DEFAULT_WEIGHTS
+from msm_plugin.data.frame import Frame, find_frames, load_frame
+from msm_plugin.inference import Prediction, Predictor
+from msm_plugin.utils.errors import UserInputError, report_user_errors
 from msm_plugin.utils.file_io import check_writable_dir, write_image, write_json
 
-__all__ = ["Frame", "DepthUnitWarning", "find_frames", "load_frame", "check_depth_units", "build_predictor",
-           "segment_frame", "write_outputs", "main"]
+__all__ = ["instances_json", "write_outputs", "main"]
 
 logger = logging.getLogger("msm_plugin.demo")
-
-COLOR_EXTS = (".png", ".jpg", ".jpeg")
-DEPTH_EXTS = (".png", ".tif", ".tiff", ".exr")
-
-
-@dataclass
-class Frame:
-    """One input: BGR image (H, W, 3) uint8, XYZ (H, W, 3) float32 metres (0 = no depth)."""
-
-    name: str
-    bgr: np.ndarray
-    xyz: np.ndarray
 
 
 # ------------------------------------------------------------------ inputs
@@ -58,7 +41,7 @@ def resolve_camera(args: argparse.Namespace, search_dirs: Sequence[str]) -> Opti
     given = [args.fx, args.fy, args.cx, args.cy]
     if any(v is not None for v in given):
         if any(v is None for v in given):
-            raise ValueError("--fx, --fy, --cx and --cy must be given together")
+            raise UserInputError("--fx, --fy, --cx and --cy must be given together")
         camera = {"fx": args.fx, "fy": args.fy, "cx": args.cx, "cy": args.cy}
         check_intrinsics(camera, "--fx/--fy/--cx/--cy")
         return camera
@@ -71,185 +54,7 @@ def resolve_camera(args: argparse.Namespace, search_dirs: Sequence[str]) -> Opti
     return None
 
 
-def load_frame(*, color: Optional[str] = None, depth: Optional[str] = None, pcd: Optional[str] = None,
-               camera: Optional[dict] = None, allow_missing_depth: bool = False) -> Frame:
-    """Read one frame from a colour image + depth image (uint16 mm or float metres) + intrinsics,
-    or from an organised .pcd (with its rgb field, or ``color``); see data.read_rgbd_frame."""
-    bgr, xyz = read_rgbd_frame(color=color, depth=depth, pcd=pcd, camera=camera,
-                               allow_missing_depth=allow_missing_depth)
-    if pcd is not None:
-        return Frame(os.path.splitext(os.path.basename(pcd))[0], bgr, xyz)
-    stem = os.path.splitext(os.path.basename(color))[0]
-    for suffix in ("-color", "_color", "-rgb", "_rgb"):
-        if stem.endswith(suffix):
-            stem = stem[: -len(suffix)]
-    return Frame(stem, bgr, xyz)
-
-
-def _by_stem(paths: Sequence[str], suffix: str, exts: Sequence[str]) -> Tuple[dict, List[str]]:
-    """{stem: path} of the files named <stem><suffix><ext> (the first of ``exts`` wins), and the
-    files of the same stem with a later extension."""
-    found, extra = {}, []
-    for ext in exts:
-        for p in paths:
-            name = os.path.basename(p)
-            if name.lower().endswith(suffix + ext):
-                stem = name[: len(name) - len(suffix + ext)]
-                if stem in found:
-                    extra.append(p)
-                else:
-                    found[stem] = p
-    return found, extra
-
-
-def _pair(colors: dict, depths: dict) -> Tuple[List[dict], List[str]]:
-    frames = [{"color": colors[s], "depth": depths[s]} for s in sorted(colors.keys() & depths.keys())]
-    unmatched = sorted([colors[s] for s in colors.keys() - depths.keys()] +
-                       [depths[s] for s in depths.keys() - colors.keys()])
-    return frames, unmatched
-
-
-def _listing(folder: str, sub: str = "") -> List[str]:
-    d = os.path.join(folder, sub)
-    if not os.path.isdir(d):
-        return []
-    return [os.path.join(d, f) for f in sorted(os.listdir(d)) if not f.startswith(".")]
-
-
-def _names(paths: Sequence[str], root: str, limit: int = 10) -> str:
-    names = [os.path.relpath(p, root) for p in paths]
-    return ", ".join(names[:limit]) + (f" and {len(names) - limit} more" if len(names) > limit else "")
-
-
-def find_frames(input_dir: str) -> List[dict]:
-    """The frames of a folder as load_frame keyword dicts: NNNNNN-color.png + NNNNNN-depth.png
-    (depth also .tif/.tiff/.exr) pairs, else rgb/ + depth/ subfolders with matching names, else
-    *.pcd files. Colour or depth files without a partner are skipped with a UserWarning that
-    lists them; a folder with no frame raises FileNotFoundError."""
-    if not os.path.isdir(input_dir):
-        raise FileNotFoundError(f"input folder not found: {input_dir!r}")
-    top = _listing(input_dir)
-    colors, extra_c = _by_stem(top, "-color", COLOR_EXTS)
-    depths, extra_d = _by_stem(top, "-depth", DEPTH_EXTS)
-    pairs, unmatched = _pair(colors, depths)
-    unmatched += extra_c + extra_d
-    layouts = [("NNNNNN-color/-depth pairs", pairs)]
-    if os.path.isdir(os.path.join(input_dir, "rgb")) or os.path.isdir(os.path.join(input_dir, "depth")):
-        colors, extra_c = _by_stem(_listing(input_dir, "rgb"), "", COLOR_EXTS)
-        depths, extra_d = _by_stem(_listing(input_dir, "depth"), "", DEPTH_EXTS)
-        sub, sub_unmatched = _pair(colors, depths)
-        unmatched += sub_unmatched + extra_c + extra_d
-        layouts.append(("rgb/ + depth/ subfolders", sub))
-    layouts.append((".pcd files", [{"pcd": p} for p in top if p.lower().endswith(".pcd")]))
-    if unmatched:
-        warnings.warn(f"{input_dir}: skipped {len(unmatched)} colour/depth file(s) without a partner of the same "
-                      f"name: {_names(unmatched, input_dir)}", UserWarning, stacklevel=2)
-    used = [(name, frames) for name, frames in layouts if frames]
-    if not used:
-        raise FileNotFoundError(f"no frames in {input_dir!r}: expected NNNNNN-color.png + NNNNNN-depth.png, "
-                                "rgb/ + depth/ subfolders, or *.pcd files"
-                                + (f" (unmatched: {_names(unmatched, input_dir)})" if unmatched else ""))
-    if len(used) > 1:
-        warnings.warn(f"{input_dir}: reading its {used[0][0]}; ignoring its "
-                      + ", ".join(f"{len(frames)} {name}" for name, frames in used[1:]), UserWarning, stacklevel=2)
-    return used[0][1]
-
-
-# ------------------------------------------------------------------ model
-def _load_model(config_file: str, weights: str, device: str, score_threshold: Optional[float],
-                compile_backbone: bool = False):
-    import msm_plugin.modeling  # noqa: F401 - registers the model components (a YAML config names them)
-    from msm_plugin.checkpoint import Checkpointer
-    from msm_plugin.config import LazyConfig, instantiate
-
-    if not os.path.isfile(config_file):
-        raise FileNotFoundError(f"config file not found: {config_file!r}")
-    if not os.path.isfile(weights):
-        raise FileNotFoundError(f"weights not found: {weights!r}")
-    cfg = LazyConfig.load(config_file)
-    if compile_backbone:
-        cfg.model.compile_backbone = True
-    model = instantiate(cfg.model)
-    Checkpointer(model).load(weights)
-    if score_threshold is not None and hasattr(model, "score_threshold"):
-        model.score_threshold = float(score_threshold)
-    size = cfg.get("demo", {}).get("input_size") if "demo" in cfg else None
-    return model.to(device).eval(), (tuple(int(s) for s in size) if size else None)
-
-
-def build_predictor(args: argparse.Namespace):
-    """(model, input size (h, w) or None) from the command line (first stage, or the
-    ZoomInRefiner of both stages with --refine)."""
-    config = args.config_file or DEFAULT_CONFIG
-    weights = args.weights or (DEFAULT_WEIGHTS if not args.config_file else None)
-    if weights is None:
-        raise ValueError("--config-file needs --weights")
-    if not args.config_file and not (os.path.isfile(DEFAULT_CONFIG) and os.path.isfile(DEFAULT_WEIGHTS)):
-        raise FileNotFoundError(f"no shipped model in {os.path.dirname(DEFAULT_CONFIG)!r}: give --config-file "
-                                "and --weights (e.g. output/synthetic_msmformer_rgbd/model_final.pth)")
-    compile_backbone = bool(getattr(args, "compile", False))
-    model, size = _load_model(config, weights, args.device, args.score_threshold, compile_backbone)
-    if args.refine:
-        if not args.refine_config_file or not args.refine_weights:
-            raise ValueError("--refine needs --refine-config-file and --refine-weights (the zoom-in network)")
-        from msm_plugin.modeling.zoom_in import ZoomInRefiner
-
-        second, _ = _load_model(args.refine_config_file, args.refine_weights, args.device, args.score_threshold,
-                                compile_backbone)
-        model = ZoomInRefiner(first_stage=model, second_stage=second).to(args.device).eval()
-    return model, size
-
-
-def build_table_refiner(args: argparse.Namespace):
-    """The TableRefiner of the config's ``demo.table_refine`` (the shipped model has one), or
-    None: with ``--no-table-refine``, or when the config has none."""
-    if getattr(args, "no_table_refine", False):
-        return None
-    from msm_plugin.config import LazyConfig, instantiate
-
-    config = args.config_file or DEFAULT_CONFIG
-    if not os.path.isfile(config):
-        return None
-    demo = LazyConfig.load(config, keys=["demo"]).get("demo", None) or {}
-    spec = demo.get("table_refine", None)
-    return instantiate(spec) if spec else None
-
-
-def segment_frame(model, frame: Frame, *, device: str = "cpu",
-                  input_size: Optional[Tuple[int, int]] = None, refiner=None) -> dict:
-    """Run the model on one frame; outputs at the frame's size: {"label_map" (H, W) int64
-    numpy, "confidence" (H, W) float32, "scores": {id: score}}. With a ``refiner``
-    (msm_plugin.geometry.TableRefiner) the label map is refined with the frame's table plane
-    at full resolution, and the model's own is kept as "model_label_map"."""
-    h, w = frame.bgr.shape[:2]
-    bgr, xyz = frame.bgr, frame.xyz
-    if input_size is not None and tuple(input_size) != (h, w):
-        bgr, xyz = resize_rgbd(bgr, xyz, tuple(input_size))  # as the mapper resizes training samples
-    inp = {"image": torch.from_numpy(np.ascontiguousarray(bgr.transpose(2, 0, 1))).to(device),
-           "xyz": torch.from_numpy(np.ascontiguousarray(xyz.transpose(2, 0, 1))).to(device),
-           "height": h, "width": w}
-    with torch.no_grad():
-        (out,) = model([inp])
-    if out.get("refined_label_map") is not None:
-        label = out["refined_label_map"]
-        ids = [int(i) for i in torch.unique(label) if i > 0]
-        scores = {i: 1.0 for i in ids}
-    else:
-        label = out["label_map"]
-        s = out["instances"]["scores"].detach().cpu().tolist()
-        scores = {j + 1: float(v) for j, v in enumerate(s)}  # id j+1 is the j-th most confident
-    label = label.detach().cpu().numpy().astype(np.int64)
-    conf = out.get("confidence")
-    conf = np.zeros((h, w), np.float32) if conf is None else conf.detach().cpu().float().numpy()
-    if conf.shape != (h, w):
-        conf = cv2.resize(conf, (w, h), interpolation=cv2.INTER_LINEAR)
-    result = {"label_map": label, "confidence": conf, "scores": scores}
-    if refiner is not None:
-        result["model_label_map"] = label
-        result["label_map"], result["scores"] = refiner(label, frame.xyz, scores)
-    return result
-
-
+# ------------------------------------------------------------------ outputs
 def instances_json(label_map: np.ndarray, scores: dict) -> List[dict]:
     """One entry per id present in ``label_map``: id, score, bbox [x, y, w, h], area, COCO RLE."""
     from pycocotools import mask as mask_utils
@@ -266,21 +71,21 @@ def instances_json(label_map: np.ndarray, scores: dict) -> List[dict]:
     return out
 
 
-def write_outputs(output_dir: str, frame: Frame, result: dict) -> dict:
+def write_outputs(output_dir: str, frame: Frame, pred: Prediction) -> dict:
     """Write the four files of a frame, each atomically (OutputWriteError names a file that
     could not be written); returns their paths."""
     from msm_plugin.utils.visualize import confidence_heatmap, overlay
 
     check_writable_dir(output_dir)
-    label = result["label_map"]
+    label = pred.label_map
     if label.max(initial=0) > 65535:
         raise ValueError(f"{frame.name}: more than 65535 objects do not fit a uint16 label PNG")
     paths = {k: os.path.join(output_dir, f"{frame.name}-{k}.{ext}")
              for k, ext in (("label", "png"), ("overlay", "png"), ("confidence", "png"), ("instances", "json"))}
     write_image(paths["label"], label.astype(np.uint16))
     write_image(paths["overlay"], overlay(label, frame.bgr))
-    write_image(paths["confidence"], confidence_heatmap(result["confidence"]))
-    write_json(paths["instances"], instances_json(label, result["scores"]))
+    write_image(paths["confidence"], confidence_heatmap(pred.confidence))
+    write_json(paths["instances"], instances_json(label, pred.scores))
     return paths
 
 
@@ -318,22 +123,36 @@ def argument_parser() -> argparse.ArgumentParser:
     return p
 
 
-def run(args: argparse.Namespace) -> List[dict]:
-    """Segment every frame the arguments name; returns the written paths per frame."""
-    if args.device == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("--device cuda, but CUDA is not available")
+def _jobs(args: argparse.Namespace):
+    """(load_frame keyword dicts, camera or None) of the input arguments."""
     if args.input_dir:
         if args.color or args.depth or args.pcd:
-            raise ValueError("give --input-dir or --color/--depth/--pcd, not both")
-        jobs = find_frames(args.input_dir)
-        camera = resolve_camera(args, [args.input_dir])
-    elif args.pcd:
-        jobs, camera = [{"pcd": args.pcd, "color": args.color}], None
-    elif args.color and args.depth:
-        jobs = [{"color": args.color, "depth": args.depth}]
-        camera = resolve_camera(args, [os.path.dirname(os.path.abspath(args.color))])
-    else:
-        raise ValueError("no input: give --color and --depth, --pcd, or --input-dir")
+            raise UserInputError("give --input-dir or --color/--depth/--pcd, not both")
+        return find_frames(args.input_dir), resolve_camera(args, [args.input_dir])
+    if args.pcd:
+        return [{"pcd": args.pcd, "color": args.color}], None
+    if args.color and args.depth:
+        return [{"color": args.color, "depth": args.depth}], resolve_camera(
+            args, [os.path.dirname(os.path.abspath(args.color))])
+    raise UserInputError("no input: give --color and --depth, --pcd, or --input-dir")
+
+
+def _predictor(args: argparse.Namespace) -> Predictor:
+    if args.config_file and not args.weights:
+        raise UserInputError("--config-file needs --weights")
+    if args.weights and not args.config_file:
+        raise UserInputError("--weights needs its --config-file")
+    if args.refine and not (args.refine_config_file and args.refine_weights):
+        raise UserInputError("--refine needs --refine-config-file and --refine-weights (the zoom-in network)")
+    return Predictor(args.config_file, args.weights, device=args.device, score_threshold=args.score_threshold,
+                     input_size=args.input_size, table_refine=False if args.no_table_refine else None,
+                     zoom_in_config_file=args.refine_config_file if args.refine else None,
+                     zoom_in_weights=args.refine_weights if args.refine else None, compile_backbone=args.compile)
+
+
+def run(args: argparse.Namespace) -> List[dict]:
+    """Segment every frame the arguments name; returns the written paths per frame."""
+    jobs, camera = _jobs(args)
     for job in jobs:  # fail on a missing file before loading the model
         for key in ("color", "depth", "pcd"):
             if job.get(key) and not os.path.isfile(job[key]):
@@ -345,10 +164,7 @@ def run(args: argparse.Namespace) -> List[dict]:
                           **job)
 
     first = load(jobs[0])  # a bad frame, depth or camera fails before the model is built
-    model, size = build_predictor(args)
-    refiner = build_table_refiner(args)
-    if args.input_size:
-        size = tuple(args.input_size)
+    predictor = _predictor(args)
     from tqdm import tqdm
 
     written = []
@@ -357,8 +173,7 @@ def run(args: argparse.Namespace) -> List[dict]:
         if not (frame.xyz[..., 2] > 0).any():
             logger.warning("msm-segment: %s has no valid depth; its result is from colour alone "
                            "(--allow-missing-depth)", frame.name)
-        result = segment_frame(model, frame, device=args.device, input_size=size, refiner=refiner)
-        written.append(write_outputs(args.output, frame, result))
+        written.append(write_outputs(args.output, frame, predictor(frame)))
     return written
 
 
@@ -378,12 +193,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if not args.debug:  # one line per warning, without the source location
             warnings.showwarning = _show_warning
         try:
-            written = run(args)
-        except (OSError, ValueError, RuntimeError) as e:  # a user's input or environment; --debug for the traceback
-            if args.debug:
-                raise
-            print(f"msm-segment: error: {_one_line(e)}", file=sys.stderr)
-            return 2
+            with report_user_errors("msm-segment", debug=args.debug):
+                written = run(args)
+        except SystemExit as e:
+            return int(e.code or 0)
     print(f"msm-segment: wrote {len(written)} frame(s) to {args.output}")
     return 0
 
