@@ -62,9 +62,20 @@ def test_scores_of_hand_made_predictions(sf, folder, tmp_path, monkeypatch):
     one = _squares(*gt1.shape)
     one[one == 2] = 0
     predictions = {"000001": gt1 * 7, "000002": gt1, "000003": one}  # ids need not be the ground truth's
-    monkeypatch.setattr(sf, "build_predictor", lambda ns: ("stand-in", None))
-    monkeypatch.setattr(sf, "segment_frame", lambda model, frame, device, input_size: {
-        "label_map": predictions[frame.name], "scores": {i: 0.9 for i in range(1, 20)}})
+    from msm_plugin.inference import Prediction
+
+    class StandIn:  # a Predictor without refinement
+        input_size = table_refiner = None
+
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def __call__(self, frame):
+            lab = predictions[frame.name]
+            return Prediction(label_map=lab, scores={i: 0.9 for i in range(1, 20)},
+                              confidence=np.zeros(lab.shape, np.float32), masks=lab[None] > 0, model_label_map=lab)
+
+    monkeypatch.setattr(sf, "Predictor", StandIn)
     out = tmp_path / "out"
     assert sf.main(["--input-dir", str(folder), "--output", str(out), "--table-filter", "--no-table-refine"]) == 0
     report = json.loads((out / "scores.json").read_text())

@@ -37,11 +37,13 @@ import numpy as np
 from msm_plugin.baselines import PlaneComponents
 from msm_plugin.data import read_camera_json
 from msm_plugin.data.datasets.tabletop import load_tabletop
+from msm_plugin.data.frame import Frame, find_frames, load_frame
 from msm_plugin.data.io import read_label
 from msm_plugin.evaluation import METRIC_KEYS, uois_metrics
 from msm_plugin.geometry import filter_label_map_off_table
+from msm_plugin.inference import Predictor
 from msm_plugin.structures import contiguous_labels
-from msm_plugin.tools.demo import Frame, build_predictor, build_table_refiner, find_frames, load_frame, segment_frame
+from msm_plugin.utils.errors import UserInputError, report_user_errors
 from msm_plugin.utils.file_io import atomic_write
 from msm_plugin.utils.visualize import overlay, side_by_side
 
@@ -162,10 +164,10 @@ def _parse_methods(text: str, table_filter: bool) -> List[str]:
     methods = [m.strip() for m in text.split(",") if m.strip()]
     bad = [m for m in methods if m not in METHODS]
     if bad or not methods:
-        raise ValueError(f"--methods: unknown {bad or text!r}; choose from {', '.join(METHODS)}")
+        raise UserInputError(f"--methods: unknown {bad or text!r}; choose from {', '.join(METHODS)}")
     if table_filter:
         if "model" not in methods:
-            raise ValueError("--table-filter filters the model's masks: add 'model' to --methods")
+            raise UserInputError("--table-filter filters the model's masks: add 'model' to --methods")
         methods.insert(methods.index("model") + 1, FILTERED)
     return list(dict.fromkeys(methods))
 
@@ -185,7 +187,7 @@ def _labelled_frames(args: argparse.Namespace, jobs: List[dict], camera: Optiona
             lpath = label_path(job)
             gt = read_label(lpath) if os.path.isfile(lpath) else None
         if gt is not None and gt.shape != frame.bgr.shape[:2]:
-            raise ValueError(f"label {lpath!r} is {gt.shape[1]}x{gt.shape[0]}, the frame "
+            raise UserInputError(f"label {lpath!r} is {gt.shape[1]}x{gt.shape[0]}, the frame "
                              f"{frame.bgr.shape[1]}x{frame.bgr.shape[0]}")
         yield frame, gt
 
@@ -203,18 +205,17 @@ def run(args: argparse.Namespace) -> dict:
             if any("pcd" not in j for j in jobs) else None
     baseline = PlaneComponents(min_height=args.min_height, neighbour_gap=args.neighbour_gap,
                                min_area=args.min_area, seed=args.seed)
-    model = size = refiner = None
+    predictor = refiner = None
     if "model" in methods:
-        ns = argparse.Namespace(config_file=args.config_file, weights=args.weights, device=args.device,
-                                score_threshold=args.score_threshold, refine=False, refine_config_file=None,
-                                refine_weights=None)
-        model, size = build_predictor(ns)
-        ns.no_table_refine = args.no_table_refine
-        refiner = build_table_refiner(ns)
+        if args.config_file and not args.weights:
+            raise UserInputError("--config-file needs --weights")
+        predictor = Predictor(args.config_file, args.weights, device=args.device,
+                              score_threshold=args.score_threshold, input_size=args.input_size,
+                              table_refine=False if args.no_table_refine else None)
+        refiner = predictor.table_refiner
         if refiner is not None:  # msm-segment's result, beside the model's own masks
             methods.insert(methods.index("model") + 1, REFINED)
-        if args.input_size:
-            size = tuple(args.input_size)
+    size = predictor.input_size if predictor is not None else None
     filter_kw = dict(min_above=args.filter_min_above, min_fraction_on_table=args.filter_min_fraction,
                      min_valid_fraction=args.filter_min_valid)
     frames, unlabelled = [], []
@@ -222,27 +223,29 @@ def run(args: argparse.Namespace) -> dict:
         if gt is None:
             unlabelled.append(frame.name)
         labels, times = {}, {}
-        t0 = time.perf_counter()
-        plane = baseline.fit_plane(frame.xyz)
-        plane_time = time.perf_counter() - t0
+        plane, plane_time = None, 0.0
+        if predictor is not None:
+            t0 = time.perf_counter()
+            pred = predictor(frame)
+            labels["model"] = pred.model_label_map
+            times["model"] = time.perf_counter() - t0  # with the refinement, when it ran
+            if refiner is not None:
+                labels[REFINED] = pred.label_map
+                times[REFINED] = times["model"]
+            plane = pred.table_plane  # the one fit of this frame, shared with the baseline and the filter
+        if plane is None and ("baseline" in methods or FILTERED in methods):
+            t0 = time.perf_counter()
+            plane = baseline.fit_plane(frame.xyz)
+            plane_time = time.perf_counter() - t0
         if "baseline" in methods:
             t0 = time.perf_counter()
             labels["baseline"] = baseline(frame.xyz, plane)
             times["baseline"] = plane_time + time.perf_counter() - t0
-        if model is not None:
+        if FILTERED in methods:
             t0 = time.perf_counter()
-            result = segment_frame(model, frame, device=args.device, input_size=size)
-            labels["model"] = result["label_map"]
-            times["model"] = time.perf_counter() - t0
-            if refiner is not None:
-                t0 = time.perf_counter()
-                labels[REFINED], _ = refiner(result["label_map"], frame.xyz, result["scores"])
-                times[REFINED] = times["model"] + time.perf_counter() - t0
-            if FILTERED in methods:
-                t0 = time.perf_counter()
-                labels[FILTERED], _ = filter_label_map_off_table(result["label_map"], result["scores"], frame.xyz,
-                                                                 plane, **filter_kw)
-                times[FILTERED] = times["model"] + plane_time + time.perf_counter() - t0
+            # scored by its masks alone: the filtered map does not depend on the scores
+            labels[FILTERED], _ = filter_label_map_off_table(pred.model_label_map, {}, frame.xyz, plane, **filter_kw)
+            times[FILTERED] = times["model"] + plane_time + time.perf_counter() - t0
         scores = {m: uois_metrics(lab, gt) for m, lab in labels.items()} if gt is not None else {}
         frames.append({"name": frame.name, "labelled": gt is not None, "scores": scores, "time_s": times})
         for m, lab in labels.items():
@@ -257,7 +260,7 @@ def run(args: argparse.Namespace) -> dict:
         "input_dir": args.input_dir or args.tabletop, "methods": methods, "metric_values": "fractions in [0, 1]",
         "settings": {"baseline": {"min_height": baseline.min_height, "neighbour_gap": baseline.neighbour_gap,
                                   "min_area": baseline.min_area, "seed": baseline.seed},
-                     "model": None if model is None else {"config_file": args.config_file or "model_zoo default",
+                     "model": None if predictor is None else {"config_file": args.config_file or "model_zoo default",
                                                           "weights": args.weights or "model_zoo default",
                                                           "input_size": list(size) if size else None},
                      "table_filter": filter_kw if args.table_filter else None,
@@ -300,22 +303,17 @@ def argument_parser() -> argparse.ArgumentParser:
     b.add_argument("--min-area", type=int, default=300, help="smallest object, pixels at 640 x 480")
     b.add_argument("--seed", type=int, default=0, help="RANSAC seed")
     p.add_argument("--overlay-width", type=int, help="width of each overlay panel (default: the frame's)")
+    p.add_argument("--debug", action="store_true", help="show the traceback of an error")
     return p
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = argument_parser().parse_args(argv)
-    if args.device == "cuda":
-        import torch
-
-        if not torch.cuda.is_available():
-            print("score_frames: error: --device cuda, but CUDA is not available", file=sys.stderr)
-            return 2
     try:
-        report = run(args)
-    except (FileNotFoundError, ValueError, RuntimeError) as e:
-        print(f"score_frames: error: {e}", file=sys.stderr)
-        return 2
+        with report_user_errors("score_frames", debug=args.debug):
+            report = run(args)
+    except SystemExit as e:
+        return int(e.code or 0)
     print(format_table(report["frames"], report["mean"], report["methods"]))
     if report["unlabelled"]:
         print(f"not scored (no label): {', '.join(report['unlabelled'])}")
