@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from msm_plugin.geometry.table_refine import TableRefiner
+from msm_plugin.modeling.test_time import TableRefiner
 from tests.box_scene import make_scene
 
 # two boxes apart, and two boxes touching (depth alone merges them; of different heights, so

@@ -39,7 +39,7 @@ from msm_plugin.data import read_camera_json
 from msm_plugin.data.datasets.tabletop import load_tabletop
 from msm_plugin.data.frame import Frame, find_frames, load_frame
 from msm_plugin.data.io import read_label
-from msm_plugin.evaluation import METRIC_KEYS, uois_metrics
+from msm_plugin.evaluation import METRIC_KEYS, summarise_uois, uois_metrics
 from msm_plugin.geometry import filter_label_map_off_table
 from msm_plugin.inference import Predictor
 from msm_plugin.structures import contiguous_labels
@@ -114,9 +114,9 @@ def draw_frame(bgr: np.ndarray, gt: Optional[np.ndarray], labels: Dict[str, np.n
 
 # ------------------------------------------------------------------ scoring
 def _mean(rows: List[dict]) -> dict:
-    out = {k: float(np.mean([r[k] for r in rows])) for k in METRIC_KEYS}
-    out.update({k: int(sum(r[k] for r in rows)) for k in ("n_gt", "n_pred", "n_matched")})
-    out["n_frames"] = len(rows)
+    """The evaluator's summary of the frames' scores, in fractions, with its count as n_frames."""
+    out = summarise_uois(rows, scale=1.0)
+    out["n_frames"] = out.pop("n_images")
     return out
 
 
@@ -264,7 +264,7 @@ def run(args: argparse.Namespace) -> dict:
                                                           "weights": args.weights or "model_zoo default",
                                                           "input_size": list(size) if size else None},
                      "table_filter": filter_kw if args.table_filter else None,
-                     "table_refine": None if refiner is None else vars(refiner).copy() | {"components": vars(refiner.components)}},
+                     "table_refine": None if refiner is None else vars(refiner).copy()},
         "frames": frames, "mean": mean, "unlabelled": unlabelled,
     }
     _write_bytes(os.path.join(args.output, "scores.json"), json.dumps(report, indent=1).encode())

@@ -12,7 +12,7 @@ test sets are generated on first use and cached under $MSM_DATASETS/synthetic_ta
 
 At test time the frame is segmented at 240 x 320 and its masks are refined with the table
 plane at the frame's own resolution (the model is a TestTimeWrapper around the MSMFormer;
-msm_plugin.geometry.table_refine.TableRefiner): the model decides which pixels form which
+msm_plugin.modeling.test_time.TableRefiner): the model decides which pixels form which
 object, the depth decides where an object ends. msm-segment writes the refined masks, and
 `--eval-only` scores them as "uois+" (the MSMFormer's own as "uois"):
 
@@ -23,9 +23,8 @@ Training trains the wrapped MSMFormer (its checkpoints have the MSMFormer's tens
 """
 from msm_plugin.config import LazyCall as L
 from msm_plugin.data.datasets.synthetic_cached import synthetic_tabletop_dicts
-from msm_plugin.geometry.table_refine import TableRefiner
 from msm_plugin.model_zoo import MAIN_JOB_WEIGHTS
-from msm_plugin.modeling.test_time import TestTimeWrapper
+from msm_plugin.modeling.test_time import TableRefiner, TestTimeWrapper
 
 from .msmformer_rgbd import dataloader, lr_multiplier, optimizer, train
 from .msmformer_rgbd import model as _msmformer

@@ -1,33 +1,18 @@
 """The classical depth-only baseline of tabletop segmentation: fit the table plane (RANSAC),
-keep the points above it and over the table, and split them into 3-D connected components.
-
-Neighbouring pixels (8-neighbourhood) are joined when their 3-D points are closer than a metric
-gap, so two objects that touch in the image but lie apart in depth stay apart, and objects that
-touch in 3-D merge (the method's known weakness, with flat objects below the height threshold).
+keep the points above it and over the table, and split them into 3-D connected components
+(msm_plugin.geometry). Objects that touch in 3-D merge (the method's known weakness, with flat
+objects below the height threshold).
 """
 from __future__ import annotations
 
 from typing import Optional
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
-from msm_plugin.geometry.table_plane import TablePlane, _check_xyz, fit_table_plane, valid_points
+from msm_plugin.geometry import TablePlane, above_table, check_xyz, components_3d, fit_table_plane, min_pixels
+from msm_plugin.geometry.components import neighbour_offsets
 
 __all__ = ["PlaneComponents"]
-
-# The pixel count that ``min_area`` refers to (a 640 x 480 frame); it scales with the frame's area.
-REFERENCE_PIXELS = 640 * 480
-
-
-def _neighbour_pairs(connectivity: int):
-    """(row, col) offsets of half the neighbourhood: each unordered pixel pair appears once."""
-    if connectivity == 4:
-        return ((0, 1), (1, 0))
-    if connectivity == 8:
-        return ((0, 1), (1, 0), (1, 1), (1, -1))
-    raise ValueError(f"connectivity must be 4 or 8, got {connectivity}")
 
 
 class PlaneComponents:
@@ -52,7 +37,7 @@ class PlaneComponents:
         if min_height < 0 or neighbour_gap <= 0 or min_area < 0:
             raise ValueError(f"need min_height >= 0, neighbour_gap > 0, min_area >= 0; got {min_height}, "
                              f"{neighbour_gap}, {min_area}")
-        _neighbour_pairs(connectivity)
+        neighbour_offsets(connectivity)
         self.min_height = float(min_height)
         self.neighbour_gap = float(neighbour_gap)
         self.min_area = int(min_area)
@@ -69,54 +54,22 @@ class PlaneComponents:
 
     def min_pixels(self, height: int, width: int) -> int:
         """The smallest kept component at this frame size, pixels."""
-        return max(1, int(round(self.min_area * height * width / REFERENCE_PIXELS)))
+        return min_pixels(self.min_area, height, width)
 
     def object_mask(self, xyz: np.ndarray, plane: TablePlane) -> np.ndarray:
         """(H, W) bool: valid points higher than ``min_height`` above ``plane`` and over the table."""
-        xyz = _check_xyz(xyz)
-        out = np.zeros(xyz.shape[:2], dtype=bool)
-        valid = valid_points(xyz)
-        pts = xyz[valid]
-        out[valid] = (plane.height(pts) > self.min_height) & plane.over_table(pts, margin=self.margin)
-        return out
+        return above_table(xyz, plane, min_height=self.min_height, margin=self.margin)
 
     def components(self, xyz: np.ndarray, candidates: np.ndarray) -> np.ndarray:
         """(H, W) int64 ids 1..K of the 3-D connected components of the ``candidates`` pixels,
         largest first, those under :meth:`min_pixels` dropped (0)."""
-        xyz = _check_xyz(xyz)
-        h, w = candidates.shape
-        index = np.full((h, w), -1, dtype=np.int64)
-        count = int(candidates.sum())
-        index[candidates] = np.arange(count)
-        rows, cols = [], []
-        gap2 = self.neighbour_gap ** 2
-        for dr, dc in _neighbour_pairs(self.connectivity):
-            # pixel (r, c) and its neighbour (r + dr, c + dc), over every r, c where both exist
-            r0, r1 = 0, h - dr
-            c0, c1 = max(0, -dc), min(w, w - dc)
-            a = (slice(r0, r1), slice(c0, c1))
-            b = (slice(r0 + dr, r1 + dr), slice(c0 + dc, c1 + dc))
-            both = candidates[a] & candidates[b]
-            d2 = ((xyz[a][both].astype(np.float64) - xyz[b][both]) ** 2).sum(-1)
-            near = d2 < gap2
-            rows.append(index[a][both][near])
-            cols.append(index[b][both][near])
-        rows, cols = np.concatenate(rows), np.concatenate(cols)
-        graph = coo_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(count, count))
-        _, comp = connected_components(graph, directed=False)
-        sizes = np.bincount(comp, minlength=1)
-        order = np.argsort(-sizes, kind="stable")
-        kept = order[sizes[order] >= self.min_pixels(h, w)]
-        new_id = np.zeros(len(sizes), dtype=np.int64)
-        new_id[kept] = np.arange(1, len(kept) + 1)
-        labels = np.zeros((h, w), dtype=np.int64)
-        labels[candidates] = new_id[comp]
-        return labels
+        return components_3d(xyz, candidates, neighbour_gap=self.neighbour_gap, connectivity=self.connectivity,
+                             min_size=self.min_pixels(*candidates.shape))
 
     def __call__(self, xyz: np.ndarray, plane: Optional[TablePlane] = None) -> np.ndarray:
         """Segment (H, W, 3) ``xyz`` (metres): (H, W) int64 label map, 0 background (table,
         everything off it, missing depth), objects 1..K largest first. ``plane``: a fit to reuse."""
-        xyz = _check_xyz(xyz)
+        xyz = check_xyz(xyz)
         if plane is None:
             plane = self.fit_plane(xyz)
         return self.components(xyz, self.object_mask(xyz, plane))

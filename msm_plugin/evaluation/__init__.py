@@ -1,11 +1,12 @@
 """Evaluation: UOIS metrics, dataset evaluators (registered in EVALUATOR_REGISTRY), inference."""
 from .coco_evaluation import COCOSegmEvaluator
 from .evaluator import DatasetEvaluator, DatasetEvaluators, inference_context, inference_on_dataset
-from .uois import METRIC_KEYS, ObjectMatching, match_objects, uois_metrics
+from .uois import COUNT_KEYS, METRIC_KEYS, ObjectMatching, match_objects, summarise_uois, uois_metrics
 from .uois_evaluator import UOISEvaluator, format_uois_table
 
 __all__ = [
     "COCOSegmEvaluator",
+    "COUNT_KEYS",
     "DatasetEvaluator",
     "DatasetEvaluators",
     "METRIC_KEYS",
@@ -15,5 +16,6 @@ __all__ = [
     "inference_context",
     "inference_on_dataset",
     "match_objects",
+    "summarise_uois",
     "uois_metrics",
 ]

@@ -15,6 +15,7 @@ from pycocotools.cocoeval import COCOeval
 
 from msm_plugin.registry import EVALUATOR_REGISTRY
 
+from ..utils.arrays import as_numpy
 from ..utils.comm import all_gather, is_main_process
 from .evaluator import DatasetEvaluator
 from .uois import _as_label_map
@@ -25,12 +26,6 @@ logger = logging.getLogger(__name__)
 
 # Names of COCOeval.stats, in order.
 _STAT_NAMES = ("AP", "AP50", "AP75", "APs", "APm", "APl", "AR1", "AR10", "AR100", "ARs", "ARm", "ARl")
-
-
-def _to_numpy(x) -> np.ndarray:
-    if hasattr(x, "detach") and hasattr(x, "cpu"):
-        x = x.detach().cpu().numpy()
-    return np.asarray(x)
 
 
 def _encode(masks: np.ndarray) -> list[dict]:
@@ -91,8 +86,8 @@ class COCOSegmEvaluator(DatasetEvaluator):
             label = _as_label_map(inp["label"], f"{where} label")
             ids = [int(v) for v in np.unique(label) if int(v) not in self.ignore_labels]
             gt_masks = np.stack([label == v for v in ids]) if ids else np.zeros((0, *label.shape), bool)
-            masks = _to_numpy(out["instances"]["masks"]).astype(bool)
-            scores = _to_numpy(out["instances"]["scores"]).astype(np.float64).reshape(-1)
+            masks = as_numpy(out["instances"]["masks"]).astype(bool)
+            scores = as_numpy(out["instances"]["scores"]).astype(np.float64).reshape(-1)
             if masks.ndim != 3 or masks.shape[1:] != label.shape or len(masks) != len(scores):
                 raise ValueError(
                     f"{where}: instances masks {masks.shape} and scores {scores.shape} do not "

@@ -18,12 +18,16 @@ import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from msm_plugin.utils.arrays import as_numpy
+
 __all__ = [
+    "COUNT_KEYS",
     "METRIC_KEYS",
     "ObjectMatching",
     "boundary_tolerance",
     "disk_kernel",
     "match_objects",
+    "summarise_uois",
     "uois_metrics",
 ]
 
@@ -52,9 +56,7 @@ def disk_kernel(radius: int) -> np.ndarray:
 
 def _as_label_map(x: Any, name: str) -> np.ndarray:
     """Validate a (H, W) label map (numpy array or torch tensor) and return it as int64."""
-    if hasattr(x, "detach") and hasattr(x, "cpu"):  # torch.Tensor, without importing torch
-        x = x.detach().cpu().numpy()
-    arr = np.asarray(x)
+    arr = as_numpy(x)
     if arr.ndim != 2:
         raise ValueError(f"{name}: expected a (H, W) label map, got shape {tuple(arr.shape)}")
     kind = arr.dtype.kind
@@ -405,3 +407,19 @@ def uois_metrics(pred: Any, gt: Any, ignore_labels: Iterable[int] = (0,)) -> dic
         "n_pred": n_pred,
         "n_matched": len(rows),
     }
+
+
+COUNT_KEYS = ("n_gt", "n_pred", "n_matched")
+
+
+def summarise_uois(per_image: Iterable[dict], *, scale: float = 100.0) -> dict:
+    """The dataset summary of per-image :func:`uois_metrics`: each metric's mean over the
+    images (the published tables' convention: a mean of per-image values, not of pooled
+    objects) times ``scale`` (100: percent; 1: fractions), the totals of the counts, and
+    ``n_images``. Used by UOISEvaluator and tools/score_frames.py."""
+    per_image = list(per_image)
+    summary = {k: scale * float(np.mean([m[k] for m in per_image])) for k in METRIC_KEYS}
+    summary["n_images"] = len(per_image)
+    for key in COUNT_KEYS:
+        summary[key] = int(sum(m[key] for m in per_image))
+    return summary

@@ -13,13 +13,13 @@ from msm_plugin.registry import EVALUATOR_REGISTRY
 
 from ..utils.comm import all_gather, is_main_process
 from .evaluator import DatasetEvaluator
-from .uois import METRIC_KEYS, uois_metrics
+from .uois import COUNT_KEYS, METRIC_KEYS, summarise_uois, uois_metrics
 
 __all__ = ["UOISEvaluator", "format_uois_table"]
 
 logger = logging.getLogger(__name__)
 
-_COUNT_KEYS = ("n_gt", "n_pred", "n_matched")
+_COUNT_KEYS = COUNT_KEYS
 _COLUMN_NAMES = {
     "overlap_p": "Overlap P",
     "overlap_r": "Overlap R",
@@ -30,15 +30,6 @@ _COLUMN_NAMES = {
     "percent_75": "%75",
     "miou": "mIoU",
 }
-
-
-def _summarise(per_image: list[dict]) -> dict:
-    """Dataset means x100 of the per-image fractions, and totals of the counts."""
-    summary = {k: 100.0 * float(np.mean([m[k] for m in per_image])) for k in METRIC_KEYS}
-    summary["n_images"] = len(per_image)
-    for key in _COUNT_KEYS:
-        summary[key] = int(sum(m[key] for m in per_image))
-    return summary
 
 
 def format_uois_table(results: dict) -> str:
@@ -157,10 +148,10 @@ class UOISEvaluator(DatasetEvaluator):
         if not records:
             logger.warning("UOISEvaluator: no images were processed")
             return {}
-        results = {"uois": _summarise([r["uois"] for r in records])}
+        results = {"uois": summarise_uois([r["uois"] for r in records])}
         refined = [r["uois+"] for r in records if "uois+" in r]
         if refined:
-            results["uois+"] = _summarise(refined)
+            results["uois+"] = summarise_uois(refined)
         title = f"UOIS metrics on {self.dataset_name}" if self.dataset_name else "UOIS metrics"
         table = format_uois_table(results)
         if logging.getLogger("msm_plugin").handlers:  # set up by utils.logger.setup_logger

@@ -1,9 +1,9 @@
-"""Scene geometry on organised point clouds: the table plane, the filter of masks off it and the
-refinement of a model's masks with it."""
+"""Scene geometry on organised point clouds, the package's ground floor (it imports nothing else
+of msm_plugin but utils): the table plane, the points above the table and their 3-D connected
+components, and the filter of masks off the table."""
+from .components import above_table, components_3d, min_pixels
 from .table_filter import filter_instances_off_table, filter_label_map_off_table
-from .table_plane import TablePlane, fit_table_plane, valid_points
+from .table_plane import TablePlane, check_xyz, fit_table_plane, valid_points
 
-__all__ = ["TablePlane", "fit_table_plane", "valid_points", "filter_instances_off_table",
-           "filter_label_map_off_table"]
-# TableRefiner (msm_plugin.geometry.table_refine) builds on msm_plugin.baselines, which builds on
-# this package: import it from its module.
+__all__ = ["TablePlane", "above_table", "check_xyz", "components_3d", "fit_table_plane", "filter_instances_off_table",
+           "filter_label_map_off_table", "min_pixels", "valid_points"]

@@ -11,15 +11,12 @@ from typing import Dict, Tuple
 
 import numpy as np
 
-from msm_plugin.geometry.table_plane import TablePlane, _check_xyz, valid_points
+from msm_plugin.utils.arrays import as_numpy
+
+from .components import above_table
+from .table_plane import TablePlane, check_xyz, valid_points
 
 __all__ = ["filter_instances_off_table", "filter_label_map_off_table", "on_table_fractions"]
-
-
-def _as_numpy(x) -> np.ndarray:
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    return np.asarray(x)
 
 
 def on_table_fractions(masks, xyz, plane: TablePlane, *, min_above: float = 0.01,
@@ -33,14 +30,12 @@ def on_table_fractions(masks, xyz, plane: TablePlane, *, min_above: float = 0.01
     Args:
         masks: (N, H, W) bool (numpy or torch); xyz: (H, W, 3) metres.
     """
-    masks = _as_numpy(masks).astype(bool, copy=False)
-    xyz = _check_xyz(xyz)
+    masks = as_numpy(masks).astype(bool, copy=False)
+    xyz = check_xyz(xyz)
     if masks.ndim != 3 or masks.shape[1:] != xyz.shape[:2]:
         raise ValueError(f"masks: expected (N, {xyz.shape[0]}, {xyz.shape[1]}) to match xyz, got {masks.shape}")
     valid = valid_points(xyz)
-    on = np.zeros_like(valid)
-    pts = xyz[valid]
-    on[valid] = (plane.height(pts) > min_above) & plane.over_table(pts, margin=margin)
+    on = above_table(xyz, plane, min_height=min_above, margin=margin)
     flat = masks.reshape(len(masks), valid.size)
     area = flat.sum(1)
     n_valid = (flat & valid.ravel()).sum(1)
@@ -81,7 +76,7 @@ def filter_label_map_off_table(label_map, scores: Dict[int, float], xyz, plane: 
     """:func:`filter_instances_off_table` on a (H, W) label map: the kept objects are renumbered
     1..M in their original id order; ``scores`` maps id -> score (missing ids score 0).
     Returns (label map (H, W) int64, {new id: score})."""
-    label = _as_numpy(label_map).astype(np.int64)
+    label = as_numpy(label_map).astype(np.int64)
     ids = np.array([i for i in np.unique(label) if i > 0], dtype=np.int64)
     masks = label[None] == ids[:, None, None]
     _, _, keep = filter_instances_off_table(masks, np.array([scores.get(int(i), 0.0) for i in ids]), xyz, plane,

@@ -16,7 +16,9 @@ from typing import Optional
 import cv2
 import numpy as np
 
-__all__ = ["TablePlane", "fit_table_plane", "valid_points"]
+from msm_plugin.utils.arrays import as_numpy
+
+__all__ = ["TablePlane", "check_xyz", "fit_table_plane", "valid_points"]
 
 
 def valid_points(xyz: np.ndarray) -> np.ndarray:
@@ -25,10 +27,9 @@ def valid_points(xyz: np.ndarray) -> np.ndarray:
     return np.isfinite(xyz).all(-1) & (xyz[..., 2] > 0)
 
 
-def _check_xyz(xyz, name: str = "xyz") -> np.ndarray:
-    if hasattr(xyz, "detach"):  # a torch tensor
-        xyz = xyz.detach().cpu().numpy()
-    xyz = np.asarray(xyz)
+def check_xyz(xyz, name: str = "xyz") -> np.ndarray:
+    """``xyz`` (a NumPy array or torch tensor) as an (H, W, 3) array; ValueError otherwise."""
+    xyz = as_numpy(xyz)
     if xyz.ndim != 3 or xyz.shape[2] != 3:
         raise ValueError(f"{name}: expected an organised (H, W, 3) point cloud in metres, got shape {xyz.shape}")
     return xyz
@@ -70,7 +71,7 @@ class TablePlane:
 
     def region(self, xyz: np.ndarray, *, margin: float = 0.0) -> np.ndarray:
         """(H, W) bool "table region": valid pixels of (H, W, 3) ``xyz`` over the table."""
-        xyz = _check_xyz(xyz)
+        xyz = check_xyz(xyz)
         out = np.zeros(xyz.shape[:2], dtype=bool)
         valid = valid_points(xyz)
         out[valid] = self.over_table(xyz[valid], margin=margin)
@@ -176,7 +177,7 @@ def fit_table_plane(
     Returns a :class:`TablePlane`. Raises ValueError with fewer than 3 valid points or when no
     hypothesis is a proper plane (all samples collinear).
     """
-    xyz = _check_xyz(xyz)
+    xyz = check_xyz(xyz)
     usable = valid_points(xyz)
     if valid is not None:
         valid = np.asarray(valid, dtype=bool)

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from msm_plugin.utils.arrays import as_numpy
 from msm_plugin.utils.errors import UserInputError
 
 __all__ = ["Prediction", "Predictor", "build_model"]
@@ -26,7 +27,7 @@ __all__ = ["Prediction", "Predictor", "build_model"]
 logger = logging.getLogger(__name__)
 
 # where configs exported before the TableRefiner moved name it (old `demo.table_refine` entries)
-_LEGACY_TARGETS: Dict[str, str] = {}
+_LEGACY_TARGETS = {"msm_plugin.geometry.table_refine.TableRefiner": "msm_plugin.modeling.test_time.TableRefiner"}
 
 
 @dataclass
@@ -226,29 +227,22 @@ def _check_device(device: str) -> None:
         raise UserInputError(f"device {device!r}, but CUDA is not available")
 
 
-def _numpy(x: Any) -> np.ndarray:
-    """A tensor (any device) or array as a NumPy array: the one torch -> NumPy adapter."""
-    if isinstance(x, torch.Tensor):
-        return x.detach().cpu().numpy()
-    return np.asarray(x)
-
-
 def to_prediction(out: Dict[str, Any], size: Tuple[int, int]) -> Prediction:
     """A :class:`Prediction` from one output dict of the inference contract, at ``size`` (H, W)."""
     h, w = size
-    model_label = _numpy(out["label_map"]).astype(np.int64)
+    model_label = as_numpy(out["label_map"]).astype(np.int64)
     if out.get("refined_label_map") is not None:
-        label = _numpy(out["refined_label_map"]).astype(np.int64)
-        scores = _numpy(out["refined_instances"]["scores"]).tolist()
+        label = as_numpy(out["refined_label_map"]).astype(np.int64)
+        scores = as_numpy(out["refined_instances"]["scores"]).tolist()
     else:
         label = model_label
-        scores = _numpy(out["instances"]["scores"]).tolist()
+        scores = as_numpy(out["instances"]["scores"]).tolist()
     # id j + 1 is the j-th instance (refined_instances: row k is id k + 1)
     n = int(label.max(initial=0))
     score_of = {j + 1: float(s) for j, s in enumerate(scores)}
     score_map = {i: score_of.get(i, 0.0) for i in range(1, n + 1) if (label == i).any()}
     conf = out.get("confidence")
-    conf = np.zeros((h, w), np.float32) if conf is None else _numpy(conf).astype(np.float32)
+    conf = np.zeros((h, w), np.float32) if conf is None else as_numpy(conf).astype(np.float32)
     if conf.shape != (h, w):
         conf = cv2.resize(conf, (w, h), interpolation=cv2.INTER_LINEAR)
     masks = label[None] == np.arange(1, n + 1).reshape(-1, 1, 1)

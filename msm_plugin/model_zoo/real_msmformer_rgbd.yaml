@@ -29,4 +29,4 @@ model:
     topk: 20
     overlap_threshold: 0.5
   input_size: [240, 320]
-  table_refiner: {_target_: msm_plugin.geometry.table_refine.TableRefiner, min_support: 0.3, min_share: 0.2}
+  table_refiner: {_target_: msm_plugin.modeling.test_time.table_refine.TableRefiner, min_support: 0.3, min_share: 0.2}

@@ -7,13 +7,9 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from .arrays import as_numpy
+
 __all__ = ["id_colors", "overlay", "confidence_heatmap", "side_by_side"]
-
-
-def _as_numpy(x) -> np.ndarray:
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    return np.asarray(x)
 
 
 def id_colors(num: int) -> np.ndarray:
@@ -38,8 +34,8 @@ def overlay(label_map, bgr, *, alpha: float = 0.5, contour_thickness: int = 1) -
         contour_thickness: contour line width in pixels (0: no contours).
     Returns (H, W, 3) uint8 BGR.
     """
-    label = _as_numpy(label_map).astype(np.int64)
-    img = _as_numpy(bgr)
+    label = as_numpy(label_map).astype(np.int64)
+    img = as_numpy(bgr)
     if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
         raise ValueError(f"overlay: bgr must be (H, W, 3) uint8, got {img.dtype} {img.shape}")
     if label.shape != img.shape[:2]:
@@ -62,13 +58,13 @@ def overlay(label_map, bgr, *, alpha: float = 0.5, contour_thickness: int = 1) -
 def confidence_heatmap(confidence, bgr: Optional[np.ndarray] = None, *, alpha: float = 0.6) -> np.ndarray:
     """A JET colour map of an (H, W) confidence in [0, 1] (values are clipped), optionally
     blended over ``bgr``. Returns (H, W, 3) uint8 BGR."""
-    conf = _as_numpy(confidence).astype(np.float32)
+    conf = as_numpy(confidence).astype(np.float32)
     if conf.ndim != 2:
         raise ValueError(f"confidence_heatmap: expected (H, W), got {conf.shape}")
     heat = cv2.applyColorMap((np.clip(np.nan_to_num(conf), 0, 1) * 255).round().astype(np.uint8), cv2.COLORMAP_JET)
     if bgr is None:
         return heat
-    img = _as_numpy(bgr)
+    img = as_numpy(bgr)
     if img.shape[:2] != conf.shape:
         raise ValueError(f"confidence_heatmap: confidence {conf.shape} and image {img.shape[:2]} differ in size")
     return cv2.addWeighted(heat, alpha, img.astype(np.uint8), 1 - alpha, 0)

@@ -8,7 +8,8 @@ from torch import nn
 
 from msm_plugin.data.transforms import resize_rgbd
 from msm_plugin.registry import META_ARCH_REGISTRY
-from msm_plugin.structures import check_inputs, label_map_to_masks, model_input
+from msm_plugin.structures import check_inputs, model_input
+from msm_plugin.utils.arrays import as_numpy
 
 __all__ = ["TestTimeWrapper", "trained_model"]
 
@@ -29,7 +30,7 @@ def _add_inner_prefix(module, state_dict, prefix, local_metadata, strict, missin
 
 def _hwc(x: torch.Tensor) -> np.ndarray:
     """(C, H, W) tensor -> contiguous (H, W, C) array, as the frame's own arrays are laid out."""
-    return np.ascontiguousarray(x.detach().cpu().numpy().transpose(1, 2, 0))
+    return np.ascontiguousarray(as_numpy(x).transpose(1, 2, 0))
 
 
 @META_ARCH_REGISTRY.register()
@@ -43,7 +44,7 @@ class TestTimeWrapper(nn.Module):
     data mapper resizes training samples), the model runs with outputs at the input's
     "height" x "width", and with a ``table_refiner`` the model's final label map (its
     ``refined_label_map`` when it has one, else ``label_map``) is refined with the input's
-    full-resolution XYZ (msm_plugin.geometry.table_refine.TableRefiner).
+    full-resolution XYZ (:class:`TableRefiner`).
 
     Each output dict is the model's, plus, with a table refiner: ``"refined_label_map"``
     (H, W) int64 and ``"refined_instances"`` ``{"masks": (N, H, W) bool, "scores": (N,)
@@ -110,9 +111,9 @@ class TestTimeWrapper(nn.Module):
             raise ValueError(f"TestTimeWrapper: the table refiner works at the input's size {xyz.shape[:2]}; "
                              f"the outputs were asked at {tuple(label.shape[-2:])} (height, width)")
         # id j + 1 is the j-th instance (the model's label map is painted in score order)
-        scores = {j + 1: float(s) for j, s in enumerate(scores.detach().cpu().tolist())}
+        scores = {j + 1: float(s) for j, s in enumerate(as_numpy(scores).tolist())}
         plane = self.table_refiner.fit_plane(xyz)
-        refined = label.detach().cpu().numpy().astype(np.int64)
+        refined = as_numpy(label).astype(np.int64)
         if plane is not None:
             refined, scores = self.table_refiner(refined, xyz, scores, plane=plane)
         refined = torch.from_numpy(refined).to(label.device)

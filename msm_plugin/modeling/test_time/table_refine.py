@@ -11,8 +11,9 @@ frame, on the other hand, marks an object's extent sharply wherever it stands on
 1. fit the table plane (RANSAC, :func:`fit_table_plane`); without a plane the label map is
    returned as it is;
 2. the *support* of the frame: valid points higher than ``min_height`` above the plane and
-   over the table, split into 3-D connected components (:class:`PlaneComponents`) (as the
-   classical baseline does: an object's lowest ``min_height`` counts as table);
+   over the table, split into 3-D connected components (msm_plugin.geometry, as the classical
+   baseline msm_plugin.baselines.PlaneComponents does: an object's lowest ``min_height``
+   counts as table);
 3. a model instance with too little support among its valid pixels (on the table top, the
    floor, a wall, the missing-depth border) is dropped;
 4. every support component goes to the kept instances that cover it: to one instance whole,
@@ -39,8 +40,10 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from msm_plugin.baselines.plane_components import PlaneComponents
-from msm_plugin.geometry.table_plane import TablePlane, valid_points
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from msm_plugin.geometry import TablePlane, above_table, components_3d, fit_table_plane, min_pixels, valid_points
 
 __all__ = ["TableRefiner"]
 
@@ -73,7 +76,7 @@ class TableRefiner:
             edge, not a smooth surface; the spacing follows the resolution and the distance).
         add_missed: support components no kept instance covers become objects of their own.
         min_height, neighbour_gap, min_area, plane_threshold, seed: the plane and component
-            settings (:class:`PlaneComponents`; ``min_area`` in pixels of a 640 x 480 frame).
+            settings (as the baseline's; ``min_area`` in pixels of a 640 x 480 frame).
     """
 
     def __init__(self, *, min_support: float = 0.3, min_share: float = 0.2, split_share: float = 0.2,
@@ -89,8 +92,14 @@ class TableRefiner:
         self.edge_factor = float(edge_factor)
         self.min_edge_share = float(min_edge_share)
         self.add_missed = bool(add_missed)
-        self.components = PlaneComponents(min_height=min_height, neighbour_gap=neighbour_gap, min_area=min_area,
-                                          plane_threshold=plane_threshold, seed=seed)
+        if min_height < 0 or neighbour_gap <= 0 or min_area < 0:
+            raise ValueError(f"TableRefiner: need min_height >= 0, neighbour_gap > 0, min_area >= 0; got "
+                             f"{min_height}, {neighbour_gap}, {min_area}")
+        self.min_height = float(min_height)
+        self.neighbour_gap = float(neighbour_gap)
+        self.min_area = int(min_area)
+        self.plane_threshold = float(plane_threshold)
+        self.seed = int(seed)
 
     def _join_smooth(self, split: np.ndarray, xyz: np.ndarray) -> np.ndarray:
         """(h, w) ids of one component split between masks: the masks whose common border
@@ -114,21 +123,16 @@ class TableRefiner:
                 sel = key == kval
                 n, e = pairs.get(int(kval), (0, 0))
                 pairs[int(kval)] = (n + int(sel.sum()), e + int(step[sel].sum()))
-        parent = {i: i for i in ids}
-
-        def find(i):
-            while parent[i] != i:
-                i = parent[i]
-            return i
-
-        for kval, (n, e) in pairs.items():
-            if e < self.min_edge_share * n:
-                a, b = divmod(kval, max(ids) + 1)
-                parent[find(a)] = find(b)
+        # the masks whose common border crosses no depth edge form one object
+        index = {i: k for k, i in enumerate(ids)}
+        joined = [divmod(kval, max(ids) + 1) for kval, (n, e) in pairs.items() if e < self.min_edge_share * n]
+        rows, cols = [index[a] for a, _ in joined], [index[b] for _, b in joined]
+        graph = coo_matrix((np.ones(len(joined), dtype=np.int8), (rows, cols)), shape=(len(ids), len(ids)))
+        _, group = connected_components(graph, directed=False)
         sizes = {i: int((split == i).sum()) for i in ids}
         groups = {}
-        for i in ids:
-            groups.setdefault(find(i), []).append(i)
+        for i, g in zip(ids, group):
+            groups.setdefault(int(g), []).append(i)
         out = split.copy()
         for members in groups.values():
             keep = max(members, key=lambda i: (sizes[i], -i))
@@ -139,7 +143,7 @@ class TableRefiner:
         """The table plane of (H, W, 3) ``xyz`` with this refiner's RANSAC settings, or None
         when the frame has none (too few valid points)."""
         try:
-            return self.components.fit_plane(xyz)
+            return fit_table_plane(xyz, distance_threshold=self.plane_threshold, num_iterations=256, seed=self.seed)
         except ValueError:
             return None
 
@@ -159,11 +163,12 @@ class TableRefiner:
             plane = self.fit_plane(xyz)
         if plane is None:  # no plane in the frame: nothing to refine with
             return label_map.astype(np.int64), scores
-        comps = self.components.components(xyz, self.components.object_mask(xyz, plane))
+        h, w = label_map.shape
+        smallest = min_pixels(self.min_area, h, w)
+        comps = components_3d(xyz, above_table(xyz, plane, min_height=self.min_height),
+                              neighbour_gap=self.neighbour_gap, min_size=smallest)
         support = comps > 0  # components under the minimum area are no support either
         valid = valid_points(xyz)
-        h, w = label_map.shape
-        min_pixels = self.components.min_pixels(h, w)
         label_map = label_map.astype(np.int64)
 
         ids = [int(i) for i in np.unique(label_map) if i > 0]
@@ -206,7 +211,7 @@ class TableRefiner:
                 continue
             parts = [(c, int(((out[boxes[c - 1]] == i) & (comps[boxes[c - 1]] == c)).sum())) for c in taken[i]]
             total = sum(n for _, n in parts)
-            large = sorted((n, c) for c, n in parts if n >= max(min_pixels, self.split_share * total))
+            large = sorted((n, c) for c, n in parts if n >= max(smallest, self.split_share * total))
             for _, c in large[:-1]:  # the largest part keeps the instance
                 box = boxes[c - 1]
                 part = (out[box] == i) & (comps[box] == c)
