@@ -134,3 +134,18 @@ def test_a_mask_over_two_objects_and_the_table_between_gives_each_only_its_own_h
     far = ndimage.distance_transform_edt(s.label == 0) > 2
     assert not ((out > 0) & (s.surface == 1) & far).any()
     assert min(_iou(out == k, s.label == k) for k in (1, 2)) > 0.85
+
+
+def test_min_support_decides_whether_a_partly_supported_mask_is_kept():
+    """A mask over a box and as much table again: about half its valid pixels are support.
+    min_support below that keeps it, above drops it (add_missed off: nothing comes back)."""
+    s = make_scene(boxes=APART)
+    box = s.label == 1
+    mask = box.copy()
+    while (mask & (s.surface == 1)).sum() < box.sum():
+        mask = ndimage.binary_dilation(mask)
+    label = mask.astype(np.int64)
+    kept, scores = TableRefiner(min_support=0.25, add_missed=False)(label, s.xyz, {1: 0.9})
+    assert _is_box(kept, s, 1) and scores == {1: 0.9}
+    dropped, scores = TableRefiner(min_support=0.75, add_missed=False)(label, s.xyz, {1: 0.9})
+    assert dropped.max() == 0 and scores == {}

@@ -146,3 +146,20 @@ def test_table_filter_drops_masks_below_on_or_off_the_table_and_keeps_one_above(
     assert not out.any() and out_scores == {}
     with pytest.raises(ValueError, match="masks: expected"):
         filter_instances_off_table(masks[:, :10], scores, xyz, plane)
+
+
+def test_boxes_touching_in_the_image_but_apart_in_depth_stay_two():
+    """A low box in front of a tall one: their pixels meet in the image, their points lie
+    centimetres apart (more than the 1.5 cm neighbour gap; a gap 100 times larger merges them)."""
+    from scipy import ndimage
+
+    scene = make_scene(boxes=((0.0, -0.05, 0.05, 0.03, 0.05), (0.0, 0.05, 0.05, 0.03, 0.12)))
+    front, back = scene.label == 1, scene.label == 2
+    assert (ndimage.binary_dilation(front, np.ones((3, 3), bool)) & back).any()  # neighbours in the image
+    labels = PlaneComponents()(scene.xyz)
+    assert labels.max() == 2
+    for k in (1, 2):
+        ids, counts = np.unique(labels[scene.label == k], return_counts=True)
+        assert ids[np.argmax(counts)] > 0 and counts.max() > 0.8 * (scene.label == k).sum()
+    assert len({int(np.bincount(labels[scene.label == k]).argmax()) for k in (1, 2)}) == 2
+    assert PlaneComponents(neighbour_gap=100 * 0.015)(scene.xyz).max() == 1  # what the gap prevents

@@ -206,3 +206,47 @@ def test_a_tabletop_layout_is_scored_with_each_scenes_camera(sf, tmp_path):
     assert abs(got["overlap_f"] - expected["overlap_f"]) < 1e-9
     proc = _cli("--tabletop", str(root), "--input-dir", str(root), "--output", str(out))
     assert proc.returncode == 2 and "not allowed with argument" in proc.stderr
+
+
+def test_the_mean_over_frames_is_the_mean_not_the_median(sf, tmp_path, monkeypatch):
+    """Three labelled frames scored overlap F 1, 2/3 and 0: the mean is 5/9, the median 2/3."""
+    from msm_plugin.inference import Prediction
+
+    d = tmp_path / "frames"
+    d.mkdir()
+    gt = _squares()
+    xyz = np.zeros(gt.shape + (3,), np.float32)
+    xyz[..., 2] = 0.8
+    for stem in ("000001", "000002", "000003"):
+        _write_frame(d, stem, xyz, gt)
+    one = gt.copy()
+    one[one == 2] = 0
+    predictions = {"000001": gt, "000002": one, "000003": np.zeros_like(gt)}
+
+    class StandIn:
+        input_size = table_refiner = None
+
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def __call__(self, frame):
+            lab = predictions[frame.name]
+            return Prediction(label_map=lab, scores={1: 0.9, 2: 0.9}, confidence=np.zeros(lab.shape, np.float32),
+                              masks=lab[None] > 0, model_label_map=lab)
+
+    monkeypatch.setattr(sf, "Predictor", StandIn)
+    out = tmp_path / "out"
+    assert sf.main(["--input-dir", str(d), "--output", str(out), "--methods", "model", "--camera",
+                    str(_camera_file(tmp_path))]) == 0
+    report = json.loads((out / "scores.json").read_text())
+    per_frame = [f["scores"]["model"]["overlap_f"] for f in report["frames"]]
+    assert per_frame == pytest.approx([1.0, 2 / 3, 0.0])
+    mean = report["mean"]["model"]
+    assert mean["n_frames"] == 3 and mean["overlap_f"] == pytest.approx(5 / 9, rel=1e-9)
+    assert mean["overlap_f"] != pytest.approx(float(np.median(per_frame)))
+
+
+def _camera_file(folder: Path) -> Path:
+    path = folder / "camera_params.json"
+    path.write_text(json.dumps({"fx": CAMERA["fx"], "fy": CAMERA["fy"], "x_offset": 40.0, "y_offset": 30.0}))
+    return path
