@@ -49,7 +49,7 @@ from msm_plugin.utils.visualize import overlay, side_by_side
 
 METHODS = ("baseline", "model")
 FILTERED = "model+table"
-REFINED = "model+refine"  # the model refined with the table plane (msm-segment with demo.table_refine)
+REFINED = "model+refine"  # the model refined with the table plane (msm-segment's output when the config has a refiner)
 COLUMNS = {"overlap_p": "Ov P", "overlap_r": "Ov R", "overlap_f": "Ov F", "boundary_p": "Bd P",
            "boundary_r": "Bd R", "boundary_f": "Bd F", "percent_75": "%75", "miou": "mIoU"}
 
@@ -286,12 +286,12 @@ def argument_parser() -> argparse.ArgumentParser:
     g.add_argument("--config-file", help="model config (.py or .yaml); default: the shipped model")
     g.add_argument("--weights", help="checkpoint (.pth)")
     g.add_argument("--input-size", type=int, nargs=2, metavar=("H", "W"),
-                   help="resize frames to this size for the model (default: the config's demo.input_size)")
+                   help="resize frames to this size for the model (default: the config's input size)")
     g.add_argument("--score-threshold", type=float, help="keep instances scoring above it (config default)")
     g.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     g.add_argument("--no-table-refine", action="store_true",
                    help="do not score the model's masks refined with the table plane (model+refine, what "
-                        "msm-segment writes when the config's demo.table_refine says so)")
+                        "msm-segment writes when the config has a table refiner)")
     f = p.add_argument_group("table filter (model+table)")
     f.add_argument("--table-filter", action="store_true", help="also score the model with masks off the table dropped")
     f.add_argument("--filter-min-above", type=float, default=0.01, help="metres above the table plane")

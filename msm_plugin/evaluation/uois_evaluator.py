@@ -47,8 +47,8 @@ class UOISEvaluator(DatasetEvaluator):
     """Overlap/boundary P/R/F, %75 and mIoU of predicted label maps, averaged over images.
 
     Reads ``inputs[i]["label"]`` (H, W) ground truth and ``outputs[i]["label_map"]`` (H, W);
-    when an output also has ``"refined_label_map"`` (zoom-in refinement) those are scored
-    too, in the section "uois+". ``evaluate()`` returns ``{"uois": {...}, "uois+": {...}}``
+    when an output also has ``"refined_label_map"`` (ZoomInRefiner, a TestTimeWrapper's table
+    refiner) that is scored too, in the section "uois+". ``evaluate()`` returns ``{"uois": {...}, "uois+": {...}}``
     with the dataset means x100 (the papers' numbers) and the totals ``n_images``, ``n_gt``,
     ``n_pred``, ``n_matched``; it logs a table and, with ``output_dir``, writes
     ``uois_metrics.json`` and ``uois_per_image.csv`` there.

@@ -113,10 +113,10 @@ def argument_parser() -> argparse.ArgumentParser:
                    help="torch.compile the backbone (first frame compiles; eager where compiling fails)")
     p.add_argument("--score-threshold", type=float, help="keep instances scoring above it (config default)")
     p.add_argument("--input-size", type=int, nargs=2, metavar=("H", "W"),
-                   help="resize frames to this size for the model (default: the config's demo.input_size)")
+                   help="resize frames to this size for the model (default: the config's input size)")
     p.add_argument("--no-table-refine", action="store_true",
                    help="keep the model's masks as they are (default: refine them with the table plane "
-                        "when the config's demo.table_refine says so, as the shipped model's does)")
+                        "when the config has a table refiner, as the shipped model's does)")
     p.add_argument("--allow-missing-depth", action="store_true",
                    help="segment a frame without any valid depth from colour alone (refused by default)")
     p.add_argument("--debug", action="store_true", help="show the traceback of an error")
