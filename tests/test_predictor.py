@@ -52,18 +52,12 @@ def test_prediction_is_numpy_at_the_frame_size_with_masks_per_id(tiny, frame):
 def test_the_table_refiner_refines_the_model_map_with_the_one_plane(tiny, frame):
     p = Predictor(tiny[0], tiny[2])
     pred = p(frame)
-    refiner = p.table_refiner
-    expected, scores = refiner(pred.model_label_map, frame.xyz,
-                               {i: pred_score for i, pred_score in _model_scores(tiny, frame).items()},
-                               plane=pred.table_plane)
+    model_scores = Predictor(tiny[0], tiny[2], table_refine=False)(frame).scores
+    expected, scores = p.table_refiner(pred.model_label_map, frame.xyz, model_scores, plane=pred.table_plane)
     np.testing.assert_array_equal(pred.label_map, expected)
     assert pred.scores == {i: s for i, s in scores.items() if (expected == i).any()}
-    plane = refiner.fit_plane(frame.xyz)  # seeded: the same plane as the one shared
+    plane = p.table_refiner.fit_plane(frame.xyz)  # seeded: the same plane as the one shared
     np.testing.assert_array_equal(plane.normal, pred.table_plane.normal)
-
-
-def _model_scores(tiny, frame):
-    return Predictor(tiny[0], tiny[2], table_refine=False)(frame).scores | {}
 
 
 def test_table_refine_off_keeps_the_model_map_and_fits_no_plane(tiny, frame):
@@ -94,8 +88,9 @@ def test_from_model_wraps_a_built_model(tiny, frame):
     _same(p(frame), q(frame))
     r = Predictor.from_model(trained_model(p.model), input_size=(48, 64))
     assert r.table_refiner is None and r(frame).table_plane is None
-    with pytest.raises(UserInputError, match="TableRefiner"):
-        Predictor.from_model(trained_model(p.model), table_refine=True)
+    s = Predictor.from_model(trained_model(p.model), input_size=(48, 64), table_refine=True)
+    assert vars(s.table_refiner) == vars(p.table_refiner)  # the defaults are the config's settings
+    _same(p(frame), s(frame))
 
 
 def test_bad_arguments_are_user_errors(tiny, tmp_path, frame):

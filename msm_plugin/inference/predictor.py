@@ -173,14 +173,13 @@ class Predictor:
     def from_model(cls, model, *, input_size: Optional[Sequence[int]] = None, device: str = "cpu",
                    table_refine=None) -> "Predictor":
         """Wrap an already built model of the inference contract (docs/CONTRACTS.md), e.g. an
-        ONNX runner. ``table_refine``: None or False: off; a TableRefiner: refine with it
-        (a TestTimeWrapper ``model`` keeps its own stages unless these say otherwise)."""
-        from msm_plugin.modeling.test_time import TestTimeWrapper
+        ONNX runner. ``table_refine``: None or False: off; True: a ``TableRefiner()`` (its
+        defaults are the shipped model's settings); a TableRefiner: refine with it. A
+        TestTimeWrapper ``model`` keeps its own stages unless these arguments say otherwise."""
+        from msm_plugin.modeling.test_time import TableRefiner, TestTimeWrapper
 
         _check_device(device)
-        if table_refine is True:
-            raise UserInputError("Predictor.from_model: give the TableRefiner to refine with (no config to take it from)")
-        refiner = table_refine if table_refine not in (None, False) else None
+        refiner = TableRefiner() if table_refine is True else table_refine or None
         if isinstance(model, TestTimeWrapper):
             input_size = model.input_size if input_size is None else input_size
             refiner = model.table_refiner if table_refine is None else refiner
