@@ -246,6 +246,7 @@ def run(args: argparse.Namespace) -> dict:
             # scored by its masks alone: the filtered map does not depend on the scores
             labels[FILTERED], _ = filter_label_map_off_table(pred.model_label_map, {}, frame.xyz, plane, **filter_kw)
             times[FILTERED] = times["model"] + plane_time + time.perf_counter() - t0
+        labels = {m: labels[m] for m in methods if m in labels}  # drawn and written in the methods' order
         scores = {m: uois_metrics(lab, gt) for m, lab in labels.items()} if gt is not None else {}
         frames.append({"name": frame.name, "labelled": gt is not None, "scores": scores, "time_s": times})
         for m, lab in labels.items():
