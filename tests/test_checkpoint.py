@@ -218,18 +218,25 @@ def test_a_backbone_only_file_loads_its_backbone_strictly(tmp_path):
     Checkpointer(net).load(str(path), backbone_only=True)  # unless the caller asks for it
 
 
-def test_the_mismatch_names_the_config_saved_beside_the_checkpoint(tmp_path):
+def test_the_mismatch_names_the_config_beside_the_checkpoint_without_running_it(tmp_path):
+    """A config.yaml beside a (downloaded) checkpoint, or a .py named in its __meta__, is named
+    in the hint but never loaded or built: both would run code the user did not choose."""
     run = tmp_path / "run"
     run.mkdir()
-    torch.save({"model": nn.Linear(3, 5).state_dict()}, run / "model_final.pth")
-    (run / "config.yaml").write_text("model:\n  _target_: torch.nn.Linear\n  in_features: 3\n  out_features: 5\n")
+    marker_yaml, marker_py = tmp_path / "ran_yaml", tmp_path / "ran_py"
+    (run / "config.yaml").write_text(f"model:\n  _target_: os.makedirs\n  name: {marker_yaml}\n")
+    (run / "evil.py").write_text(f"import os\nos.makedirs({str(marker_py)!r})\n")
+    meta = {"config": str(run / "evil.py")}
+    torch.save({"model": nn.Linear(3, 5).state_dict(), "__meta__": meta}, run / "model_final.pth")
     with pytest.raises(CheckpointMismatchError) as e:
         Checkpointer(nn.Linear(3, 2)).load(str(run / "model_final.pth"))
-    assert f"It fits the model of {run / 'config.yaml'}" in e.value.headline()
-    (run / "config.yaml").write_text("model:\n  _target_: torch.nn.Linear\n  in_features: 3\n  out_features: 4\n")
-    with pytest.raises(CheckpointMismatchError) as e:  # a config that does not fit is not named
+    assert not marker_yaml.exists() and not marker_py.exists()
+    assert f"Its run's config may be {run / 'evil.py'} or {run / 'config.yaml'} (not loaded" in e.value.headline()
+    (run / "config.yaml").unlink()
+    (run / "evil.py").unlink()
+    with pytest.raises(CheckpointMismatchError) as e:  # nothing there: no hint
         Checkpointer(nn.Linear(3, 2)).load(str(run / "model_final.pth"))
-    assert "It fits" not in str(e.value)
+    assert "config may be" not in str(e.value)
 
 
 # ---------------------------------------------------------------- unreadable files

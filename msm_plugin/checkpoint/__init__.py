@@ -17,7 +17,7 @@ from .convert import (
     rename_to_ours,
     save_converted,
 )
-from .fitting_config import config_that_fits
+from .fitting_config import candidate_configs, config_hint
 
 __all__ = [
     "Checkpointer",
@@ -30,7 +30,8 @@ __all__ = [
     "remove_stale_temporaries",
     "CheckpointMismatchError",
     "Conversion",
-    "config_that_fits",
+    "candidate_configs",
+    "config_hint",
     "convert_checkpoint",
     "convert_published_state_dict",
     "detect_layout",

@@ -15,7 +15,7 @@ from ..utils import comm
 from ..utils.errors import UserFacingError
 from .atomic import atomic_write
 from .convert import CheckpointMismatchError, convert_checkpoint, rename_to_ours
-from .fitting_config import config_that_fits
+from .fitting_config import config_hint
 
 __all__ = ["Checkpointer", "CheckpointReadError", "UnsafeCheckpointError", "list_checkpoints", "load_checkpoint_file"]
 
@@ -243,8 +243,9 @@ class Checkpointer(_FvcoreCheckpointer):
     def _load_model(self, checkpoint: Dict[str, Any]):
         """Load ``checkpoint["model"]``, strictly unless ``strict=False``. The authors'
         published layouts (MSMFormer's ``pretrained_backbone.*``, UCN's ``fcn.*``) are
-        converted on the fly. A mismatch raises ``CheckpointMismatchError`` naming, when it
-        can be told, the config the checkpoint fits; nothing is loaded then."""
+        converted on the fly. A mismatch raises ``CheckpointMismatchError`` naming the config
+        that may describe the checkpoint (``fitting_config.config_hint``: named, never loaded);
+        nothing is loaded then."""
         source = getattr(self, "_loading", "")
         meta = checkpoint.get("__meta__")
         if not self.strict:
@@ -254,9 +255,9 @@ class Checkpointer(_FvcoreCheckpointer):
         try:
             conversion = convert_checkpoint(checkpoint["model"], self.model, backbone_only=backbone_only, source=source)
         except CheckpointMismatchError as e:
-            fits = config_that_fits(source, checkpoint["model"], meta)
-            if fits:
-                e.add_hint(f"It fits the model of {fits}: use that config (--config-file {fits}).")
+            hint = config_hint(source, meta)  # named only: never loads or builds a config it finds
+            if hint:
+                e.add_hint(hint)
             raise
         checkpoint.pop("model")
         if conversion.layout != "ours":

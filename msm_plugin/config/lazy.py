@@ -15,7 +15,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from ..utils.errors import UserFacingError
 from .instantiate import _target_name
 
-__all__ = ["ConfigKeyError", "ConfigOverrideError", "LazyCall", "LazyConfig"]
+__all__ = ["ConfigFileError", "ConfigKeyError", "ConfigOverrideError", "LazyCall", "LazyConfig", "YAML_TARGETS"]
 
 # Config files are executed as modules of this fake package, so relative imports between
 # them can be recognised and resolved to files instead of Python packages.
@@ -112,13 +112,27 @@ class LazyConfig:
 
     @staticmethod
     def load(filename: str, keys: Optional[Iterable[str]] = None) -> DictConfig:
-        """Load a ``.py`` or ``.yaml`` config. With ``keys``, return only those entries."""
+        """Load a ``.py`` or ``.yaml`` config. With ``keys``, return only those entries.
+
+        A config is code: loading a ``.py`` config runs it, and ``instantiate`` calls every
+        ``_target_`` it names. A YAML config (the kind that travels with weights: the model
+        zoo, a run's ``config.yaml``) may name only the targets of ``YAML_TARGETS`` (the
+        package, torch.nn, torch.optim, fvcore's schedules), checked here, unless the
+        environment sets ``MSM_TRUST_CONFIG=1``.
+
+        Raises:
+            FileNotFoundError: no such file.
+            ConfigFileError: not .py/.yaml, malformed YAML, a YAML target outside the list.
+        """
         filename = os.path.abspath(os.path.expanduser(filename))
         if not os.path.isfile(filename):
             raise FileNotFoundError(f"Config file {filename} does not exist.")
         if filename.endswith(".py"):
-            with _patched_import():
-                module = _load_module(filename)
+            try:
+                with _patched_import():
+                    module = _load_module(filename)
+            except (SyntaxError, NameError, ImportError) as e:
+                raise _config_code_error(filename, e) from e
             content = {
                 k: v
                 for k, v in module.__dict__.items()
@@ -126,15 +140,14 @@ class LazyConfig:
             }
             cfg = DictConfig(content, flags={"allow_objects": True})
         elif filename.endswith((".yaml", ".yml")):
-            with open(filename) as f:
-                cfg = OmegaConf.create(yaml.safe_load(f) or {}, flags={"allow_objects": True})
+            cfg = _load_yaml(filename)
         else:
-            raise ValueError(f"Config file {filename} must end in .py, .yaml or .yml.")
+            raise ConfigFileError(f"Config file {filename} must end in .py, .yaml or .yml.")
         if keys is not None:
             keys = list(keys)
             missing = [k for k in keys if k not in cfg]
             if missing:
-                raise KeyError(f"Config file {filename} has no entries {missing}.")
+                raise ConfigFileError(f"Config file {filename} has no entries {missing}.")
             return DictConfig({k: cfg[k] for k in keys}, flags={"allow_objects": True})
         return cfg
 
@@ -142,20 +155,16 @@ class LazyConfig:
     def save(cfg: DictConfig, filename: str) -> None:
         """Write ``cfg`` as YAML. Callables (``_target_`` and other values) become dotted names.
 
-        The file is written to a temporary name first and renamed, so a failed write never
-        leaves a half-written config behind.
+        The file is written with ``utils.file_io.atomic_write`` (a temporary of unpredictable
+        name, then a rename that replaces a link at ``filename`` rather than following it), so a
+        failed write never leaves a half-written config behind; it raises ``OutputWriteError``
+        naming the file.
         """
+        from ..utils.file_io import write_text
+
         container = LazyConfig.to_container(cfg)
         text = yaml.safe_dump(container, default_flow_style=None, sort_keys=False, width=100)
-        tmp = f"{filename}.tmp{os.getpid()}"
-        try:
-            with open(tmp, "w") as f:
-                f.write(text)
-            os.replace(tmp, filename)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-            raise
+        write_text(filename, text)
 
     @staticmethod
     def to_container(cfg: Any) -> Any:
@@ -190,6 +199,88 @@ class LazyConfig:
                 value = _check_value_type(cfg, key, node, text, value)
             OmegaConf.update(cfg, key, value, merge=False, force_add=add)
         return cfg
+
+
+# What a YAML config may call unless MSM_TRUST_CONFIG=1: the name (and the module of what it
+# names, so that "msm_plugin.x.os.system" is refused) must start with one of these.
+YAML_TARGETS = ("msm_plugin.", "torch.nn.", "torch.optim.", "fvcore.common.param_scheduler.")
+TRUST_ENV = "MSM_TRUST_CONFIG"
+
+
+class ConfigFileError(UserFacingError, ValueError):
+    """A config file cannot be used: not a config, malformed, or naming a forbidden target."""
+
+
+def _config_code_error(filename: str, e: BaseException) -> "ConfigFileError":
+    """A SyntaxError, NameError or ImportError of a .py config, placed at its line in the
+    innermost config file (a relative import of a missing config names the file it wanted)."""
+    if isinstance(e, SyntaxError) and e.filename:
+        where = f"{e.filename}:{e.lineno}"
+        what = f"SyntaxError: {e.msg}"
+    else:
+        where = filename
+        tb = e.__traceback__
+        while tb is not None:  # the innermost frame that runs a config file
+            if tb.tb_frame.f_globals.get("__package__") == _CFG_PACKAGE:
+                where = f"{tb.tb_frame.f_code.co_filename}:{tb.tb_lineno}"
+            tb = tb.tb_next
+        what = f"{type(e).__name__}: {e}"
+    return ConfigFileError(f"{where}: {what}; fix the config (a .py config runs as Python code)")
+
+
+def _trusted() -> bool:
+    return os.environ.get(TRUST_ENV, "") not in ("", "0")
+
+
+def _targets(node: Any, prefix: str = "") -> List[tuple]:
+    """(key, value) of every ``_target_`` in a plain tree."""
+    found = []
+    if isinstance(node, dict):
+        for k, v in node.items():
+            key = f"{prefix}.{k}" if prefix else str(k)
+            if k == "_target_":
+                found.append((key, v))
+            else:
+                found.extend(_targets(v, key))
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            found.extend(_targets(v, f"{prefix}.{i}" if prefix else str(i)))
+    return found
+
+
+def _allowed(name: Any) -> bool:
+    from .instantiate import locate
+
+    if not isinstance(name, str) or "${" in name or not name.startswith(YAML_TARGETS):
+        return False
+    try:
+        obj = locate(name)
+    except Exception:  # noqa: BLE001 - not importable: instantiate will name it
+        return True
+    module = getattr(obj, "__module__", None) or getattr(obj, "__name__", "")
+    return isinstance(module, str) and f"{module}.".startswith(YAML_TARGETS)
+
+
+def _load_yaml(filename: str) -> DictConfig:
+    try:
+        with open(filename) as f:
+            data = yaml.safe_load(f) or {}
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f"{filename}:{mark.line + 1}:{mark.column + 1}" if mark is not None else filename
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        raise ConfigFileError(f"{where}: malformed YAML ({problem}); fix the file") from None
+    if not isinstance(data, dict):
+        raise ConfigFileError(f"{filename}: a config is a mapping of names, got a YAML {type(data).__name__}")
+    if not _trusted():
+        for key, name in _targets(data):
+            if not _allowed(name):
+                raise ConfigFileError(
+                    f"{filename}: {key}={name!r} is not allowed in a YAML config, which may only build "
+                    f"{', '.join(p + '*' for p in YAML_TARGETS)} (a config is code: it calls what it names); "
+                    f"if you trust this file, run with {TRUST_ENV}=1"
+                )
+    return OmegaConf.create(data, flags={"allow_objects": True})
 
 
 class ConfigKeyError(UserFacingError, KeyError):

@@ -11,6 +11,7 @@ from torch.nn.parallel import DistributedDataParallel
 from ..utils import comm
 from ..utils.env import collect_env_info, seed_all_rng
 from ..utils.events import CommonMetricPrinter, EventWriter, JSONWriter, TensorboardXWriter, tensorboard_available
+from ..utils.file_io import OutputWriteError, write_text
 from ..utils.logger import setup_logger
 
 __all__ = ["default_argument_parser", "default_setup", "default_writers", "create_ddp_model"]
@@ -101,12 +102,13 @@ def default_setup(cfg: Any, args: argparse.Namespace) -> None:
 
     if comm.is_main_process() and output_dir:
         suffix = "_eval" if getattr(args, "eval_only", False) else ""
-        with open(os.path.join(output_dir, f"env{suffix}.txt"), "w") as f:
-            f.write(env_info + "\n")
+        write_text(os.path.join(output_dir, f"env{suffix}.txt"), env_info + "\n")  # atomic, never through a link
         path = os.path.join(output_dir, f"config{suffix}.yaml")
         try:
             LazyConfig.save(cfg, path)
             logger.info(f"Full config saved to {path}")
+        except OutputWriteError:  # a full disk or an unwritable folder: stop, naming the file
+            raise
         except Exception as e:  # noqa: BLE001 - an unserialisable value must not stop training
             logger.warning(f"Could not save the config to {path}: {e}")
 

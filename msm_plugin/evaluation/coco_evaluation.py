@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-import json
 import logging
 import os
 from typing import Iterable, Optional
@@ -16,6 +15,7 @@ from pycocotools.cocoeval import COCOeval
 from msm_plugin.registry import EVALUATOR_REGISTRY
 
 from ..utils.comm import all_gather, is_main_process
+from ..utils.file_io import write_json
 from .evaluator import DatasetEvaluator
 from .uois import _as_label_map
 
@@ -143,8 +143,7 @@ class COCOSegmEvaluator(DatasetEvaluator):
         if self.output_dir:
             os.makedirs(self.output_dir, exist_ok=True)
             prefix = f"{self.dataset_name}_" if self.dataset_name else ""
-            with open(os.path.join(self.output_dir, f"{prefix}coco_segm_results.json"), "w") as f:
-                json.dump(results, f)
+            write_json(os.path.join(self.output_dir, f"{prefix}coco_segm_results.json"), results)
         names = [*_STAT_NAMES[:8], f"AR{self.max_dets}", *_STAT_NAMES[9:]]
         if not results:
             logger.warning("COCOSegmEvaluator: no predicted instances; AP and AR are 0")

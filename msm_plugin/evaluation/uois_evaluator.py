@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import csv
-import json
+import io
 import logging
 import os
 from typing import Iterable, Optional
@@ -12,6 +12,7 @@ import numpy as np
 from msm_plugin.registry import EVALUATOR_REGISTRY
 
 from ..utils.comm import all_gather, is_main_process
+from ..utils.file_io import write_image, write_json, write_text
 from .evaluator import DatasetEvaluator
 from .uois import METRIC_KEYS, uois_metrics
 
@@ -99,8 +100,6 @@ class UOISEvaluator(DatasetEvaluator):
         self._num_drawn = 0
 
     def _draw(self, inp: dict, out: dict) -> None:
-        import cv2
-
         from msm_plugin.utils.visualize import confidence_heatmap, overlay, side_by_side
 
         image = inp.get("image")
@@ -119,7 +118,7 @@ class UOISEvaluator(DatasetEvaluator):
         stem = os.path.splitext(os.path.basename(str(inp.get("file_name") or "image")))[0]
         parent = os.path.basename(os.path.dirname(str(inp.get("file_name") or "")))
         name = f"{self._num_drawn:03d}_{parent + '_' if parent else ''}{stem}.png"
-        cv2.imwrite(os.path.join(self.overlay_dir, name), side_by_side(*panels))
+        write_image(os.path.join(self.overlay_dir, name), side_by_side(*panels))  # OutputWriteError names it
         self._num_drawn += 1
 
     def _score(self, pred, gt, where: str) -> dict:
@@ -174,21 +173,22 @@ class UOISEvaluator(DatasetEvaluator):
     def _write(self, results: dict, records: list[dict]) -> None:
         os.makedirs(self.output_dir, exist_ok=True)
         prefix = f"{self.dataset_name}_" if self.dataset_name else ""
-        path = os.path.join(self.output_dir, f"{prefix}uois_metrics.json")
-        with open(path, "w") as f:
-            json.dump(results, f, indent=2)
+        # atomic: a failed write (full disk) raises OutputWriteError naming the file, and the
+        # results of an earlier run stay whole
+        write_json(os.path.join(self.output_dir, f"{prefix}uois_metrics.json"), results, indent=2)
         if not self.per_image_csv:
             return
         sections = [s for s in ("uois", "uois+") if any(s in r for r in records)]
         columns = ["file_name", "image_id"] + [
             f"{k}{'+' if s == 'uois+' else ''}" for s in sections for k in (*METRIC_KEYS, *_COUNT_KEYS)
         ]
-        with open(os.path.join(self.output_dir, f"{prefix}uois_per_image.csv"), "w", newline="") as f:
-            writer = csv.writer(f)
-            writer.writerow(columns)
-            for r in records:
-                row = [r["file_name"], r["image_id"]]
-                for s in sections:
-                    values = r.get(s)
-                    row += [values[k] if values else "" for k in (*METRIC_KEYS, *_COUNT_KEYS)]
-                writer.writerow(row)
+        text = io.StringIO(newline="")
+        writer = csv.writer(text)
+        writer.writerow(columns)
+        for r in records:
+            row = [r["file_name"], r["image_id"]]
+            for s in sections:
+                values = r.get(s)
+                row += [values[k] if values else "" for k in (*METRIC_KEYS, *_COUNT_KEYS)]
+            writer.writerow(row)
+        write_text(os.path.join(self.output_dir, f"{prefix}uois_per_image.csv"), text.getvalue())

@@ -15,6 +15,8 @@ from typing import Dict, List, Optional, Tuple
 import torch
 from fvcore.common.history_buffer import HistoryBuffer
 
+from .file_io import open_for_append
+
 _CURRENT_STORAGE_STACK: List["EventStorage"] = []
 
 
@@ -111,12 +113,13 @@ class JSONWriter(EventWriter):
     """Appends one JSON object per line: the iteration and every scalar put since last write.
 
     Args:
-        json_file: path of metrics.json (appended to, so a resumed run continues it).
+        json_file: path of metrics.json (appended to, so a resumed run continues it; a
+            symbolic link there is refused, see ``utils.file_io.open_for_append``).
         window_size: median window for scalars with smoothing_hint=True.
     """
 
     def __init__(self, json_file: str, *, window_size: int = 20):
-        self._file = open(json_file, "a")
+        self._file = open_for_append(json_file)
         self._window_size = window_size
         self._last_write = -1
 

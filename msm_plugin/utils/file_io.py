@@ -1,31 +1,124 @@
-"""Writing output files atomically: each goes to a temporary file in the same folder, then is
-renamed over the target, so a failed write (full disk, quota, lost mount) leaves no
-half-written file, and every failure raises OutputWriteError naming the file."""
+"""The one way the package writes files.
+
+- ``atomic_write`` (and ``write_text``, ``write_json``, ``write_image`` over it) writes a file
+  through a temporary with an unpredictable name in the target folder, then renames it over
+  the final name: a failed write (full disk, quota, kill) leaves the previous file intact and
+  no half-written one, and a symbolic link planted at the final name is replaced, never
+  followed.
+- ``open_for_append`` opens a log (``log.txt``, ``metrics.json``) for appending; it refuses a
+  symbolic link at that name instead of appending to whatever it points to.
+
+Every failure raises ``OutputWriteError`` naming the file; a full disk raises its subclass
+``NoSpaceLeftError`` (``errno`` ENOSPC), which says so.
+"""
 from __future__ import annotations
 
+import errno
 import json
 import os
+import shutil
+import stat
 import tempfile
-from typing import Any, Callable, IO
+from typing import IO, Any, Callable, Optional
 
 import cv2
 import numpy as np
 
 from .errors import UserFacingError
 
+__all__ = [
+    "NoSpaceLeftError",
+    "OutputWriteError",
+    "atomic_write",
+    "check_writable_dir",
+    "open_for_append",
+    "write_image",
+    "write_json",
+    "write_text",
+]
+
 
 class OutputWriteError(UserFacingError, OSError):
     """A file or folder that could not be written; the message names it."""
 
+    def __init__(self, message: str, *, code: Optional[int] = None):
+        if code is None:
+            super().__init__(message)
+        else:
+            super().__init__(code, message)
 
-def write_through_temporary(path: str, write_fn: Callable[[IO[bytes]], Any]) -> None:
-    """Write ``path`` through ``write_fn(binary file)`` into a temporary beside it (fsynced),
-    then rename it over ``path`` (atomic on POSIX). On any error the temporary is removed,
-    ``path`` is unchanged and the error is raised as it is (callers translate it)."""
+    def __str__(self) -> str:  # the message alone, without OSError's "[Errno 28]"
+        return self.strerror or super().__str__()
+
+
+class NoSpaceLeftError(OutputWriteError):
+    """The disk (or quota) filled up while writing a file; the file under its final name is
+    unchanged. ``errno`` is ENOSPC."""
+
+    def __init__(self, message: str):
+        super().__init__(message, code=errno.ENOSPC)
+
+
+def _no_space_reason(error: BaseException) -> Optional[str]:
+    """Why ``error`` looks like a full disk, or None: ENOSPC/EDQUOT anywhere in its chain, or
+    torch's zip writer failing (``enforce fail at inline_container.cc``), which is how a full
+    disk shows when torch writes the file itself."""
+    seen: Optional[BaseException] = error
+    while seen is not None:
+        if isinstance(seen, OSError) and seen.errno in (errno.ENOSPC, errno.EDQUOT):
+            return os.strerror(seen.errno)
+        seen = seen.__cause__ or seen.__context__
+    if isinstance(error, RuntimeError) and "inline_container.cc" in str(error):
+        return f"torch: {str(error).splitlines()[0]}"
+    return None
+
+
+def _free_space(folder: str) -> str:
+    try:
+        return f"{shutil.disk_usage(folder).free / 2**20:.0f} MiB free there now"
+    except OSError:
+        return "free space unknown"
+
+
+def _why_not(path: str, e: OSError) -> str:
+    """The reason a write of ``path`` failed, naming the folder when it is the folder's fault."""
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        return f"its folder {folder} does not exist (or is not a folder)"
+    if os.path.isdir(path) and not os.path.islink(path):
+        return "it is a folder"
+    if isinstance(e, PermissionError):
+        return f"permission denied in {folder}"
+    return e.strerror or str(e)
+
+
+KEPT = "the file was not written and any earlier version of it is unchanged; free some space or write elsewhere"
+
+
+def atomic_write(path: str, write_fn: Callable[[IO[bytes]], Any], *, if_no_space: str = KEPT) -> None:
+    """Write ``path`` through ``write_fn(binary file)`` into a temporary file, then rename it.
+
+    The temporary (``.<name>.XXXXXXXX.tmp``, made by ``mkstemp``: an unpredictable name, opened
+    exclusively) lies in the folder of ``path`` and is fsynced before ``os.replace`` puts it in
+    place; on any error it is removed and ``path`` keeps its earlier content. A symbolic link at
+    ``path`` is replaced by the file, its target untouched. The file gets the mode ``open()``
+    would give it.
+
+    Args:
+        path: the final name.
+        write_fn: writes the content into the open binary file it is given.
+        if_no_space: what a ``NoSpaceLeftError`` tells the user to do.
+
+    Raises:
+        NoSpaceLeftError: the disk or quota is full (``... no space left writing PATH ...``).
+        OutputWriteError: any other OS error, naming ``path`` and the reason.
+        Any other exception of ``write_fn`` (a bug, or an unserialisable value) as it is.
+    """
     path = str(path)
     folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=folder)
+    tmp = None
     try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=folder)
         with os.fdopen(fd, "wb") as fh:
             write_fn(fh)
             fh.flush()
@@ -34,23 +127,35 @@ def write_through_temporary(path: str, write_fn: Callable[[IO[bytes]], Any]) -> 
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.remove(tmp)
-        except OSError:
-            pass
+        tmp = None
+    except BaseException as e:
+        if tmp is not None:
+            try:
+                os.remove(tmp)
+            except OSError:
+                pass
+        if isinstance(e, OutputWriteError):
+            raise
+        reason = _no_space_reason(e)
+        if reason is not None:
+            raise NoSpaceLeftError(
+                f"no space left writing {path} ({reason}; {_free_space(folder)}): {if_no_space}"
+            ) from e
+        if isinstance(e, OSError):
+            raise OutputWriteError(f"cannot write {path}: {_why_not(path, e)}", code=e.errno) from e
         raise
 
 
-def atomic_write(path: str, write_fn: Callable[[IO[bytes]], Any]) -> None:
-    """Write ``path`` through ``write_fn(binary file)`` into a temporary file, then rename it;
-    an OS error raises OutputWriteError naming ``path``."""
-    try:
-        write_through_temporary(path, write_fn)
-    except OSError as e:
-        if isinstance(e, OutputWriteError):
-            raise
-        raise OutputWriteError(f"cannot write {str(path)!r}: {e.strerror or e}") from e
+def write_text(path: str, text: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` atomically."""
+    data = text.encode("utf-8")
+    atomic_write(path, lambda fh: fh.write(data))
+
+
+def write_json(path: str, obj: Any, **dumps_kwargs: Any) -> None:
+    """json.dump ``obj`` to ``path`` atomically (``dumps_kwargs``: e.g. indent=2)."""
+    data = json.dumps(obj, **dumps_kwargs).encode("utf-8")
+    atomic_write(path, lambda fh: fh.write(data))
 
 
 def write_image(path: str, image: np.ndarray) -> None:
@@ -59,16 +164,41 @@ def write_image(path: str, image: np.ndarray) -> None:
     try:
         ok, buf = cv2.imencode(ext, image)
     except cv2.error as e:
-        raise OutputWriteError(f"cannot encode {path!r} as {ext or 'an image'}: {e.err}") from e
+        raise OutputWriteError(f"cannot encode {path} as {ext or 'an image'}: {e.err}") from e
     if not ok:
-        raise OutputWriteError(f"cannot encode {path!r} as {ext or 'an image'}")
+        raise OutputWriteError(f"cannot encode {path} as {ext or 'an image'}")
     atomic_write(path, lambda fh: fh.write(buf.tobytes()))
 
 
-def write_json(path: str, obj: Any) -> None:
-    """json.dump ``obj`` to ``path`` atomically."""
-    data = json.dumps(obj).encode("utf-8")
-    atomic_write(path, lambda fh: fh.write(data))
+def open_for_append(path: str) -> IO[str]:
+    """Open the text file ``path`` for appending (created if absent), for a log that grows
+    during a run (``log.txt``, ``metrics.json``).
+
+    A symbolic link (or anything but a regular file) at ``path`` is refused, never followed:
+    someone who can write the output folder could otherwise make the run append to any file
+    the user can write. ``O_NOFOLLOW`` makes the check and the open one step.
+
+    Raises:
+        OutputWriteError: ``path`` is a link or not a regular file, or cannot be opened.
+    """
+    path = str(path)
+    # O_NONBLOCK: a planted FIFO without a reader fails at once instead of hanging the run
+    flags = os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NONBLOCK
+    flags |= getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd = os.open(path, flags, 0o666)
+    except OSError as e:
+        if os.path.islink(path):
+            raise OutputWriteError(
+                f"cannot append to {path}: it is a symbolic link (to {os.readlink(path)}), which is never "
+                "followed for writing; remove the link (or use another output folder)", code=e.errno
+            ) from e
+        raise OutputWriteError(f"cannot append to {path}: {_why_not(path, e)}", code=e.errno) from e
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise OutputWriteError(f"cannot append to {path}: it is not a regular file; remove it or use another output folder")
+    os.set_blocking(fd, True)
+    return os.fdopen(fd, "a", encoding="utf-8")
 
 
 def check_writable_dir(path: str) -> None:

@@ -5,6 +5,16 @@ import os
 import sys
 from typing import Optional
 
+from .file_io import open_for_append
+
+
+class _AppendingFileHandler(logging.FileHandler):
+    """A FileHandler that opens its file with ``open_for_append``: a symbolic link planted at
+    ``log.txt`` is refused (OutputWriteError), never appended through."""
+
+    def _open(self):
+        return open_for_append(self.baseFilename)
+
 
 @functools.lru_cache()  # the same logger is set up once, however often this is called
 def setup_logger(
@@ -39,7 +49,7 @@ def setup_logger(
         if distributed_rank > 0:
             filename = f"{filename}.rank{distributed_rank}"
         os.makedirs(os.path.dirname(os.path.abspath(filename)), exist_ok=True)
-        handler = logging.FileHandler(filename, mode="a")
+        handler = _AppendingFileHandler(filename)
         handler.setLevel(logging.DEBUG)
         handler.setFormatter(fmt)
         logger.addHandler(handler)
