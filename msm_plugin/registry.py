@@ -18,6 +18,9 @@ from typing import Any
 
 from fvcore.common.registry import Registry
 
+from .config.instantiate import check_arguments
+from .utils.errors import UserFacingError
+
 BACKBONE_REGISTRY = Registry("BACKBONE")
 BACKBONE_REGISTRY.__doc__ = "Backbones: image (and XYZ) -> dict of named feature maps."
 PIXEL_DECODER_REGISTRY = Registry("PIXEL_DECODER")
@@ -34,15 +37,23 @@ EVALUATOR_REGISTRY = Registry("EVALUATOR")
 EVALUATOR_REGISTRY.__doc__ = "Dataset evaluators: reset() / process(inputs, outputs) / evaluate()."
 
 
+class UnknownComponentError(UserFacingError, KeyError):
+    """A config names a component that no registry holds."""
+
+    def __str__(self) -> str:  # KeyError's str() would quote the whole message
+        return Exception.__str__(self)
+
+
 def _build(registry: Registry, name: str, kwargs: dict) -> Any:
     try:
         cls = registry.get(name)
     except KeyError:
         known = ", ".join(sorted(k for k, _ in registry))
-        raise KeyError(
+        raise UnknownComponentError(
             f"No {registry._name} named {name!r} is registered. Registered: {known or '(none)'}. "
             "Import the module that registers it before building."
         ) from None
+    check_arguments(cls, kwargs, f"{registry._name} {name!r}")
     return cls(**kwargs)
 
 

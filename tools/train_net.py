@@ -9,7 +9,7 @@
 The config provides ``model``, ``dataloader.train``, ``dataloader.test`` (name -> loader),
 ``dataloader.evaluator``, ``optimizer``, ``lr_multiplier`` and ``train``; the stages live in
 msm_plugin.engine. A mistake in the input stops it with status 2 and one line saying what
-to do (``--debug`` shows the traceback).
+to do (``--debug`` or ``MSM_DEBUG=1`` shows the traceback); Ctrl-C stops it with status 130.
 """
 import logging
 from typing import Any
@@ -23,6 +23,7 @@ from msm_plugin.config import LazyConfig, instantiate
 from msm_plugin.engine import (
     check_eval_weights,
     check_output_dir,
+    check_train_config,
     default_argument_parser,
     default_setup,
     do_test,
@@ -37,11 +38,14 @@ logger = logging.getLogger("msm_plugin.train_net")
 
 def main(args) -> Any:
     cfg = LazyConfig.load(args.config_file)
+    if "train" not in cfg or "model" not in cfg:
+        check_train_config(cfg, config_file=args.config_file)  # names what is missing
     cfg = LazyConfig.apply_overrides(cfg, args.opts or [])
     if args.weights is not None:
         cfg.train.init_checkpoint = args.weights
     if args.weights_non_strict:
         cfg.train.init_strict = False
+    check_train_config(cfg, config_file=args.config_file, eval_only=args.eval_only)
     if args.eval_only:
         check_eval_weights(cfg)
     else:
@@ -68,7 +72,7 @@ def run(args) -> Any:
 def invoke_main() -> None:
     args = default_argument_parser().parse_args()
     if not args.config_file:
-        raise SystemExit("train_net.py: --config-file is required")
+        raise SystemExit("train_net.py: error: --config-file is required")
     with report_user_errors("train_net.py", debug=args.debug):  # workers that stopped on one
         launch(run, args.num_gpus, num_machines=args.num_machines, machine_rank=args.machine_rank,
                dist_url=args.dist_url, args=(args,))

@@ -17,7 +17,14 @@ from .atomic import atomic_write
 from .convert import CheckpointMismatchError, convert_checkpoint, rename_to_ours
 from .fitting_config import config_hint
 
-__all__ = ["Checkpointer", "CheckpointReadError", "UnsafeCheckpointError", "list_checkpoints", "load_checkpoint_file"]
+__all__ = [
+    "Checkpointer",
+    "CheckpointReadError",
+    "CheckpointStateError",
+    "UnsafeCheckpointError",
+    "list_checkpoints",
+    "load_checkpoint_file",
+]
 
 # what PeriodicCheckpointer writes: <prefix>_<iteration:07d>.pth and <prefix>_final.pth
 _CHECKPOINT_NAME = re.compile(r"^.+_(\d{7}|final)\.pth$")
@@ -26,6 +33,10 @@ _GLOBAL = re.compile(r"(?:unsupported GLOBAL|Unsupported global: GLOBAL) ([\w.]+
 
 class CheckpointReadError(UserFacingError, ValueError):
     """A checkpoint file cannot be read: truncated, corrupted, or not a checkpoint."""
+
+
+class CheckpointStateError(UserFacingError, ValueError):
+    """A checkpoint's optimizer (scheduler, ...) state does not fit the run that loads it."""
 
 
 class UnsafeCheckpointError(CheckpointReadError, pickle.UnpicklingError):
@@ -190,24 +201,59 @@ class Checkpointer(_FvcoreCheckpointer):
         ``backbone_only`` takes only the model's ``backbone.*`` tensors from it (strictly)
         and leaves the rest of the model at initialisation.
         """
-        if path and "://" not in path and not os.path.isfile(path):
+        if not path:
+            self.logger.info("No checkpoint given: the model keeps its initialisation")
+            return {}
+        if "://" not in path and not os.path.isfile(path):
             raise FileNotFoundError(f"Checkpoint {path} not found")
+        self.logger.info(f"[Checkpointer] Loading from {path} ...")
         self._loading = path
         self._backbone_only = backbone_only
         try:
-            return super().load(path, checkpointables=checkpointables)
+            checkpoint = self._load_file(path if "://" not in path else self.path_manager.get_local_path(path))
+            incompatible = self._load_model(checkpoint)
+            if incompatible is not None:
+                self._log_incompatible_keys(incompatible)
+            for key in self.checkpointables if checkpointables is None else checkpointables:
+                if key in checkpoint:
+                    self.logger.info(f"Loading {key} from {path} ...")
+                    self._load_checkpointable(path, key, checkpoint.pop(key))
+            return checkpoint  # the extra data, e.g. "iteration"
         finally:
             self._backbone_only = False
 
+    def _load_checkpointable(self, path: str, key: str, state: Any) -> None:
+        obj = self.checkpointables[key]
+        try:
+            obj.load_state_dict(state)
+        except (KeyError, ValueError, TypeError, IndexError, RuntimeError) as e:
+            raise CheckpointStateError(
+                f"{path}: its {key!r} state does not fit this run's {type(obj).__name__} "
+                f"({type(e).__name__}: {_first_line(e)}), e.g. after switching the optimizer class: resume with "
+                "the config that wrote the checkpoint, or start from its weights in a new train.output_dir "
+                "(--weights FILE.pth without --resume)"
+            ) from e
+
     def resume_or_load(self, path: str, *, resume: bool = True, backbone_only: bool = False) -> Dict[str, Any]:
-        """With ``resume`` and a last checkpoint in ``save_dir``: load it with every
-        checkpointable; an unreadable one (cut short by a kill or a full disk) is named in the
-        log and the newest readable checkpoint there is used instead. Otherwise load the
-        model from ``path`` (``backbone_only``: see ``load``)."""
-        if not (resume and self.has_checkpoint()):
+        """With ``resume``: load the checkpoint that ``last_checkpoint`` names in ``save_dir``
+        with every checkpointable. An unreadable one (cut short by a kill or a full disk) is
+        named in the log and the newest readable checkpoint there is used instead; so is the
+        newest one when ``last_checkpoint`` is missing, empty or names a deleted file. A
+        folder that holds checkpoints never restarts from scratch: when none of them can be
+        read, ``CheckpointReadError`` says so. Without ``resume``, or with no checkpoint in
+        ``save_dir``, load the model from ``path`` (``backbone_only``: see ``load``)."""
+        found = list_checkpoints(self.save_dir) if resume and self.save_dir else []
+        if not resume or not (found or self.has_checkpoint()):
             return self.load(path, checkpointables=[], backbone_only=backbone_only)
-        last = self.get_checkpoint_file()
-        others = [p for p in list_checkpoints(self.save_dir) if os.path.abspath(p) != os.path.abspath(last)]
+        if self.has_checkpoint():
+            last = self.get_checkpoint_file()
+        else:
+            last = found[0]
+            self.logger.warning(
+                f"{os.path.join(self.save_dir, 'last_checkpoint')} {self._tag_problem()}: resuming from the "
+                f"newest checkpoint in {self.save_dir}, {os.path.basename(last)}"
+            )
+        others = [p for p in found if os.path.abspath(p) != os.path.abspath(last)]
         broken = []
         for candidate in [last, *others]:
             try:
@@ -226,6 +272,14 @@ class Checkpointer(_FvcoreCheckpointer):
             f"Cannot resume: no intact checkpoint in {self.save_dir} ({', '.join(broken)} cannot be read, "
             "see above); restore a copy, or remove them to train from the start"
         )
+
+    def _tag_problem(self) -> str:
+        tag = os.path.join(self.save_dir, "last_checkpoint")
+        if not os.path.isfile(tag):
+            return "is missing"
+        with open(tag) as f:
+            named = f.read().strip()
+        return f"names {named}, which does not exist" if named else "is empty"
 
     def tag_last_checkpoint(self, last_filename_basename: str) -> None:
         path = os.path.join(self.save_dir, "last_checkpoint")

@@ -181,7 +181,8 @@ class LazyConfig:
         Overriding a key that does not exist is an error naming it; ``+a.b=value`` adds it.
         The value must suit the key's current one (``ConfigOverrideError`` otherwise): a
         number for a number (an int is taken as a float, an integral float as an int), a
-        bool (true/false) for a bool, a list for a list, a mapping for a mapping. A string
+        bool (true/false) for a bool, a list for a list (or a string for a list of strings),
+        a mapping for a mapping. A string
         key takes anything (numbers are kept as the text given); ``null`` and ``${...}``
         interpolations are always accepted, and so is any value for a key that is None now.
         """
@@ -391,7 +392,8 @@ def _check_value_type(cfg: DictConfig, key: str, node: Any, text: str, value: An
         # a string key: numbers and bools stay the text given (train.output_dir=2024)
         return text.strip() if isinstance(value, (bool, int, float)) else value
     elif isinstance(current, (list, tuple, ListConfig)):
-        if isinstance(value, (list, str)):
+        # a string may replace a list of strings (names, paths), never a list of numbers
+        if isinstance(value, list) or (isinstance(value, str) and all(isinstance(v, str) for v in current)):
             return value
         expected = "a list, e.g. [1,2]"
     elif isinstance(current, (dict, DictConfig)):

@@ -3,7 +3,7 @@ from .defaults import create_ddp_model, default_argument_parser, default_setup, 
 from .hooks import EvalHook, IterationTimer, LRScheduler, PeriodicCheckpointer, PeriodicWriter
 from .launch import launch
 from .pretrain import check_backbone_fits, do_pretrain, pretrain_if_needed
-from .run_checks import check_eval_weights, check_output_dir
+from .run_checks import check_eval_weights, check_output_dir, check_train_config
 from .train_loop import HookBase, SimpleTrainer, TrainerBase
 from .train_stages import do_test, do_train, parameter_fingerprint, unwrap_model
 
@@ -24,6 +24,7 @@ __all__ = [
     "check_backbone_fits",
     "check_eval_weights",
     "check_output_dir",
+    "check_train_config",
     "do_pretrain",
     "do_test",
     "do_train",

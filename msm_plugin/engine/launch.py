@@ -6,6 +6,7 @@ started by torchrun (reads RANK / WORLD_SIZE / LOCAL_RANK / MASTER_ADDR from the
 """
 import logging
 import os
+import re
 import socket
 from datetime import timedelta
 from typing import Any, Callable, Optional, Sequence
@@ -15,6 +16,7 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 from ..utils import comm
+from ..utils.errors import UserInputError
 
 __all__ = ["launch", "find_free_port", "started_by_torchrun"]
 
@@ -77,22 +79,26 @@ def launch(
         return
 
     if num_gpus_per_machine < 1 or num_machines < 1:
-        raise ValueError(
+        raise UserInputError(
             f"launch: --num-gpus ({num_gpus_per_machine}) and --num-machines ({num_machines}) must be >= 1"
         )
+    if dist_url not in (None, "auto") and not re.match(r"^[a-z]+://", str(dist_url)):
+        raise UserInputError(
+            f"launch: --dist-url {dist_url!r} is not a URL: give tcp://host:port (or file:///path, env://), or auto"
+        )
     if not 0 <= machine_rank < num_machines:
-        raise ValueError(f"launch: --machine-rank {machine_rank} is not in [0, {num_machines})")
+        raise UserInputError(f"launch: --machine-rank {machine_rank} is not in [0, {num_machines})")
     world_size = num_machines * num_gpus_per_machine
     if world_size == 1:
         main_func(*args)
         return
     if torch.cuda.is_available() and num_gpus_per_machine > torch.cuda.device_count():
-        raise ValueError(
+        raise UserInputError(
             f"launch: --num-gpus {num_gpus_per_machine} but only {torch.cuda.device_count()} GPUs are visible"
         )
     if dist_url in (None, "auto"):
         if num_machines > 1:
-            raise ValueError("launch: --dist-url must be given (tcp://host:port) with several machines")
+            raise UserInputError("launch: --dist-url must be given (tcp://host:port) with several machines")
         dist_url = f"tcp://127.0.0.1:{find_free_port()}"
     mp.start_processes(
         _distributed_worker,
@@ -124,7 +130,9 @@ def _distributed_worker(
             backend=_backend(), init_method=dist_url, world_size=world_size, rank=global_rank, timeout=timeout
         )
     except Exception as e:
-        raise RuntimeError(f"Process group initialisation failed at {dist_url}: {e}") from e
+        raise UserInputError(
+            f"launch: process group initialisation failed at --dist-url {dist_url} ({e}); check the address"
+        ) from e
     comm.set_local_rank(local_rank)
     comm.synchronize()
     try:

@@ -7,9 +7,10 @@ from typing import Any, Dict
 import torch
 from torch import nn
 
-from ..checkpoint import CheckpointMismatchError, Checkpointer, remove_stale_temporaries
+from ..checkpoint import CheckpointMismatchError, Checkpointer, list_checkpoints, remove_stale_temporaries
 from ..config import instantiate
 from ..utils import comm
+from ..utils.events import JSONWriter
 from .defaults import create_ddp_model, default_writers
 from .hooks import EvalHook, IterationTimer, LRScheduler, PeriodicCheckpointer, PeriodicWriter
 from .train_loop import SimpleTrainer
@@ -86,10 +87,11 @@ def do_train(cfg: Any, model: nn.Module, resume: bool = False, *, init_backbone_
     if comm.is_main_process():
         remove_stale_temporaries(cfg.train.output_dir)
     checkpointer = Checkpointer(model, cfg.train.output_dir, trainer=trainer, optimizer=optimizer)
-    resuming = resume and checkpointer.has_checkpoint()
+    resuming = resume and (checkpointer.has_checkpoint() or bool(list_checkpoints(cfg.train.output_dir)))
     # a run's own checkpoints always fit: train.init_strict relaxes only the initial weights
     checkpointer.strict = resuming or bool(cfg.train.get("init_strict", True))
     ckpt_cfg = cfg.train.get("checkpointer", {})
+    writers = default_writers(cfg.train.output_dir, cfg.train.max_iter) if comm.is_main_process() else []
     trainer.register_hooks(
         [
             IterationTimer(),
@@ -102,10 +104,7 @@ def do_train(cfg: Any, model: nn.Module, resume: bool = False, *, init_backbone_
             if comm.is_main_process()
             else None,
             EvalHook(eval_period=cfg.train.get("eval_period", 0), eval_function=lambda: do_test(cfg, unwrap_model(model))),
-            PeriodicWriter(
-                writers=default_writers(cfg.train.output_dir, cfg.train.max_iter),
-                period=cfg.train.get("log_period", 20),
-            )
+            PeriodicWriter(writers=writers, period=cfg.train.get("log_period", 20))
             if comm.is_main_process()
             else None,
         ]
@@ -121,6 +120,13 @@ def do_train(cfg: Any, model: nn.Module, resume: bool = False, *, init_backbone_
                        "--weights-non-strict (train.init_strict=False).")
         raise
     start_iter = trainer.iter + 1 if resuming else 0
+    if resuming:  # the killed run's records past the checkpoint would appear twice
+        for writer in writers:
+            if isinstance(writer, JSONWriter):
+                dropped = writer.drop_records_after(trainer.iter)
+                if dropped:
+                    logger.info(f"Dropped {dropped} metrics.json record(s) past iteration {trainer.iter}, "
+                                "written after that checkpoint by the interrupted run")
     trainer.train(start_iter, cfg.train.max_iter)
 
     if comm.get_world_size() > 1:

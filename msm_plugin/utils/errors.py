@@ -1,10 +1,17 @@
-"""Errors the user can fix, and how the command-line tools report them: one line that names
-the file, key or value and says what to do, without a Python traceback (``--debug`` shows it)."""
+"""Errors the user can fix, and the one error boundary of the command-line tools: a user
+error ends in one line that names the file, key or value and says what to do, without a
+Python traceback; a bug keeps its traceback; ``--debug`` (or ``MSM_DEBUG=1`` in the
+environment) shows the traceback of every error."""
+import builtins
 import contextlib
+import os
 import sys
-from typing import Iterator
+from typing import Iterator, Optional, Tuple
 
-__all__ = ["UserFacingError", "UserInputError", "report_user_errors"]
+__all__ = ["DEBUG_ENV", "UserFacingError", "UserInputError", "debug_requested", "report_user_errors"]
+
+DEBUG_ENV = "MSM_DEBUG"
+INTERRUPTED_EXIT_CODE = 130  # 128 + SIGINT, as a shell reports a Ctrl-C
 
 
 class UserFacingError(Exception):
@@ -27,31 +34,89 @@ class UserInputError(UserFacingError, ValueError):
     """A value the user gave (on the command line, in a config or as a file) cannot be used."""
 
 
+def debug_requested(debug: bool = False) -> bool:
+    """``debug``, or ``MSM_DEBUG`` set to anything but "" or "0"."""
+    return bool(debug) or os.environ.get(DEBUG_ENV, "") not in ("", "0")
+
+
+_TRACEBACK = "Traceback (most recent call last):\n"
+
+
+def _from_worker(e: BaseException) -> Optional[Tuple[Optional[type], str]]:
+    """For an error that torch re-raised from a DataLoader worker ("Caught X in DataLoader
+    worker process N. Original Traceback ...") or from a process started by ``launch``
+    ("-- Process N terminated with the following error: Traceback ..."), the original class
+    (None when it cannot be imported) and message; None for any other error."""
+    text = str(e)
+    from_loader = text.startswith("Caught ") and f"\nOriginal {_TRACEBACK}" in text
+    from_process = "terminated with the following error:\n" + _TRACEBACK in text
+    if not (from_loader or from_process):
+        return None
+    lines = text.rsplit(_TRACEBACK, 1)[1].splitlines()
+    i = 0
+    while i < len(lines) and (not lines[i] or lines[i].startswith(" ")):  # the frames
+        i += 1
+    name, _, message = "\n".join(lines[i:]).partition(": ")
+    cls = getattr(builtins, name, None)
+    if "." in name:
+        from ..config.instantiate import locate
+
+        try:
+            cls = locate(name)
+        except Exception:  # noqa: BLE001 - a class that is not importable here
+            cls = None
+    return (cls if isinstance(cls, type) else None), message
+
+
+def _is_user_error(cls: Optional[type]) -> bool:
+    return cls is not None and issubclass(cls, (UserFacingError, FileNotFoundError))
+
+
+def _report(prog: str, details: str, headline: str, exit_code: int) -> None:
+    if details:
+        print(details, file=sys.stderr)
+    print(f"{prog}: error: {headline}", file=sys.stderr, flush=True)
+    raise SystemExit(exit_code) from None
+
+
 @contextlib.contextmanager
 def report_user_errors(prog: str, *, debug: bool = False, exit_code: int = 2) -> Iterator[None]:
-    """Report a ``UserFacingError`` (or ``FileNotFoundError``) raised inside as
-    ``<prog>: error: <headline>`` on stderr and exit with ``exit_code``.
+    """The error boundary of a command-line tool ``prog``.
 
-    Any other exception (a bug) keeps its traceback, and ``debug=True`` re-raises every
-    error with its traceback. A worker started by ``launch`` that stopped this way already
-    printed its message: the parent then exits with the same status, silently.
+    - A ``UserFacingError`` (or ``FileNotFoundError``) raised inside, also one that a
+      DataLoader worker raised, is printed as ``<prog>: error: <headline>`` on stderr (its
+      ``details()`` above it), and the tool exits with ``exit_code``.
+    - Ctrl-C (KeyboardInterrupt) prints ``<prog>: interrupted`` and exits with 130.
+    - Any other exception (a bug) keeps its traceback.
+    - ``debug=True`` or ``MSM_DEBUG=1`` re-raises every error with its traceback.
+
+    A worker started by ``launch`` that stopped this way already printed its message: the
+    parent then exits with the same status, silently.
     """
+    debug = debug_requested(debug)
     try:
         yield
-    except (UserFacingError, FileNotFoundError) as e:
+    except KeyboardInterrupt:
         if debug:
             raise
-        if isinstance(e, UserFacingError):
-            details, headline = e.details(), e.headline()
-        else:
-            details, headline = "", str(e)
-        if details:
-            print(details, file=sys.stderr)
-        print(f"{prog}: error: {headline}", file=sys.stderr, flush=True)
-        raise SystemExit(exit_code) from None
+        print(f"\n{prog}: interrupted", file=sys.stderr, flush=True)
+        raise SystemExit(INTERRUPTED_EXIT_CODE) from None
     except Exception as e:
+        if debug:
+            raise
+        worker = _from_worker(e)
+        if worker is not None:
+            cls, message = worker
+            if _is_user_error(cls):
+                lines = message.splitlines() or [cls.__name__]
+                _report(prog, "\n".join(lines[1:]), lines[0], exit_code)
+            raise
+        if isinstance(e, UserFacingError):
+            _report(prog, e.details(), e.headline(), exit_code)
+        if isinstance(e, FileNotFoundError):
+            _report(prog, "", str(e), exit_code)
         from torch.multiprocessing import ProcessExitedException
 
-        if isinstance(e, ProcessExitedException) and e.exit_code == exit_code and not debug:
-            raise SystemExit(exit_code) from None
+        if isinstance(e, ProcessExitedException) and e.exit_code in (exit_code, INTERRUPTED_EXIT_CODE):
+            raise SystemExit(e.exit_code) from None
         raise

@@ -119,9 +119,37 @@ class JSONWriter(EventWriter):
     """
 
     def __init__(self, json_file: str, *, window_size: int = 20):
+        self._path = json_file
         self._file = open_for_append(json_file)
         self._window_size = window_size
         self._last_write = -1
+
+    def drop_records_after(self, iteration: int) -> int:
+        """Remove the records of iterations after ``iteration`` (and unreadable lines, e.g. one
+        cut short by a kill) from the file, atomically; returns how many were removed.
+
+        A run resumed from the checkpoint of ``iteration`` calls this before training: the
+        killed run's records past it would otherwise appear twice, with other values.
+        """
+        from .file_io import write_text
+
+        self._file.close()
+        kept, dropped = [], 0
+        with open(self._path, encoding="utf-8") as f:
+            for line in f:
+                try:
+                    record = json.loads(line)
+                    keep = int(record["iteration"]) <= iteration
+                except (ValueError, KeyError, TypeError):
+                    keep = False
+                if keep:
+                    kept.append(line if line.endswith("\n") else line + "\n")
+                else:
+                    dropped += int(bool(line.strip()))
+        if dropped:
+            write_text(self._path, "".join(kept))
+        self._file = open_for_append(self._path)
+        return dropped
 
     def write(self) -> None:
         storage = get_event_storage()
