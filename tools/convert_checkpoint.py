@@ -11,17 +11,19 @@ SRC: an MSMFormer detectron2 checkpoint (first stage or zoom-in, RGB-D or RGB), 
 backbone checkpoint, or one of ours. The model built from CONFIG (after the KEY=VALUE
 overrides) defines the keys and shapes every tensor must fit; on any mismatch the tool lists
 the problems, writes nothing and exits with status 1. An unreadable SRC (truncated, or holding
-pickled objects that weights_only loading refuses) or a bad override exits with status 2 and a
-one-line message (``--debug`` shows the traceback). DST holds {"model": state_dict,
+pickled objects that weights_only loading refuses), a bad override or a DST that cannot be
+written exits with status 2 and a one-line message (``--debug`` or ``MSM_DEBUG=1`` shows the
+traceback). DST holds {"model": state_dict,
 "__meta__": {"converted_from", ...}} and loads with ``train_net.py --weights DST``.
 """
 import argparse
+import os
 import sys
 
 import msm_plugin  # noqa: F401 - registers the built-in components
 from msm_plugin.checkpoint import CheckpointMismatchError, convert_checkpoint, load_checkpoint_file, save_converted
 from msm_plugin.config import LazyConfig, instantiate
-from msm_plugin.utils.errors import report_user_errors
+from msm_plugin.utils.errors import UserInputError, report_user_errors
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -52,11 +54,21 @@ def main(argv=None) -> int:
         return convert(args)
 
 
+def check_destination(dst: str) -> None:
+    """Refuse, before any work, a DST that is a folder or lies in a missing folder (a
+    read-only folder shows when writing: OutputWriteError names DST)."""
+    folder = os.path.dirname(os.path.abspath(dst))
+    if os.path.isdir(dst):
+        raise UserInputError(f"DST {dst} is a folder: give a file name, e.g. {os.path.join(dst, 'converted.pth')}")
+    if not os.path.isdir(folder):
+        raise UserInputError(f"DST {dst}: its folder {folder} does not exist; create it or write elsewhere")
+
+
 def convert(args: argparse.Namespace) -> int:
+    check_destination(args.dst)
     cfg = LazyConfig.apply_overrides(LazyConfig.load(args.config_file), args.opts)
-    if "model" not in cfg:
-        print(f"convert_checkpoint: {args.config_file} has no 'model'", file=sys.stderr)
-        return 2
+    if cfg.get("model", None) is None:
+        raise UserInputError(f"{args.config_file} has no 'model' entry (or it is null): give a model config")
     model = instantiate(cfg.model)
     checkpoint = load_checkpoint_file(args.src, weights_only=not args.unsafe_pickle)
     try:

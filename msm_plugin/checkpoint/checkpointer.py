@@ -224,15 +224,24 @@ class Checkpointer(_FvcoreCheckpointer):
 
     def _load_checkpointable(self, path: str, key: str, state: Any) -> None:
         obj = self.checkpointables[key]
+
+        def refuse(reason: str, cause: Optional[BaseException] = None) -> None:
+            raise CheckpointStateError(
+                f"{path}: its {key!r} state does not fit this run's {type(obj).__name__} ({reason}), e.g. after "
+                "switching the optimizer class: resume with the config that wrote the checkpoint, or start from "
+                "its weights in a new train.output_dir (--weights FILE.pth without --resume)"
+            ) from cause
+
+        if isinstance(obj, torch.optim.Optimizer) and isinstance(state, Mapping):
+            # torch loads another optimizer's groups silently and fails at the first step
+            for group in state.get("param_groups", []):
+                missing = sorted(set(obj.defaults) - set(group))
+                if missing:
+                    refuse(f"its parameter groups lack {', '.join(missing)}")
         try:
             obj.load_state_dict(state)
         except (KeyError, ValueError, TypeError, IndexError, RuntimeError) as e:
-            raise CheckpointStateError(
-                f"{path}: its {key!r} state does not fit this run's {type(obj).__name__} "
-                f"({type(e).__name__}: {_first_line(e)}), e.g. after switching the optimizer class: resume with "
-                "the config that wrote the checkpoint, or start from its weights in a new train.output_dir "
-                "(--weights FILE.pth without --resume)"
-            ) from e
+            refuse(f"{type(e).__name__}: {_first_line(e)}", e)
 
     def resume_or_load(self, path: str, *, resume: bool = True, backbone_only: bool = False) -> Dict[str, Any]:
         """With ``resume``: load the checkpoint that ``last_checkpoint`` names in ``save_dir``
