@@ -45,6 +45,14 @@ def results(tmp_path_factory):
                    "_c.dataloader, _c.lr_multiplier\noptimizer = L(torch.optim.SGD)(params=_c.optimizer.params, lr=0.01, "
                    "momentum=0.9)\n"),
         "a_file": "x",
+        "bad_sample.py": ("import torch\nfrom msm_plugin.utils.errors import UserInputError\n"
+                          "class BadSample(torch.utils.data.Dataset):\n    def __len__(self):\n        return 4\n"
+                          "    def __getitem__(self, i):\n        raise UserInputError(f'sample {i}.png: unreadable; "
+                          "fix or remove it')\n"),
+        "worker.py": (f"import torch\nfrom msm_plugin.config import LazyCall as L, LazyConfig\nfrom .bad_sample import "
+                      f"BadSample\n_c = LazyConfig.load({str(TINY)!r})\nmodel, train, optimizer, lr_multiplier = _c.model, "
+                      "_c.train, _c.optimizer, _c.lr_multiplier\ndataloader = dict(train=L(torch.utils.data.DataLoader)("
+                      "dataset=L(BadSample)(), batch_size=1, num_workers=1, collate_fn=list))\n"),
     }
     for name, text in files.items():
         (work / name).write_text(text)
@@ -77,6 +85,7 @@ def results(tmp_path_factory):
         "planted_log": [*t, TINY, f"train.output_dir={work / 'planted'}", "train.max_iter=2"],
         "eval_planted_config": [*t, TINY, "--eval-only", "--weights", run / "model_final.pth", "model.hidden=16",
                                 f"train.output_dir={work / 'eval'}"],
+        "worker": [*t, work / "worker.py", f"train.output_dir={work / 'worker_out'}"],
         "resume_sgd": [*t, work / "sgd.py", "--resume", f"train.output_dir={work / 'run_sgd'}", "train.max_iter=8"],
         "info_missing": [MODEL_INFO, work / "missing.py"],
         "info_key": [MODEL_INFO, TINY, "model.hiddn=3"],
@@ -117,6 +126,7 @@ def results(tmp_path_factory):
         ("pixel_mean", r"Override model\.pixel_mean=abc: expected a list"),
         ("planted_log", r"cannot append to .*planted/log\.txt: it is a symbolic link"),
         ("eval_planted_config", r"does not fit the model.*Its run's config may be .*run/config\.yaml \(not loaded"),
+        ("worker", r"^train_net\.py: error: sample 0\.png: unreadable; fix or remove it$"),
         ("resume_sgd", r"run_sgd/model_final\.pth: its 'optimizer' state does not fit this run's SGD \(its parameter groups lack .*momentum"),
     ],
 )

@@ -62,6 +62,8 @@ def check_destination(dst: str) -> None:
         raise UserInputError(f"DST {dst} is a folder: give a file name, e.g. {os.path.join(dst, 'converted.pth')}")
     if not os.path.isdir(folder):
         raise UserInputError(f"DST {dst}: its folder {folder} does not exist; create it or write elsewhere")
+    if not os.access(folder, os.W_OK):
+        raise UserInputError(f"DST {dst}: its folder {folder} is not writable; write elsewhere")
 
 
 def convert(args: argparse.Namespace) -> int:
