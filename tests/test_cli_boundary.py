@@ -110,7 +110,7 @@ def results(tmp_path_factory):
         ("txt", r"notaconfig\.txt must end in \.py, \.yaml or \.yml"),
         ("yaml", r"bad\.yaml:2:1: malformed YAML"),
         ("notrain", r"notrain\.yaml has no 'train' entry"),
-        ("evil_yaml", r"evil\.yaml: model\._target_='os\.makedirs' is not allowed in a YAML config"),
+        ("evil_yaml", r"evil\.yaml: model\._target_='os\.makedirs' is not allowed in a YAML config.*MSM_TRUST_CONFIG=1"),
         ("keyword", r"model: .*ToyRegressor does not take these arguments \(got an unexpected keyword argument 'no_such_argument'\)"),
         ("model_null", r"has no 'model' entry \(or it is null\)"),
         ("max_iter_0", r"train\.max_iter=0: must be a positive integer"),

@@ -67,8 +67,8 @@ def _yaml(tmp_path, target, extra=""):
     return str(path)
 
 
-@pytest.mark.parametrize("target", ["os.makedirs", "msm_plugin.utils.file_io.os.makedirs", "builtins.exec",
-                                    "torch.hub.load", "'${x}'"])
+@pytest.mark.parametrize("target", ["os.makedirs", "msm_plugin.modeling.matcher.torch.load", "builtins.exec",
+                                    "torch.hub.load", "msm_plugin.utils.file_io.write_text", "'${x}'"])
 def test_a_yaml_config_builds_only_allow_listed_targets(tmp_path, monkeypatch, target):
     marker = tmp_path / "marker"
     monkeypatch.delenv("MSM_TRUST_CONFIG", raising=False)
@@ -87,6 +87,9 @@ def test_trusted_yaml_and_the_model_zoo_load(tmp_path, monkeypatch):
     assert zoo
     for path in zoo:  # the package's own YAML configs stay within the list
         assert "model" in LazyConfig.load(path)
+    for name in ("synthetic/msmformer_rgbd_real.py", "tabletop/msmformer_rgbd_refine.py"):  # and a run's config.yaml
+        LazyConfig.save(LazyConfig.load(os.path.join(ROOT, "configs", name)), str(tmp_path / "config.yaml"))
+        assert "model" in LazyConfig.load(str(tmp_path / "config.yaml"))
     cfg = LazyConfig.load(_yaml(tmp_path, "torch.nn.Linear", "  in_features: 2\n  out_features: 3\n"))
     assert isinstance(instantiate(cfg.model), torch.nn.Linear)
 

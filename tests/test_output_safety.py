@@ -5,6 +5,7 @@ file whole."""
 import argparse
 import errno
 import json
+import logging
 import os
 
 import numpy as np
@@ -16,6 +17,22 @@ from msm_plugin.config import LazyConfig
 from msm_plugin.utils import file_io
 from msm_plugin.utils.events import EventStorage, JSONWriter
 from msm_plugin.utils.file_io import NoSpaceLeftError, OutputWriteError, atomic_write, open_for_append
+
+
+@pytest.fixture
+def restored_loggers():
+    """setup_logger makes the package's loggers stop propagating: undo it for later tests."""
+    names = ("msm_plugin", "fvcore")
+    saved = {n: (list(logging.getLogger(n).handlers), logging.getLogger(n).propagate, logging.getLogger(n).level)
+             for n in names}
+    yield
+    for n, (handlers, propagate, level) in saved.items():
+        logger = logging.getLogger(n)
+        for h in logger.handlers:
+            if h not in handlers:
+                h.close()
+        logger.handlers[:] = handlers
+        logger.propagate, logger.level = propagate, level
 
 
 def _plant_link(path, victim):
@@ -48,17 +65,17 @@ def test_atomic_write_replaces_a_planted_link_and_keeps_the_old_file_on_a_full_d
 
 
 def test_a_failed_write_names_the_file_and_the_reason(tmp_path):
-    with pytest.raises(OutputWriteError, match=f"cannot write {tmp_path / 'no' / 'x.pth'}: its folder {tmp_path / 'no'} does not exist"):
+    with pytest.raises(OutputWriteError, match=f"cannot write '{tmp_path / 'no' / 'x.pth'}': its folder {tmp_path / 'no'} does not exist"):
         atomic_write(str(tmp_path / "no" / "x.pth"), lambda fh: fh.write(b"x"))
     (tmp_path / "dir").mkdir()
-    with pytest.raises(OutputWriteError, match=f"cannot write {tmp_path / 'dir'}: it is a folder"):
+    with pytest.raises(OutputWriteError, match=f"cannot write '{tmp_path / 'dir'}': it is a folder"):
         atomic_write(str(tmp_path / "dir"), lambda fh: fh.write(b"x"))
     with pytest.raises(ZeroDivisionError):  # a bug in write_fn is not disguised
         atomic_write(str(tmp_path / "y"), lambda fh: 1 / 0)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dir"]
 
 
-def test_appending_refuses_a_planted_link_and_a_fifo(tmp_path):
+def test_appending_refuses_a_planted_link_and_a_fifo(tmp_path, restored_loggers):
     target, victim = tmp_path / "log.txt", tmp_path / "victim.txt"
     _plant_link(target, victim)
     with pytest.raises(OutputWriteError, match=f"cannot append to {target}: it is a symbolic link"):
@@ -91,7 +108,7 @@ def test_config_save_never_writes_through_a_planted_name(tmp_path):
     assert not (tmp_path / "config.yaml").is_symlink() and "ToyRegressor" in (tmp_path / "config.yaml").read_text()
 
 
-def test_default_setup_replaces_a_planted_env_txt(tmp_path):
+def test_default_setup_replaces_a_planted_env_txt(tmp_path, restored_loggers):
     from msm_plugin.engine import default_setup
 
     cfg = LazyConfig.load(os.path.join(os.path.dirname(__file__), "configs", "engine_tiny.py"))

@@ -117,8 +117,8 @@ class LazyConfig:
         A config is code: loading a ``.py`` config runs it, and ``instantiate`` calls every
         ``_target_`` it names. A YAML config (the kind that travels with weights: the model
         zoo, a run's ``config.yaml``) may name only the targets of ``YAML_TARGETS`` (the
-        package, torch.nn, torch.optim, fvcore's schedules), checked here, unless the
-        environment sets ``MSM_TRUST_CONFIG=1``.
+        package's models, data, evaluators and solvers, torch.nn, torch.optim, fvcore's
+        schedules), checked here, unless the environment sets ``MSM_TRUST_CONFIG=1``.
 
         Raises:
             FileNotFoundError: no such file.
@@ -203,8 +203,25 @@ class LazyConfig:
 
 
 # What a YAML config may call unless MSM_TRUST_CONFIG=1: the name (and the module of what it
-# names, so that "msm_plugin.x.os.system" is refused) must start with one of these.
-YAML_TARGETS = ("msm_plugin.", "torch.nn.", "torch.optim.", "fvcore.common.param_scheduler.")
+# names, so that "msm_plugin.modeling.x.os.system" is refused) must start with one of these:
+# the package's model, data, evaluation and solver parts, torch's layers and optimisers,
+# fvcore's schedules. Not msm_plugin.utils, .config, .engine or .tools (file writers, the
+# config loader, the training loop, the CLIs).
+YAML_TARGETS = (
+    "msm_plugin.baselines.",
+    "msm_plugin.checkpoint.pretrained.",
+    "msm_plugin.data.",
+    "msm_plugin.evaluation.",
+    "msm_plugin.geometry.",
+    "msm_plugin.inference.",
+    "msm_plugin.modeling.",
+    "msm_plugin.registry.",
+    "msm_plugin.solver.",
+    "msm_plugin.structures.",
+    "torch.nn.",
+    "torch.optim.",
+    "fvcore.common.param_scheduler.",
+)
 TRUST_ENV = "MSM_TRUST_CONFIG"
 
 
@@ -277,9 +294,10 @@ def _load_yaml(filename: str) -> DictConfig:
         for key, name in _targets(data):
             if not _allowed(name):
                 raise ConfigFileError(
-                    f"{filename}: {key}={name!r} is not allowed in a YAML config, which may only build "
-                    f"{', '.join(p + '*' for p in YAML_TARGETS)} (a config is code: it calls what it names); "
-                    f"if you trust this file, run with {TRUST_ENV}=1"
+                    f"{filename}: {key}={name!r} is not allowed in a YAML config, which may only build the "
+                    "package's models, data, evaluators and solvers, torch.nn, torch.optim and fvcore schedules "
+                    f"(msm_plugin.config.YAML_TARGETS; a config is code: it calls what it names); if you trust "
+                    f"this file, run with {TRUST_ENV}=1"
                 )
     return OmegaConf.create(data, flags={"allow_objects": True})
 

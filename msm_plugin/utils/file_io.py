@@ -142,7 +142,7 @@ def atomic_write(path: str, write_fn: Callable[[IO[bytes]], Any], *, if_no_space
                 f"no space left writing {path} ({reason}; {_free_space(folder)}): {if_no_space}"
             ) from e
         if isinstance(e, OSError):
-            raise OutputWriteError(f"cannot write {path}: {_why_not(path, e)}", code=e.errno) from e
+            raise OutputWriteError(f"cannot write {path!r}: {_why_not(path, e)}", code=e.errno) from e
         raise
 
 
@@ -164,9 +164,9 @@ def write_image(path: str, image: np.ndarray) -> None:
     try:
         ok, buf = cv2.imencode(ext, image)
     except cv2.error as e:
-        raise OutputWriteError(f"cannot encode {path} as {ext or 'an image'}: {e.err}") from e
+        raise OutputWriteError(f"cannot encode {path!r} as {ext or 'an image'}: {e.err}") from e
     if not ok:
-        raise OutputWriteError(f"cannot encode {path} as {ext or 'an image'}")
+        raise OutputWriteError(f"cannot encode {path!r} as {ext or 'an image'}")
     atomic_write(path, lambda fh: fh.write(buf.tobytes()))
 
 
