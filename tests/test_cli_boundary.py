@@ -31,6 +31,8 @@ def results(tmp_path_factory):
     do_train(cfg, instantiate(cfg.model), resume=False)
     (run / "config.yaml").write_text(f"model:\n  _target_: os.makedirs\n  name: {work / 'marker_yaml'}\n")
     shutil.copytree(run, work / "run_sgd")
+    shutil.copytree(run, work / "run_untagged")
+    (work / "run_untagged" / "last_checkpoint").unlink()
     files = {
         "syntax.py": "x = dict(a=1\n",
         "name.py": "x = dict(a=undefined_name)\n",
@@ -96,7 +98,13 @@ def results(tmp_path_factory):
     }
     if not torch.cuda.is_available():
         cases["cuda"] = [*t, TINY, out, "train.device=cuda"]
-    found = run_batch([{"argv": a} for a in cases.values()], work)
+    runs = [{"argv": a} for a in cases.values()]
+    cases["resume_untagged"] = [*t, TINY, "--resume", f"train.output_dir={work / 'run_untagged'}", "train.max_iter=6"]
+    cases["debug_env"] = [*t, TINY, "model=null"]
+    cases["no_config"] = [TRAIN_NET]
+    runs += [{"argv": cases["resume_untagged"]}, {"argv": cases["debug_env"], "env": {"MSM_DEBUG": "1"}},
+             {"argv": cases["no_config"]}]
+    found = run_batch(runs, work)
     return dict(zip(cases, found)), work
 
 
@@ -138,6 +146,16 @@ def test_train_net_user_errors_end_in_one_line(results, case, expected):
 
     line = one_line(found[case], "train_net.py")
     assert re.search(expected, line), line
+
+
+def test_resume_without_last_checkpoint_continues_and_msm_debug_shows_the_traceback(results):
+    found, work = results
+    resumed = found["resume_untagged"]
+    assert resumed["rc"] == 0, resumed["stderr"][-3000:]
+    assert "last_checkpoint is missing: resuming from the newest checkpoint" in resumed["stdout"] + resumed["stderr"]
+    debug = found["debug_env"]
+    assert debug["rc"] == 1 and "Traceback" in debug["stderr"] and "UserInputError" in debug["stderr"]
+    assert found["no_config"]["rc"] == 2 and "--config-file is required" in found["no_config"]["stderr"]
 
 
 def test_no_planted_file_was_run_or_written_through(results):

@@ -70,9 +70,10 @@ def run(args) -> Any:
 
 
 def invoke_main() -> None:
-    args = default_argument_parser().parse_args()
+    parser = default_argument_parser()
+    args = parser.parse_args()
     if not args.config_file:
-        raise SystemExit("train_net.py: error: --config-file is required")
+        parser.error("--config-file is required")  # status 2
     with report_user_errors("train_net.py", debug=args.debug):  # workers that stopped on one
         launch(run, args.num_gpus, num_machines=args.num_machines, machine_rank=args.machine_rank,
                dist_url=args.dist_url, args=(args,))
