@@ -2,8 +2,8 @@
 status 2 and one line naming the file, key or value; none runs code it was not asked to.
 The cases run as command lines, batched in one subprocess (tests/cli_batch.py)."""
 import os
+import re
 import shutil
-import sys
 from pathlib import Path
 
 import pytest
@@ -142,8 +142,6 @@ def test_train_net_user_errors_end_in_one_line(results, case, expected):
     found, work = results
     if case not in found:
         pytest.skip("CUDA is available here")
-    import re
-
     line = one_line(found[case], "train_net.py")
     assert re.search(expected, line), line
 
@@ -177,7 +175,5 @@ def test_no_planted_file_was_run_or_written_through(results):
     ],
 )
 def test_model_info_and_convert_checkpoint_user_errors(results, case, prog, expected):
-    import re
-
     line = one_line(results[0][case], prog)
     assert re.search(expected, line), line
