@@ -15,9 +15,16 @@ from ..utils import comm
 from ..utils.errors import UserFacingError
 from .atomic import atomic_write
 from .convert import CheckpointMismatchError, convert_checkpoint, rename_to_ours
-from .fitting_config import config_that_fits
+from .fitting_config import config_hint
 
-__all__ = ["Checkpointer", "CheckpointReadError", "UnsafeCheckpointError", "list_checkpoints", "load_checkpoint_file"]
+__all__ = [
+    "Checkpointer",
+    "CheckpointReadError",
+    "CheckpointStateError",
+    "UnsafeCheckpointError",
+    "list_checkpoints",
+    "load_checkpoint_file",
+]
 
 # what PeriodicCheckpointer writes: <prefix>_<iteration:07d>.pth and <prefix>_final.pth
 _CHECKPOINT_NAME = re.compile(r"^.+_(\d{7}|final)\.pth$")
@@ -26,6 +33,10 @@ _GLOBAL = re.compile(r"(?:unsupported GLOBAL|Unsupported global: GLOBAL) ([\w.]+
 
 class CheckpointReadError(UserFacingError, ValueError):
     """A checkpoint file cannot be read: truncated, corrupted, or not a checkpoint."""
+
+
+class CheckpointStateError(UserFacingError, ValueError):
+    """A checkpoint's optimizer (scheduler, ...) state does not fit the run that loads it."""
 
 
 class UnsafeCheckpointError(CheckpointReadError, pickle.UnpicklingError):
@@ -190,24 +201,68 @@ class Checkpointer(_FvcoreCheckpointer):
         ``backbone_only`` takes only the model's ``backbone.*`` tensors from it (strictly)
         and leaves the rest of the model at initialisation.
         """
-        if path and "://" not in path and not os.path.isfile(path):
+        if not path:
+            self.logger.info("No checkpoint given: the model keeps its initialisation")
+            return {}
+        if "://" not in path and not os.path.isfile(path):
             raise FileNotFoundError(f"Checkpoint {path} not found")
+        self.logger.info(f"[Checkpointer] Loading from {path} ...")
         self._loading = path
         self._backbone_only = backbone_only
         try:
-            return super().load(path, checkpointables=checkpointables)
+            checkpoint = self._load_file(path if "://" not in path else self.path_manager.get_local_path(path))
+            incompatible = self._load_model(checkpoint)
+            if incompatible is not None:
+                self._log_incompatible_keys(incompatible)
+            for key in self.checkpointables if checkpointables is None else checkpointables:
+                if key in checkpoint:
+                    self.logger.info(f"Loading {key} from {path} ...")
+                    self._load_checkpointable(path, key, checkpoint.pop(key))
+            return checkpoint  # the extra data, e.g. "iteration"
         finally:
             self._backbone_only = False
 
+    def _load_checkpointable(self, path: str, key: str, state: Any) -> None:
+        obj = self.checkpointables[key]
+
+        def refuse(reason: str, cause: Optional[BaseException] = None) -> None:
+            raise CheckpointStateError(
+                f"{path}: its {key!r} state does not fit this run's {type(obj).__name__} ({reason}), e.g. after "
+                "switching the optimizer class: resume with the config that wrote the checkpoint, or start from "
+                "its weights in a new train.output_dir (--weights FILE.pth without --resume)"
+            ) from cause
+
+        if isinstance(obj, torch.optim.Optimizer) and isinstance(state, Mapping):
+            # torch loads another optimizer's groups silently and fails at the first step
+            for group in state.get("param_groups", []):
+                missing = sorted(set(obj.defaults) - set(group))
+                if missing:
+                    refuse(f"its parameter groups lack {', '.join(missing)}")
+        try:
+            obj.load_state_dict(state)
+        except (KeyError, ValueError, TypeError, IndexError, RuntimeError) as e:
+            refuse(f"{type(e).__name__}: {_first_line(e)}", e)
+
     def resume_or_load(self, path: str, *, resume: bool = True, backbone_only: bool = False) -> Dict[str, Any]:
-        """With ``resume`` and a last checkpoint in ``save_dir``: load it with every
-        checkpointable; an unreadable one (cut short by a kill or a full disk) is named in the
-        log and the newest readable checkpoint there is used instead. Otherwise load the
-        model from ``path`` (``backbone_only``: see ``load``)."""
-        if not (resume and self.has_checkpoint()):
+        """With ``resume``: load the checkpoint that ``last_checkpoint`` names in ``save_dir``
+        with every checkpointable. An unreadable one (cut short by a kill or a full disk) is
+        named in the log and the newest readable checkpoint there is used instead; so is the
+        newest one when ``last_checkpoint`` is missing, empty or names a deleted file. A
+        folder that holds checkpoints never restarts from scratch: when none of them can be
+        read, ``CheckpointReadError`` says so. Without ``resume``, or with no checkpoint in
+        ``save_dir``, load the model from ``path`` (``backbone_only``: see ``load``)."""
+        found = list_checkpoints(self.save_dir) if resume and self.save_dir else []
+        if not resume or not (found or self.has_checkpoint()):
             return self.load(path, checkpointables=[], backbone_only=backbone_only)
-        last = self.get_checkpoint_file()
-        others = [p for p in list_checkpoints(self.save_dir) if os.path.abspath(p) != os.path.abspath(last)]
+        if self.has_checkpoint():
+            last = self.get_checkpoint_file()
+        else:
+            last = found[0]
+            self.logger.warning(
+                f"{os.path.join(self.save_dir, 'last_checkpoint')} {self._tag_problem()}: resuming from the "
+                f"newest checkpoint in {self.save_dir}, {os.path.basename(last)}"
+            )
+        others = [p for p in found if os.path.abspath(p) != os.path.abspath(last)]
         broken = []
         for candidate in [last, *others]:
             try:
@@ -227,6 +282,14 @@ class Checkpointer(_FvcoreCheckpointer):
             "see above); restore a copy, or remove them to train from the start"
         )
 
+    def _tag_problem(self) -> str:
+        tag = os.path.join(self.save_dir, "last_checkpoint")
+        if not os.path.isfile(tag):
+            return "is missing"
+        with open(tag) as f:
+            named = f.read().strip()
+        return f"names {named}, which does not exist" if named else "is empty"
+
     def tag_last_checkpoint(self, last_filename_basename: str) -> None:
         path = os.path.join(self.save_dir, "last_checkpoint")
         atomic_write(path, lambda f: f.write(last_filename_basename.encode()), if_no_space=self._if_no_space())
@@ -243,8 +306,9 @@ class Checkpointer(_FvcoreCheckpointer):
     def _load_model(self, checkpoint: Dict[str, Any]):
         """Load ``checkpoint["model"]``, strictly unless ``strict=False``. The authors'
         published layouts (MSMFormer's ``pretrained_backbone.*``, UCN's ``fcn.*``) are
-        converted on the fly. A mismatch raises ``CheckpointMismatchError`` naming, when it
-        can be told, the config the checkpoint fits; nothing is loaded then."""
+        converted on the fly. A mismatch raises ``CheckpointMismatchError`` naming the config
+        that may describe the checkpoint (``fitting_config.config_hint``: named, never loaded);
+        nothing is loaded then."""
         source = getattr(self, "_loading", "")
         meta = checkpoint.get("__meta__")
         if not self.strict:
@@ -254,9 +318,9 @@ class Checkpointer(_FvcoreCheckpointer):
         try:
             conversion = convert_checkpoint(checkpoint["model"], self.model, backbone_only=backbone_only, source=source)
         except CheckpointMismatchError as e:
-            fits = config_that_fits(source, checkpoint["model"], meta)
-            if fits:
-                e.add_hint(f"It fits the model of {fits}: use that config (--config-file {fits}).")
+            hint = config_hint(source, meta)  # named only: never loads or builds a config it finds
+            if hint:
+                e.add_hint(hint)
             raise
         checkpoint.pop("model")
         if conversion.layout != "ours":

@@ -15,6 +15,8 @@ from typing import Dict, List, Optional, Tuple
 import torch
 from fvcore.common.history_buffer import HistoryBuffer
 
+from .file_io import open_for_append
+
 _CURRENT_STORAGE_STACK: List["EventStorage"] = []
 
 
@@ -111,14 +113,43 @@ class JSONWriter(EventWriter):
     """Appends one JSON object per line: the iteration and every scalar put since last write.
 
     Args:
-        json_file: path of metrics.json (appended to, so a resumed run continues it).
+        json_file: path of metrics.json (appended to, so a resumed run continues it; a
+            symbolic link there is refused, see ``utils.file_io.open_for_append``).
         window_size: median window for scalars with smoothing_hint=True.
     """
 
     def __init__(self, json_file: str, *, window_size: int = 20):
-        self._file = open(json_file, "a")
+        self._path = json_file
+        self._file = open_for_append(json_file)
         self._window_size = window_size
         self._last_write = -1
+
+    def drop_records_after(self, iteration: int) -> int:
+        """Remove the records of iterations after ``iteration`` (and unreadable lines, e.g. one
+        cut short by a kill) from the file, atomically; returns how many were removed.
+
+        A run resumed from the checkpoint of ``iteration`` calls this before training: the
+        killed run's records past it would otherwise appear twice, with other values.
+        """
+        from .file_io import write_text
+
+        self._file.close()
+        kept, dropped = [], 0
+        with open(self._path, encoding="utf-8") as f:
+            for line in f:
+                try:
+                    record = json.loads(line)
+                    keep = int(record["iteration"]) <= iteration
+                except (ValueError, KeyError, TypeError):
+                    keep = False
+                if keep:
+                    kept.append(line if line.endswith("\n") else line + "\n")
+                else:
+                    dropped += int(bool(line.strip()))
+        if dropped:
+            write_text(self._path, "".join(kept))
+        self._file = open_for_append(self._path)
+        return dropped
 
     def write(self) -> None:
         storage = get_event_storage()
