@@ -216,6 +216,7 @@ YAML_TARGETS = (
     "msm_plugin.inference.",
     "msm_plugin.modeling.",
     "msm_plugin.registry.",
+    "msm_plugin.scenegen.",
     "msm_plugin.solver.",
     "msm_plugin.structures.",
     "torch.nn.",
