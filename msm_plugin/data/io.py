@@ -82,6 +82,18 @@ def check_depth_units(depth: np.ndarray, where: str, *, unit: str = "mm") -> Non
                       "depth and .pcd points must be in metres", DepthUnitWarning, stacklevel=2)
 
 
+def depth_to_metres(depth: np.ndarray) -> np.ndarray:
+    """(H, W) uint16 millimetres or float32/float64 metres -> (H, W) float32 metres, 0 where
+    depth is missing (0, and for floats NaN, inf or negative)."""
+    if depth.dtype == np.uint16:
+        return depth.astype(np.float32) / 1000.0
+    if depth.dtype not in (np.float32, np.float64):
+        raise ValueError(f"depth_to_metres: expected uint16 millimetres or float metres, got {depth.dtype}")
+    depth_m = depth.astype(np.float32)
+    depth_m[~np.isfinite(depth_m) | (depth_m < 0)] = 0.0
+    return depth_m
+
+
 def read_depth_m(path: str) -> np.ndarray:
     """Read a user's depth image as (H, W) float32 metres, 0 where depth is missing.
 
@@ -108,12 +120,9 @@ def read_depth_m(path: str) -> np.ndarray:
         raise DataFileError(f"depth file {path!r} has {depth.shape[2]} channels; depth must be single-channel "
                             "uint16 millimetres or float32 metres")
     if depth.dtype == np.uint16:
-        depth_m = depth.astype(np.float32) / 1000.0
-        unit = "mm"
+        depth_m, unit = depth_to_metres(depth), "mm"
     elif depth.dtype in (np.float32, np.float64):
-        depth_m = depth.astype(np.float32)
-        depth_m[~np.isfinite(depth_m) | (depth_m < 0)] = 0.0
-        unit = "m"
+        depth_m, unit = depth_to_metres(depth), "m"
         logger.info("%s: %s depth, read as metres", path, depth.dtype)
     elif depth.dtype == np.uint8:
         raise DataFileError(f"depth file {path!r} is 8-bit: 8-bit depth is usually disparity or a visualisation, "
