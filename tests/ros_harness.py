@@ -65,6 +65,7 @@ class RosGraph:
         self.namespace = namespace
         self.params = {**TOPICS, "reliable": True, "stats_period": 0.0, **params}
         self.received: Dict[str, List] = {"label": [], "overlay": [], "confidence": [], "objects": []}
+        self.arrived: Dict[str, List[float]] = {k: [] for k in self.received}  # time.monotonic() of each
         self._cond = threading.Condition()
 
     def __enter__(self) -> "RosGraph":
@@ -117,6 +118,7 @@ class RosGraph:
         def record(msg):
             with self._cond:
                 self.received[name].append(msg)
+                self.arrived[name].append(time.monotonic())
                 self._cond.notify_all()
         return record
 
