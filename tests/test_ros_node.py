@@ -67,6 +67,26 @@ def test_label_is_the_predictors_and_headers_are_carried(predictor, frame):
             assert o["centroid"][2] == pytest.approx(z.mean(), rel=1e-5)
 
 
+def test_label_is_msm_segments_for_the_same_frame(predictor, frame, tmp_path):
+    import cv2
+
+    from msm_plugin.tools.demo import main as msm_segment
+
+    bgr, depth_mm, camera = frame
+    cv2.imwrite(str(tmp_path / "000000-color.png"), bgr)
+    cv2.imwrite(str(tmp_path / "000000-depth.png"), depth_mm)
+    intrinsics = [a for k in ("fx", "fy", "cx", "cy") for a in (f"--{k}", repr(camera[k]))]
+    assert msm_segment(["--input-dir", str(tmp_path), "--output", str(tmp_path / "out"), "--input-size", "96", "128",
+                        *intrinsics]) == 0
+    want = cv2.imread(str(tmp_path / "out" / "000000-label.png"), cv2.IMREAD_UNCHANGED)
+    with RosGraph(predictor, namespace="/t_cli") as g:
+        g.publish_camera_info(camera, H, W)
+        g.wait_until(lambda: g.node._camera_info is not None, what="camera_info")
+        g.publish_pair(bgr, depth_mm, 3 * SEC)
+        g.wait_until(lambda: g.label_at(3 * SEC) is not None, what="the label")
+        np.testing.assert_array_equal(g.label_at(3 * SEC), want)
+
+
 def test_burst_leaves_the_node_at_most_one_behind(predictor, frame):
     bgr, depth_mm, camera = frame
     depth_m = depth_mm.astype(np.float32) / 1000.0  # 32FC1 metres this time
