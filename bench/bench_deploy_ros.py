@@ -49,7 +49,8 @@ def _ms(values):
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--size", type=int, nargs=2, default=(480, 640), metavar=("H", "W"), help="frame size")
-    p.add_argument("--input-size", type=int, nargs=2, metavar=("H", "W"), help="model input size (default: the config's)")
+    p.add_argument("--input-size", type=int, nargs=2, metavar=("H", "W"),
+                   help="model input size (default: the config's)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--frames", type=int, default=10, help="pairs in the one-at-a-time row (after 1 warm-up)")
     p.add_argument("--rate", type=float, default=30.0, help="pairs per second in the stream row")
@@ -76,11 +77,11 @@ def main() -> None:
             return g.arrived["label"][-1] - t0
 
         one(1)  # warm-up
-        n0 = len(g.node.stats.latencies)
         e2e = [one(2 + k) for k in range(args.frames)]
-        rows.append(("one at a time", args.frames, len(e2e), 0, g.node.stats.latencies[n0:], e2e))
+        g.wait_until(lambda: g.node.stats.segmented == 1 + args.frames, what="the node's stats")
+        rows.append(("one at a time", args.frames, len(e2e), 0, list(g.node.stats.latencies)[-len(e2e):], e2e))
 
-        s0 = (g.node.stats.pairs, g.node.stats.dropped, len(g.node.stats.latencies), len(g.labels()))
+        s0 = (g.node.stats.pairs, g.node.stats.dropped, g.node.stats.segmented, len(g.labels()))
         published = {}
         period, start, k = 1.0 / args.rate, time.monotonic(), 0
         while time.monotonic() - start < args.stream_seconds:
@@ -95,8 +96,9 @@ def main() -> None:
             labels = list(zip(g.received["label"], g.arrived["label"]))[s0[3]:]
         e2e = [t_arr - published[m.header.stamp.sec * sec + m.header.stamp.nanosec] for m, t_arr in labels]
         st = g.node.stats
+        g.wait_until(lambda: st.segmented + st.dropped == st.pairs, what="the node's stats")
         rows.append((f"stream {args.rate:g} Hz", st.pairs - s0[0], len(labels), st.dropped - s0[1],
-                     st.latencies[s0[2]:], e2e))
+                     list(st.latencies)[-(st.segmented - s0[2]):], e2e))
 
     size = predictor.input_size or (h, w)
     print(f"msm-ros2 latency: frames {w}x{h} (bgr8 + 16UC1 + camera_info), model input {size[1]}x{size[0]}, "

@@ -29,9 +29,9 @@ from __future__ import annotations
 import json
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
-from typing import Any, List, Optional, Sequence
+from typing import Any, Deque, Optional, Sequence
 
 import numpy as np
 import rclpy
@@ -82,8 +82,8 @@ PARAMETERS = {
 
 @dataclass
 class NodeStats:
-    """Counts since the node started; latencies are from a pair's completion (its later
-    message received) to its outputs published, seconds."""
+    """Counts since the node started. Latencies, seconds: from a pair's completion (its later
+    message received; in service mode, from the request) to its outputs published."""
 
     pairs: int = 0
     segmented: int = 0
@@ -91,7 +91,7 @@ class NodeStats:
     unpaired: int = 0  # colour or depth messages that found no partner within the slop
     max_behind: int = 0  # most pairs newer than a pair when it was taken for segmentation
     bad_input: Counter = field(default_factory=Counter)  # cause -> pairs skipped
-    latencies: List[float] = field(default_factory=list)
+    latencies: Deque[float] = field(default_factory=lambda: deque(maxlen=1000))  # the latest ones
 
 
 @dataclass
@@ -147,7 +147,7 @@ class SegmentationNode(Node):
         self._camera_info: Optional[CameraInfo] = None
         self._latest: Optional[_Job] = None
         self._logged: set = set()
-        self._period_start = (time.monotonic(), 0, 0, 0)  # time, segmented, dropped, latencies seen
+        self._period = (time.monotonic(), 0, 0, [])  # since the last stats line: start, segmented, dropped, latencies
 
         qos = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST,
                          reliability=ReliabilityPolicy.RELIABLE if p["reliable"] else ReliabilityPolicy.BEST_EFFORT)
@@ -240,29 +240,32 @@ class SegmentationNode(Node):
                 continue
             with self._lock:
                 self.stats.max_behind = max(self.stats.max_behind, self.stats.pairs - job.seq)
-            self.segment(job)
+            try:
+                self.segment(job)
+            except BadInput:
+                pass  # counted and logged
 
-    def segment(self, job: _Job) -> Optional[str]:
-        """Segment one pair and publish its outputs; returns the objects JSON (None when the
-        pair was skipped, its cause logged)."""
+    def segment(self, job: _Job, *, since: Optional[float] = None) -> str:
+        """Segment one pair and publish its outputs; returns the objects JSON. A pair that
+        cannot be segmented raises BadInput (counted in stats.bad_input, logged once per cause).
+        ``since``: the time.monotonic() its latency counts from (default: the pair's completion)."""
         try:
             bgr, xyz = self._decode(job)
+            try:
+                pred = self.predictor.predict(bgr, xyz)
+            except Exception as e:  # the node keeps running; a bug or a CUDA error says what
+                raise BadInput(f"failed {type(e).__name__}", f"segmentation failed: {type(e).__name__}: {e}") from e
         except BadInput as e:
             with self._lock:
                 self.stats.bad_input[e.cause] += 1
             self._log_once(e.cause, str(e))
-            return None
-        try:
-            pred = self.predictor.predict(bgr, xyz)
-        except Exception as e:  # the node keeps running; a bug or a CUDA error says what
-            self._log_once(f"failed {type(e).__name__}", f"segmentation failed: {type(e).__name__}: {e}")
-            with self._lock:
-                self.stats.bad_input[f"failed {type(e).__name__}"] += 1
-            return None
+            raise
         text = self._publish(job, bgr, xyz, pred)
+        latency = time.monotonic() - (job.received if since is None else since)
         with self._lock:
             self.stats.segmented += 1
-            self.stats.latencies.append(time.monotonic() - job.received)
+            self.stats.latencies.append(latency)
+            self._period[3].append(latency)
         return text
 
     def _publish(self, job: _Job, bgr: np.ndarray, xyz: np.ndarray, pred) -> str:
@@ -288,26 +291,25 @@ class SegmentationNode(Node):
             response.message = (f"no colour + depth pair received yet on {self.params['color_topic']} and "
                                 f"{self.params['depth_topic']}")
             return response
-        text = self.segment(job)
-        response.success = text is not None
-        response.message = text if text is not None else "the latest pair could not be segmented: " + ", ".join(
-            sorted(self._logged))
+        try:
+            response.message, response.success = self.segment(job, since=time.monotonic()), True
+        except BadInput as e:
+            response.message, response.success = f"the latest pair could not be segmented: {e}", False
         return response
 
     def _log_stats(self) -> None:
         with self._lock:
-            s = self.stats
-            t0, seg0, drop0, lat0 = self._period_start
-            now = time.monotonic()
-            lat = s.latencies[lat0:]
-            self._period_start = (now, s.segmented, s.dropped, len(s.latencies))
+            s, now = self.stats, time.monotonic()
+            t0, seg0, drop0, lat = self._period
+            self._period = (now, s.segmented, s.dropped, [])
         if not lat and s.dropped == drop0:
             return
-        lat_ms = np.asarray(lat) * 1e3
-        self.get_logger().info(
-            f"{s.segmented - seg0} frame(s) in {now - t0:.1f} s, {s.dropped - drop0} dropped (a newer pair came "
-            f"first); latency {lat_ms.mean():.0f} ms mean, {lat_ms.max():.0f} ms max; total {s.segmented} "
-            f"segmented, {s.dropped} dropped" if lat else f"{s.dropped - drop0} pair(s) dropped, none segmented")
+        line = (f"{s.segmented - seg0} frame(s) in {now - t0:.1f} s, {s.dropped - drop0} dropped (replaced by a newer "
+                "pair while waiting)")
+        if lat:
+            lat_ms = np.asarray(lat) * 1e3
+            line += f"; latency {lat_ms.mean():.0f} ms mean, {lat_ms.max():.0f} ms max"
+        self.get_logger().info(f"{line}; in all {s.segmented} segmented, {s.dropped} dropped")
 
     def destroy_node(self) -> None:
         """Stop the segmentation thread (after the frame in progress), then the node."""
