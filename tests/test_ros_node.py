@@ -1,6 +1,8 @@
 """The ROS 2 node with real rclpy (no mocks), in-process: a test node publishes generated
 RGB-D frames and reads the node's outputs. Skipped where the ros extra is not installed."""
 import json
+import re
+import time
 
 import numpy as np
 import pytest
@@ -87,10 +89,10 @@ def test_label_is_msm_segments_for_the_same_frame(predictor, frame, tmp_path):
         np.testing.assert_array_equal(g.label_at(3 * SEC), want)
 
 
-def test_burst_leaves_the_node_at_most_one_behind(predictor, frame):
+def test_burst_leaves_the_node_at_most_one_behind(predictor, frame, capfd):
     bgr, depth_mm, camera = frame
     depth_m = depth_mm.astype(np.float32) / 1000.0  # 32FC1 metres this time
-    with RosGraph(predictor, namespace="/t_burst") as g:
+    with RosGraph(predictor, namespace="/t_burst", stats_period=0.2) as g:
         g.publish_camera_info(camera, H, W)
         g.wait_until(lambda: g.node._camera_info is not None, what="camera_info")
         stamps = [(100 + k) * SEC for k in range(20)]
@@ -106,6 +108,12 @@ def test_burst_leaves_the_node_at_most_one_behind(predictor, frame):
         got = [m.header.stamp.sec for m in g.labels()]
         assert got == sorted(set(got)) and len(got) == s.segmented
         np.testing.assert_array_equal(g.label_at(stamps[-1]), expected(predictor, bgr, depth_m, camera).label_map)
+        time.sleep(0.5)  # a stats line after the last frame
+    # the node logs its latency and drop count
+    lines = re.findall(r"(\d+) frame\(s\) in [\d.]+ s, (\d+) dropped .*; latency \d+ ms mean, \d+ ms max; in all "
+                       r"(\d+) segmented, (\d+) dropped", capfd.readouterr().err)
+    assert lines and sum(int(n) for n, *_ in lines) == s.segmented
+    assert lines[-1][2:] == (str(s.segmented), str(s.dropped))
 
 
 def test_bad_input_is_logged_once_per_cause_and_the_node_keeps_running(predictor, frame, capfd):
