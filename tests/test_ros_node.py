@@ -204,6 +204,10 @@ def test_image_conversion_checks_encoding_and_layout(frame):
     bgr, depth_mm, _ = frame
     msg = array_to_image(bgr[..., ::-1], "rgb8")
     np.testing.assert_array_equal(color_to_bgr(msg), bgr)
+    alpha = np.full((H, W, 1), 255, np.uint8)
+    np.testing.assert_array_equal(color_to_bgr(array_to_image(np.concatenate([bgr, alpha], -1), "bgra8")), bgr)
+    np.testing.assert_array_equal(color_to_bgr(array_to_image(np.concatenate([bgr[..., ::-1], alpha], -1), "rgba8")),
+                                  bgr)
     padded = array_to_image(depth_mm, "16UC1")
     step = padded.step + 6  # rows padded, as some drivers send them
     rows = np.zeros((H, step), np.uint8)

@@ -360,3 +360,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
