@@ -222,16 +222,14 @@ def test_image_conversion_checks_encoding_and_layout(frame):
         color_to_bgr(msg)
 
 
-def test_msm_ros2_reports_a_bad_parameter_in_one_line():
-    import subprocess
-    import sys
-
-    from tests.cli_env import cli_env
+def test_msm_ros2_reports_a_bad_parameter_in_one_line(monkeypatch, capsys):
+    from msm_plugin.ros.node import main
     from tests.ros_harness import DOMAIN_ID
 
-    env = {**cli_env(), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": str(DOMAIN_ID)}
-    r = subprocess.run([sys.executable, "-m", "msm_plugin.ros.node", "--ros-args", "-p", "mode:=stream"],
-                       env=env, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2
-    assert r.stderr.strip().splitlines()[-1] == ("msm-ros2: error: parameter mode is 'stream'; expected one of "
-                                                 "topic, service")
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(DOMAIN_ID))
+    with pytest.raises(SystemExit) as e:
+        main(["--ros-args", "-p", "mode:=stream"])
+    assert e.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        "msm-ros2: error: parameter mode is 'stream'; expected one of topic, service")
