@@ -220,6 +220,9 @@ def test_image_conversion_checks_encoding_and_layout(frame):
     msg.encoding, msg.step = "rgb8", 10
     with pytest.raises(BadInput, match="step"):
         color_to_bgr(msg)
+    with pytest.raises(BadInput, match="empty") as e:
+        depth_to_m(array_to_image(np.zeros((0, 4), np.uint16), "16UC1"))
+    assert e.value.cause == "depth empty"
 
 
 def test_msm_ros2_reports_a_bad_parameter_in_one_line(monkeypatch, capsys):

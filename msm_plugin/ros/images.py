@@ -36,7 +36,9 @@ def image_to_array(msg: Image, allowed: dict, what: str) -> np.ndarray:
     dtype = np.dtype(dtype).newbyteorder(">" if msg.is_bigendian else "<")
     h, w = int(msg.height), int(msg.width)
     row = w * channels * dtype.itemsize
-    if h == 0 or w == 0 or msg.step < row or len(msg.data) < h * msg.step:
+    if h == 0 or w == 0:
+        raise BadInput(f"{what} empty", f"{what} image is empty ({w}x{h})")
+    if msg.step < row or len(msg.data) < h * msg.step:
         raise BadInput(f"{what} layout", f"{what} image is {w}x{h} {msg.encoding} with step {msg.step} but holds "
                                          f"{len(msg.data)} bytes")
     rows = np.frombuffer(msg.data, np.uint8, count=h * msg.step).reshape(h, msg.step)[:, :row]
