@@ -5,7 +5,7 @@ receiving its ``~/label``, in one process over the loopback (rclpy, Fast DDS).
     python bench/bench_deploy_ros.py                         # 480 x 640 frames, 2 threads
     python bench/bench_deploy_ros.py --frames 5 --stream-seconds 2
 
-The frames are generated RGB-D tabletop scenes (msm_plugin.data.synthetic) as a RealSense
+The frames are generated RGB-D tabletop scenes (msm_plugin.scenegen) as a RealSense
 driver would publish them: bgr8 colour, 16UC1 millimetre depth aligned to it, camera_info.
 The node runs the shipped model at its own input size (240 x 320) unless --input-size.
 

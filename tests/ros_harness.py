@@ -16,7 +16,8 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import String
 
-from msm_plugin.data.synthetic import Intrinsics, render_view, sample_pose, sample_scene
+from msm_plugin.scenegen import tabletop_camera
+from msm_plugin.scenegen.raycast import render_view, sample_pose, sample_scene
 from msm_plugin.ros.images import image_to_array
 from msm_plugin.ros.node import SegmentationNode
 
@@ -30,7 +31,7 @@ def make_frame(seed: int = 0, *, height: int = 120, width: int = 160):
     """A generated RGB-D frame: (bgr (H, W, 3) uint8, depth (H, W) uint16 mm, intrinsics dict)."""
     rng = np.random.default_rng(seed)
     scene = sample_scene(rng, num_objects=4)
-    intr = Intrinsics.tabletop(height=height, width=width)
+    intr = tabletop_camera(height=height, width=width)
     view = render_view(scene, intr, sample_pose(rng, scene.focus, azimuth=scene.azimuth))
     return np.ascontiguousarray(view.rgb[..., ::-1]), view.depth_mm, intr.as_dict()
 
