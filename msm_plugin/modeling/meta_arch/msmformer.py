@@ -3,13 +3,13 @@ input preprocessing and the instance post-processing of the published model."""
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from msm_plugin.registry import META_ARCH_REGISTRY
-from msm_plugin.structures import ImageBatch, batch_inputs, masks_to_label_map, pad_to
+from msm_plugin.structures import ImageBatch, batch_inputs, pad_to
 from msm_plugin.utils.compile import CompiledForward
 
+from .instance_inference import batch_instance_inference, instance_inference
 from .mask_head import MaskFormerHead
 
 INPUT_FORMATS = ("rgbd", "rgb")
@@ -32,12 +32,13 @@ class MSMFormer(nn.Module):
      "label_map" (h, w) int64 (ids 1..N in score order; the most confident mask wins
      each pixel), "confidence" (h, w) float in [0, 1]} at (h, w) = (height, width).
 
-    Post-processing (the authors' instance inference): softmax over the 3 logits; top-K
-    of the flattened (query, class in {0 background, 1 object}) probabilities; mask =
-    logit > 0; score = class probability x mean sigmoid inside the mask; keep score >
-    ``score_threshold``; optionally drop masks mostly covered by more confident ones
-    (``overlap_threshold``). Confidence: per kept mask, ReLU(mask logit) divided by its
-    maximum inside the mask, read from the mask that owns each pixel; 0 elsewhere.
+    Post-processing (the authors' instance inference, ``instance_inference.py``): softmax
+    over the 3 logits; top-K of the flattened (query, class in {0 background, 1 object})
+    probabilities; mask = logit > 0; score = class probability x mean sigmoid inside the
+    mask; keep score > ``score_threshold``; optionally drop masks mostly covered by more
+    confident ones (``overlap_threshold``). Confidence: per kept mask, ReLU(mask logit)
+    divided by its maximum inside the mask, read from the mask that owns each pixel; 0
+    elsewhere.
 
     Args:
         backbone: ``forward(image, xyz=None) -> dict`` of feature maps.
@@ -176,15 +177,11 @@ class MSMFormer(nn.Module):
         if self.training:
             targets = self._prepare_targets(batched_inputs, tuple(images.shape[-2:]))
             return self.criterion(outputs, targets)
-        results = []
-        for i, d in enumerate(batched_inputs):
-            out_size = (int(d.get("height", sizes[i][0])), int(d.get("width", sizes[i][1])))
-            results.append(
-                self.postprocess(
-                    outputs["pred_logits"][i], outputs["pred_masks"][i], tuple(images.shape[-2:]), sizes[i], out_size
-                )
-            )
-        return results
+        return batch_instance_inference(
+            outputs["pred_logits"], outputs["pred_masks"], batched_inputs, padded=tuple(images.shape[-2:]),
+            image_sizes=sizes, score_threshold=self.score_threshold, topk=self.topk,
+            overlap_threshold=self.overlap_threshold,
+        )
 
     def _prepare_targets(self, batched_inputs: List[dict], padded: Tuple[int, int]) -> List[Dict[str, torch.Tensor]]:
         targets = []
@@ -214,7 +211,8 @@ class MSMFormer(nn.Module):
         size: Tuple[int, int],
         out_size: Tuple[int, int],
     ) -> dict:
-        """One image's instance post-processing (see the class docstring).
+        """One image's instance post-processing with this model's thresholds
+        (``instance_inference``, shared with the runners of an exported network).
 
         Args:
             logits: (Q, 3) class logits.
@@ -223,59 +221,7 @@ class MSMFormer(nn.Module):
             size: (H, W) unpadded input size (masks are cropped to it).
             out_size: (height, width) of the output.
         """
-        probs = logits.float().softmax(-1)[:, :-1]  # (Q, 2): background, object
-        num_cls = probs.shape[1]
-        k = min(self.topk, probs.numel())
-        top_scores, top_idx = probs.flatten().topk(k, sorted=True)
-        query_idx = torch.div(top_idx, num_cls, rounding_mode="floor")
-        # resizing is per channel, so the K chosen queries can be resized alone
-        m = mask_logits[query_idx][None].float()
-        m = F.interpolate(m, size=padded, mode="bilinear", align_corners=False)
-        m = m[:, :, : size[0], : size[1]]
-        if tuple(out_size) != tuple(size):
-            m = F.interpolate(m, size=out_size, mode="bilinear", align_corners=False)
-        m = m[0]
-        masks = m > 0
-        maskf = masks.flatten(1).float()
-        mask_scores = (m.sigmoid().flatten(1) * maskf).sum(1) / (maskf.sum(1) + 1e-6)
-        scores = top_scores * mask_scores
-        keep = scores > self.score_threshold
-        scores, masks, m = scores[keep], masks[keep], m[keep]
-        # stable descending order (ties broken by top-K rank): deterministic
-        order = torch.sort(scores, descending=True, stable=True)[1]
-        scores, masks, m = scores[order], masks[order], m[order]
-        if self.overlap_threshold > 0 and masks.shape[0] > 0:
-            # Mask2Former's overlap rule: drop a mask that more confident kept masks mostly
-            # cover (duplicates, fragments), so the next ones may claim its pixels
-            taken = torch.zeros_like(masks[0])
-            kept = []
-            for j in range(masks.shape[0]):
-                area = masks[j].sum()
-                visible = (masks[j] & ~taken).sum()
-                if area > 0 and visible >= self.overlap_threshold * area:
-                    kept.append(j)
-                    taken |= masks[j]
-            kept = torch.tensor(kept, dtype=torch.long, device=masks.device)
-            scores, masks, m = scores[kept], masks[kept], m[kept]
-
-        # masks are in score order: the most confident mask wins each pixel
-        label_map = masks_to_label_map(masks, first_wins=True)
-        return {
-            "instances": {"masks": masks, "scores": scores},
-            "label_map": label_map,
-            "confidence": self._confidence(m, masks, label_map),
-        }
-
-    @staticmethod
-    def _confidence(mask_logits: torch.Tensor, masks: torch.Tensor, label_map: torch.Tensor) -> torch.Tensor:
-        """(H, W) in [0, 1]: ReLU(mask logit) / its maximum inside the mask, read from the
-        mask that owns the pixel (``label_map``, ids 1..N into ``masks``); 0 on background."""
-        if masks.shape[0] == 0:
-            return torch.zeros(label_map.shape, dtype=torch.float32, device=label_map.device)
-        sim = F.relu(mask_logits) * masks  # (N, H, W)
-        peak = sim.amax(dim=(1, 2), keepdim=True)
-        sim = torch.where(peak > 0, sim / peak, torch.zeros((), dtype=sim.dtype, device=sim.device))
-        owner = (label_map - 1).clamp(min=0)[None]
-        confidence = sim.gather(0, owner)[0]
-        confidence = torch.where(label_map > 0, confidence, torch.zeros((), dtype=sim.dtype, device=sim.device))
-        return confidence.clamp_(0.0, 1.0)
+        return instance_inference(
+            logits, mask_logits, padded=padded, size=size, out_size=out_size,
+            score_threshold=self.score_threshold, topk=self.topk, overlap_threshold=self.overlap_threshold,
+        )
