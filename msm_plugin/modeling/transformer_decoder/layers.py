@@ -47,7 +47,8 @@ def hidden_from_logits(mask_logits: torch.Tensor, straightforward: bool) -> torc
     published form) or, equivalently, logit < 0; a query hiding every key hides none."""
     logits = mask_logits.detach()
     hidden = logits.sigmoid() < 0.5 if straightforward else logits < 0
-    return hidden.masked_fill(hidden.flatten(2).all(-1)[:, :, None, None], False)
+    # & ~all rather than masked_fill(..., False): the ONNX tracer has no bool-valued masked_fill
+    return hidden & ~hidden.flatten(2).all(-1)[:, :, None, None]
 
 
 class CrossAttentionLayer(nn.Module):
