@@ -52,6 +52,7 @@ def _trace_to_onnx(first_stage: FirstStage, size: Tuple[int, int], *, dynamic: b
     with warnings.catch_warnings(), torch.no_grad():
         # the TorchScript exporter is deprecated in favour of the one needing onnxscript
         warnings.filterwarnings("ignore", message="You are using the legacy TorchScript-based ONNX export")
+        warnings.filterwarnings("ignore", message="The feature will be removed", category=DeprecationWarning)
         # shape checks in the model's Python code; a dynamic export is checked at another size
         warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
         torch.onnx.export(
@@ -68,7 +69,9 @@ def _check_dynamic(first_stage: FirstStage, graph: bytes, traced: Tuple[int, int
     d = first_stage.model.size_divisibility
     size = (2 * d, 3 * d) if tuple(traced) != (2 * d, 3 * d) else (3 * d, 2 * d)
     inputs = _example_inputs(first_stage, size, seed=1)
-    session = ort.InferenceSession(graph, providers=["CPUExecutionProvider"])
+    options = ort.SessionOptions()
+    options.log_severity_level = 4  # a failing run is reported below, not logged by onnxruntime
+    session = ort.InferenceSession(graph, options, providers=["CPUExecutionProvider"])
     try:
         got = session.run(list(OUTPUT_NAMES), {n: t.numpy() for n, t in zip(first_stage.input_names(), inputs)})
     except Exception as e:  # onnxruntime raises its own error types

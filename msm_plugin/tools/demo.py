@@ -4,6 +4,7 @@
     msm-segment --input-dir data/demo --output out/            # NNNNNN-color/-depth.png, rgb/ + depth/, *.pcd
     msm-segment --pcd cloud.pcd --output out/
     msm-segment ... --config-file cfg.py --weights model_final.pth [--refine --refine-config-file ... --refine-weights ...]
+    msm-segment ... --backend onnxruntime --onnx model.onnx      # a graph from tools/export_onnx.py
 
 Depth images are uint16 millimetres (PNG) or floating-point metres (float32 TIFF; EXR where
 OpenCV reads it); .pcd points are metres. Without --config-file/--weights the shipped
@@ -109,6 +110,9 @@ def argument_parser() -> argparse.ArgumentParser:
     p.add_argument("--refine-config-file")
     p.add_argument("--refine-weights")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    p.add_argument("--backend", default="torch", choices=("torch", "onnxruntime"),
+                   help="run the model in torch (default) or an exported graph (--onnx) in onnxruntime (CPU)")
+    p.add_argument("--onnx", help="the graph tools/export_onnx.py wrote (with --backend onnxruntime)")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the backbone (first frame compiles; eager where compiling fails)")
     p.add_argument("--score-threshold", type=float, help="keep instances scoring above it (config default)")
@@ -137,7 +141,29 @@ def _jobs(args: argparse.Namespace):
     raise UserInputError("no input: give --color and --depth, --pcd, or --input-dir")
 
 
+def _onnx_predictor(args: argparse.Namespace) -> Predictor:
+    """The exported graph in onnxruntime, with the test-time stages (input size, table
+    refiner) of the config it was exported from."""
+    if not args.onnx:
+        raise UserInputError("--backend onnxruntime needs --onnx (a graph from tools/export_onnx.py)")
+    for flag, given in (("--config-file", args.config_file), ("--weights", args.weights), ("--refine", args.refine),
+                        ("--compile", args.compile)):
+        if given:
+            raise UserInputError(f"{flag} does not apply to --backend onnxruntime (the graph is the model)")
+    if args.device != "cpu":
+        raise UserInputError("--backend onnxruntime runs on the CPU: drop --device cuda")
+    from msm_plugin.export import OnnxRuntimeModel
+
+    model = OnnxRuntimeModel(onnx_file=args.onnx, score_threshold=args.score_threshold)
+    refiner = None if args.no_table_refine else model.build_table_refiner()
+    return Predictor.from_model(model, input_size=args.input_size or model.input_size, table_refine=refiner)
+
+
 def _predictor(args: argparse.Namespace) -> Predictor:
+    if args.backend == "onnxruntime":
+        return _onnx_predictor(args)
+    if args.onnx:
+        raise UserInputError("--onnx needs --backend onnxruntime")
     if args.config_file and not args.weights:
         raise UserInputError("--config-file needs --weights")
     if args.weights and not args.config_file:
