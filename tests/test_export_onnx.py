@@ -238,3 +238,21 @@ def test_export_cli_and_msm_segment_onnxruntime_give_the_torch_outputs(tiny, tmp
         assert a == (tmp_path / "onnx" / name).read_bytes(), name
     assert demo.main(args + ["--backend", "onnxruntime", "--output", str(tmp_path / "x")]) == 2  # no --onnx
     assert demo.main(args + ["--onnx", str(onnx_file), "--output", str(tmp_path / "x")]) == 2  # no --backend
+
+
+# ---------------------------------------------------------------- the benchmark
+def test_bench_deploy_runs_both_backends_and_names_the_cpu(tmp_path, capsys):
+    bench = load_file_module(ROOT / "bench" / "bench_deploy.py", "bench_deploy")
+    out = tmp_path / "deploy.json"
+    bench.main(["--models", "shipped", "--size", "64x96", "--warmup", "0", "--repeats", "1", "--threads", "1",
+                "--json", str(out)])
+    data = json.loads(out.read_text())
+    assert data["meta"]["cpu"] == bench.cpu_name() and data["meta"]["cpu"]
+    torch_row, onnx_row = data["results"]
+    assert (torch_row["backend"], onnx_row["backend"]) == ("torch", "onnxruntime")
+    for r in (torch_row, onnx_row):
+        assert "error" not in r, r.get("error")
+        assert r["median_s"]["total"] > 0 and r["peak_rss_mb"] > 0
+    assert onnx_row["label_map_equal"] and onnx_row["export_s"] > 0
+    assert onnx_row["max_abs_diff"]["pred_logits"] < 1e-3 and onnx_row["max_abs_diff"]["pred_masks"] < 1e-2
+    assert f"CPU: {data['meta']['cpu']}" in capsys.readouterr().out
