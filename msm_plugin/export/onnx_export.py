@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from msm_plugin.structures import padded_size
-from msm_plugin.utils.errors import UserInputError
+from msm_plugin.utils.errors import UserFacingError, UserInputError
 from msm_plugin.utils.file_io import atomic_write
 
 from .first_stage import FirstStage
@@ -31,6 +31,16 @@ METADATA_KEY = "msm_plugin"
 # a dynamic export is checked at another size: onnxruntime against torch, relative to the
 # outputs' magnitude; a graph that kept the traced size is off by O(1), rounding by ~1e-6
 DYNAMIC_CHECK_RTOL = 1e-3
+
+
+def import_extra(name: str):
+    """Import onnx or onnxruntime, or say how to install them (the ``onnx`` extra)."""
+    import importlib
+
+    try:
+        return importlib.import_module(name)
+    except ImportError as e:
+        raise UserFacingError(f"{name} is not installed: pip install -e \".[onnx]\" (onnx and onnxruntime)") from e
 
 
 def _example_inputs(first_stage: FirstStage, size: Tuple[int, int], seed: int = 0) -> Tuple[torch.Tensor, ...]:
@@ -64,8 +74,7 @@ def _trace_to_onnx(first_stage: FirstStage, size: Tuple[int, int], *, dynamic: b
 
 def _check_dynamic(first_stage: FirstStage, graph: bytes, traced: Tuple[int, int]) -> None:
     """Run the graph at a size other than the traced one and compare with torch."""
-    import onnxruntime as ort
-
+    ort = import_extra("onnxruntime")
     d = first_stage.model.size_divisibility
     size = (2 * d, 3 * d) if tuple(traced) != (2 * d, 3 * d) else (3 * d, 2 * d)
     inputs = _example_inputs(first_stage, size, seed=1)
@@ -127,8 +136,7 @@ def export_onnx(
     Returns:
         The metadata stored in the file under ``METADATA_KEY``.
     """
-    import onnx
-
+    onnx = import_extra("onnx")
     if int(height) < 1 or int(width) < 1:
         raise UserInputError(f"export: height and width must be positive, got {height}x{width}")
     size = padded_size([(int(height), int(width))], first_stage.model.size_divisibility)

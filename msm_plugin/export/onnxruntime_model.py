@@ -16,7 +16,7 @@ from msm_plugin.modeling.meta_arch import batch_instance_inference
 from msm_plugin.structures import batch_inputs
 from msm_plugin.utils.errors import UserInputError
 
-from .onnx_export import METADATA_KEY, OUTPUT_NAMES
+from .onnx_export import METADATA_KEY, OUTPUT_NAMES, import_extra
 
 __all__ = ["OnnxRuntimeModel"]
 
@@ -40,8 +40,7 @@ class OnnxRuntimeModel:
     """
 
     def __init__(self, *, onnx_file: str, num_threads: Optional[int] = None, score_threshold: Optional[float] = None):
-        import onnxruntime as ort
-
+        ort = import_extra("onnxruntime")
         if not os.path.isfile(onnx_file):
             raise FileNotFoundError(f"ONNX file not found: {onnx_file!r}")
         options = ort.SessionOptions()
