@@ -11,7 +11,7 @@ Models (batch 1, RGB-D):
   published  the published-size first stage, configs/tabletop/msmformer_rgbd.py, seeded
              random weights; torch runs the default attention ("sparse")
 
-Both run on the same synthetic tabletop scene (msm_plugin.data.synthetic) at --size. The
+Both run on the same synthetic tabletop scene (msm_plugin.scenegen) at --size. The
 ONNX graph (msm_plugin.export: dense "reference" attention, free height and width, traced
 at a small size) is exported in its own subprocess first; then each (model, backend) runs in
 a fresh subprocess, so peak memory does not mix. A call is the model's: preprocessing, the
@@ -59,11 +59,11 @@ def _scene_input(size, seed: int = 1) -> List[dict]:
     import numpy as np
     import torch
 
-    from msm_plugin.data.synthetic import Intrinsics, render_view, sample_pose, sample_scene
-    from msm_plugin.data.synthetic.formats import depth_to_pcd_xyz
+    from msm_plugin.scenegen import depth_to_pcd_xyz, tabletop_camera
+    from msm_plugin.scenegen.raycast import render_view, sample_pose, sample_scene
 
     h, w = size
-    intr = Intrinsics.tabletop(height=h, width=w)
+    intr = tabletop_camera(height=h, width=w)
     rng = np.random.default_rng(seed)
     scene = sample_scene(rng, max_objects=8)
     view = render_view(scene, intr, sample_pose(rng, scene.focus, azimuth=scene.azimuth), rng=rng)
