@@ -58,7 +58,7 @@ def main() -> None:
     args = p.parse_args()
 
     from msm_plugin.inference import Predictor
-    from tests.ros_harness import RosGraph, make_frame
+    from tests.helpers.ros_harness import RosGraph, make_frame
 
     torch.set_num_threads(args.threads)
     h, w = args.size

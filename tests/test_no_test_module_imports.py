@@ -1,9 +1,10 @@
-"""Shared test code lives in helper modules (tests/*.py not named test_*) or conftest.py,
-never in a test module that another one imports."""
+"""Shared test code lives in helper modules (tests/helpers/) or conftest.py, never in a test
+module that another one imports; test files sit in folders that mirror the package."""
 import ast
 from pathlib import Path
 
 TESTS = Path(__file__).resolve().parent
+PACKAGE = TESTS.parent / "msm_plugin"
 
 
 def _imported_modules(path: Path):
@@ -15,10 +16,23 @@ def _imported_modules(path: Path):
 
 
 def test_no_test_module_imports_another():
+    test_modules = {p.stem for p in TESTS.rglob("test_*.py")} | {"conftest"}
     offenders = [
         f"{path.relative_to(TESTS)} imports {name}"
         for path in sorted(TESTS.rglob("*.py"))
         for name in _imported_modules(path)
-        if name.split(".")[-1].startswith("test_") or name.split(".")[-1] == "conftest"
+        if not name.startswith("msm_plugin.") and name.split(".")[-1] in test_modules
     ]
     assert not offenders, "move the shared code into a helper module: " + "; ".join(offenders)
+
+
+def test_test_files_mirror_the_package():
+    """Each folder of tests/ (but helpers/ and configs/) names a subpackage of msm_plugin (or
+    bench/ for the benchmark scripts), and test file names are unique (pytest imports them by
+    their base name)."""
+    folders = {p.parent.relative_to(TESTS) for p in TESTS.rglob("test_*.py")} - {Path(".")}
+    strays = [str(f) for f in folders
+              if f.parts[0] != "bench" and not (PACKAGE / f).is_dir() and not (PACKAGE / f).with_suffix(".py").is_file()]
+    assert not strays, f"test folders that match no part of msm_plugin: {strays}"
+    names = [p.name for p in TESTS.rglob("test_*.py")]
+    assert len(names) == len(set(names)), "two test files share a name"

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from tolerance import assert_close_scaled, scaled_error
+from helpers.tolerance import assert_close_scaled, scaled_error
 
 
 def test_tolerance_scales_with_the_largest_expected_magnitude():

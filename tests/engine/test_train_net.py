@@ -1,0 +1,101 @@
+"""tools/train_net.py: the command line, CPU DDP on gloo, evaluation during and after training."""
+import ast
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from msm_plugin.config import LazyConfig, instantiate
+from msm_plugin.engine import do_test, do_train
+from msm_plugin.utils import seed_all_rng
+from helpers.cli_env import cli_env
+
+ROOT = Path(__file__).resolve().parents[2]
+TRAIN_NET = ROOT / "tools" / "train_net.py"
+TINY = ROOT / "tests" / "configs" / "engine_tiny.py"
+TINY_EVAL = ROOT / "tests" / "configs" / "engine_tiny_eval.py"
+
+
+def test_help_lists_every_flag():
+    out = subprocess.run(
+        [sys.executable, str(TRAIN_NET), "--help"], capture_output=True, text=True, env=cli_env(), timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    for flag in ["--config-file", "--resume", "--eval-only", "--num-gpus", "--num-machines",
+                 "--machine-rank", "--dist-url", "--weights", "--weights-non-strict", "--debug", "KEY=VALUE"]:
+        assert flag in out.stdout, flag
+
+
+def test_two_gloo_workers_keep_parameters_identical(tmp_path):
+    out_dir = tmp_path / "ddp"
+    cmd = [sys.executable, str(TRAIN_NET), "--num-gpus", "2", "--config-file", str(TINY),
+           f"train.output_dir={out_dir}", "train.max_iter=6", "train.device=cpu"]
+    run = subprocess.run(cmd, capture_output=True, text=True, env=cli_env(), timeout=300, cwd=tmp_path)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+
+    fingerprints = {}
+    for rank, name in [(0, "log.txt"), (1, "log.txt.rank1")]:
+        text = (out_dir / name).read_text()
+        assert "World size: 2" in text
+        fingerprints[rank] = re.search(rf"Rank {rank} parameter fingerprint: (\w+)", text).group(1)
+    assert fingerprints[0] == fingerprints[1]
+    assert "Parameters identical on all 2 workers" in (out_dir / "log.txt").read_text()
+
+    # the output folder of a run: config, environment, metrics, checkpoints
+    assert "max_iter: 6" in (out_dir / "config.yaml").read_text()
+    assert "torch" in (out_dir / "env.txt").read_text()
+    rows = [json.loads(line) for line in (out_dir / "metrics.json").read_text().splitlines()]
+    assert rows[-1]["iteration"] == 5 and "loss_mse" in rows[-1] and "lr" in rows[-1]
+    assert (out_dir / "last_checkpoint").read_text() == "model_final.pth"
+    ckpt = torch.load(out_dir / "model_final.pth", weights_only=True)
+    assert not any(k.startswith("module.") for k in ckpt["model"])  # saved unwrapped
+
+
+def _cfg(path, out_dir, *overrides):
+    cfg = LazyConfig.load(str(path))
+    return LazyConfig.apply_overrides(cfg, [f"train.output_dir={out_dir}", *overrides])
+
+
+def test_periodic_and_final_evaluation_reach_metrics_json(tmp_path):
+    cfg = _cfg(TINY_EVAL, tmp_path, "train.max_iter=12")
+    seed_all_rng(0)
+    model = instantiate(cfg.model)
+    do_train(cfg, model, resume=False)
+    rows = [json.loads(line) for line in (tmp_path / "metrics.json").read_text().splitlines()]
+    evaluated = [r["iteration"] for r in rows if "toy/mse" in r]
+    assert evaluated == [4, 9, 12]  # every 5 iterations, then after training
+    assert all(r["toy/count"] == 12.0 for r in rows if "toy/count" in r)
+    assert model.training
+
+
+def test_eval_only_loads_weights(tmp_path):
+    cfg = _cfg(TINY_EVAL, tmp_path / "train", "train.max_iter=8", "train.eval_period=0")
+    seed_all_rng(0)
+    model = instantiate(cfg.model)
+    do_train(cfg, model, resume=False)
+    expected = do_test(cfg, model)["toy"]["mse"]
+
+    cmd = [sys.executable, str(TRAIN_NET), "--config-file", str(TINY_EVAL), "--eval-only",
+           "--weights", str(tmp_path / "train" / "model_final.pth"), f"train.output_dir={tmp_path / 'eval'}", "train.seed=7"]
+    run = subprocess.run(cmd, capture_output=True, text=True, env=cli_env(), timeout=120, cwd=tmp_path)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    log = (tmp_path / "eval" / "log.txt").read_text()
+    results = ast.literal_eval(re.search(r"Results on toy: (\{.*\})", log).group(1))
+    assert results["mse"] == pytest.approx(expected, rel=1e-6)
+    # the evaluation records its config beside a training run's, never over it
+    assert "model_final.pth" in (tmp_path / "eval" / "config_eval.yaml").read_text()
+    assert not (tmp_path / "eval" / "config.yaml").exists()
+
+
+def test_do_test_without_test_set_returns_empty(tmp_path):
+    cfg = _cfg(TINY, tmp_path)
+    assert do_test(cfg, instantiate(cfg.model)) == {}
+
+
+def test_bad_override_names_the_key(tmp_path):
+    with pytest.raises(KeyError, match="train.max_itr"):
+        _cfg(TINY, tmp_path, "train.max_itr=3")

@@ -1,0 +1,1 @@
+"""Shared test code: scenes, tiny models, tolerances, the CLI environment, where ../shared lies."""

@@ -1,0 +1,63 @@
+"""A tiny, seeded MSMFormer RGB-D in the layout of the real-frames config (a TestTimeWrapper with
+an input size and a table refiner), saved as YAML + weights, and a box scene frame to run it on."""
+from pathlib import Path
+from typing import Tuple
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[2]
+REAL_CONFIG = ROOT / "configs" / "synthetic" / "msmformer_rgbd_real.py"
+TINY = ["backbone.width=4", "backbone.embedding_dim=8", "pixel_decoder.in_channels=8", "pixel_decoder.mask_dim=16",
+        "transformer_decoder.in_channels=8", "transformer_decoder.hidden_dim=16", "transformer_decoder.mask_dim=16",
+        "transformer_decoder.nheads=2", "transformer_decoder.dim_feedforward=16", "transformer_decoder.num_layers=1",
+        "topk=4", "score_threshold=0.0"]
+
+
+def tiny_config(input_size=(48, 64)):
+    """The real-frames config with a tiny, always-predicting MSMFormer inside its wrapper."""
+    from msm_plugin.config import LazyConfig
+
+    cfg = LazyConfig.load(str(REAL_CONFIG))
+    cfg = LazyConfig.apply_overrides(cfg, [f"model.model.{o}" for o in TINY])
+    cfg.model.input_size = list(input_size)
+    return cfg
+
+
+def save_tiny_model(folder: Path, *, legacy: bool = False, seed: int = 0) -> Tuple[str, str]:
+    """(config YAML, weights) of :func:`tiny_config`; ``legacy``: the YAML in the older layout
+    (the MSMFormer as ``model``, the test-time settings in a ``demo`` entry)."""
+    from omegaconf import OmegaConf
+
+    from msm_plugin.config import LazyConfig, instantiate
+
+    cfg = tiny_config()
+    torch.manual_seed(seed)
+    model = instantiate(cfg.model)
+    torch.save({"model": model.state_dict()}, folder / "w.pth")
+    keep = LazyConfig.load(str(REAL_CONFIG), keys=["model"])
+    keep.model = cfg.model
+    LazyConfig.save(keep, str(folder / "cfg.yaml"))
+    name = "cfg.yaml"
+    if legacy:  # from the saved YAML, whose targets are names
+        wrapper = OmegaConf.to_container(LazyConfig.load(str(folder / "cfg.yaml")).model, resolve=False)
+        refiner = dict(wrapper["table_refiner"])
+        refiner["_target_"] = "msm_plugin.geometry.table_refine.TableRefiner"  # the old exports' name
+        name = "legacy.yaml"
+        LazyConfig.save(OmegaConf.create({"model": wrapper["model"], "demo": {
+            "input_size": wrapper["input_size"], "table_refine": refiner}}), str(folder / name))
+    return str(folder / name), str(folder / "w.pth")
+
+
+def box_frame(height: int = 96, width: int = 128, seed: int = 0):
+    """A Frame of tests/box_scene.py's tilted table with two boxes (colours per surface)."""
+    from helpers.box_scene import make_scene
+
+    from msm_plugin.data.frame import Frame
+
+    scene = make_scene(height=height, width=width, noise=0.001, seed=seed)
+    palette = np.array([[30, 30, 30], [150, 160, 170], [90, 90, 90], [40, 40, 200], [200, 60, 40],
+                        [60, 200, 60]], np.uint8)
+    bgr = palette[np.minimum(scene.surface, len(palette) - 1)]
+    noise = np.random.default_rng(seed).integers(0, 20, bgr.shape, dtype=np.uint8)
+    return Frame("boxes", np.ascontiguousarray(bgr + noise), scene.xyz), scene.label

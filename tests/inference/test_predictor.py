@@ -1,0 +1,127 @@
+"""msm_plugin.inference.Predictor on a tiny seeded model and a box scene: one result type, the
+config's test-time stages (input size, table refiner) in both config layouts, from_model, and
+TestTimeWrapper's transparent state dict."""
+import numpy as np
+import pytest
+import torch
+
+from helpers.tiny_model import box_frame, save_tiny_model, tiny_config
+
+from msm_plugin.inference import Prediction, Predictor
+from msm_plugin.utils.errors import UserInputError
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    d = tmp_path_factory.mktemp("tiny")
+    cfg, w = save_tiny_model(d)
+    legacy, _ = save_tiny_model(d, legacy=True)
+    return cfg, legacy, w
+
+
+@pytest.fixture(scope="module")
+def frame():
+    return box_frame()[0]
+
+
+def _same(a: Prediction, b: Prediction):
+    np.testing.assert_array_equal(a.label_map, b.label_map)
+    np.testing.assert_array_equal(a.model_label_map, b.model_label_map)
+    np.testing.assert_array_equal(a.confidence, b.confidence)
+    assert a.scores == b.scores
+
+
+def test_prediction_is_numpy_at_the_frame_size_with_masks_per_id(tiny, frame):
+    p = Predictor(tiny[0], tiny[2])
+    assert p.input_size == (48, 64)
+    pred = p(frame)
+    h, w = frame.bgr.shape[:2]
+    assert pred.label_map.shape == (h, w) and pred.label_map.dtype == np.int64
+    assert pred.model_label_map.shape == (h, w) and pred.model_label_map.dtype == np.int64
+    assert pred.confidence.shape == (h, w) and pred.confidence.dtype == np.float32
+    assert 0.0 <= pred.confidence.min() and pred.confidence.max() <= 1.0
+    n = int(pred.label_map.max())
+    assert n >= 1 and pred.masks.shape == (n, h, w) and pred.masks.dtype == bool
+    for k in range(n):
+        np.testing.assert_array_equal(pred.masks[k], pred.label_map == k + 1)
+    assert set(pred.scores) == {int(i) for i in np.unique(pred.label_map) if i > 0}
+    assert pred.table_plane is not None and pred.table_plane.normal.shape == (3,)
+    _same(pred, p.predict(frame.bgr, frame.xyz))
+
+
+def test_the_table_refiner_refines_the_model_map_with_the_one_plane(tiny, frame):
+    p = Predictor(tiny[0], tiny[2])
+    pred = p(frame)
+    model_scores = Predictor(tiny[0], tiny[2], table_refine=False)(frame).scores
+    expected, scores = p.table_refiner(pred.model_label_map, frame.xyz, model_scores, plane=pred.table_plane)
+    np.testing.assert_array_equal(pred.label_map, expected)
+    assert pred.scores == {i: s for i, s in scores.items() if (expected == i).any()}
+    plane = p.table_refiner.fit_plane(frame.xyz)  # seeded: the same plane as the one shared
+    np.testing.assert_array_equal(plane.normal, pred.table_plane.normal)
+
+
+def test_table_refine_off_keeps_the_model_map_and_fits_no_plane(tiny, frame):
+    on = Predictor(tiny[0], tiny[2])(frame)
+    off = Predictor(tiny[0], tiny[2], table_refine=False)(frame)
+    np.testing.assert_array_equal(off.label_map, off.model_label_map)
+    np.testing.assert_array_equal(off.model_label_map, on.model_label_map)
+    assert off.table_plane is None
+
+
+def test_a_legacy_yaml_with_a_demo_entry_gives_the_same_prediction(tiny, frame):
+    _same(Predictor(tiny[0], tiny[2])(frame), Predictor(tiny[1], tiny[2])(frame))
+    _same(Predictor(tiny[0], tiny[2], table_refine=False)(frame),
+          Predictor(tiny[1], tiny[2], table_refine=False)(frame))
+
+
+def test_input_size_argument_replaces_the_configs(tiny, frame):
+    p = Predictor(tiny[0], tiny[2], input_size=(32, 48), table_refine=False)
+    assert p.input_size == (32, 48)
+    assert p(frame).label_map.shape == frame.bgr.shape[:2]
+
+
+def test_from_model_wraps_a_built_model(tiny, frame):
+    from msm_plugin.modeling.test_time import trained_model
+
+    p = Predictor(tiny[0], tiny[2])
+    q = Predictor.from_model(trained_model(p.model), input_size=(48, 64), table_refine=p.table_refiner)
+    _same(p(frame), q(frame))
+    r = Predictor.from_model(trained_model(p.model), input_size=(48, 64))
+    assert r.table_refiner is None and r(frame).table_plane is None
+    s = Predictor.from_model(trained_model(p.model), input_size=(48, 64), table_refine=True)
+    assert vars(s.table_refiner) == vars(p.table_refiner)  # the defaults are the config's settings
+    _same(p(frame), s(frame))
+
+
+def test_bad_arguments_are_user_errors(tiny, tmp_path, frame):
+    with pytest.raises(UserInputError, match="weights"):
+        Predictor(tiny[0])
+    with pytest.raises(UserInputError, match="zoom-in"):
+        Predictor(tiny[0], tiny[2], zoom_in_config_file=tiny[0])
+    with pytest.raises(FileNotFoundError, match="nope.pth"):
+        Predictor(tiny[0], str(tmp_path / "nope.pth"))
+    from msm_plugin.config import LazyConfig
+
+    cfg = LazyConfig.load(tiny[0])
+    cfg.model.table_refiner = None
+    LazyConfig.save(cfg, str(tmp_path / "no_refiner.yaml"))
+    with pytest.raises(UserInputError, match="no table refiner"):
+        Predictor(str(tmp_path / "no_refiner.yaml"), tiny[2], table_refine=True)
+    with pytest.raises(UserInputError, match="uint8"):
+        Predictor(tiny[0], tiny[2]).predict(frame.bgr.astype(np.float32), frame.xyz)
+
+
+def test_wrapper_state_dict_and_parameters_are_the_models():
+    from msm_plugin.config import instantiate
+
+    cfg = tiny_config()
+    torch.manual_seed(0)
+    wrapper = instantiate(cfg.model)
+    inner = wrapper.model
+    assert list(wrapper.state_dict()) == list(inner.state_dict())
+    assert sum(p.numel() for p in wrapper.parameters()) == sum(p.numel() for p in inner.parameters())
+    torch.manual_seed(1)
+    other = instantiate(cfg.model)
+    other.load_state_dict(wrapper.state_dict())
+    for (k, a), (_, b) in zip(wrapper.state_dict().items(), other.state_dict().items()):
+        assert torch.equal(a, b), k

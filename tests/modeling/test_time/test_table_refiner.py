@@ -1,0 +1,151 @@
+"""TableRefiner: the model decides which pixels form which object, the depth where an object ends."""
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from msm_plugin.modeling.test_time import TableRefiner
+from helpers.box_scene import make_scene
+
+# two boxes apart, and two boxes touching (depth alone merges them; of different heights, so
+# that depth steps along their common border: flush boxes with coplanar faces look like one)
+APART = ((-0.12, 0.0, 0.05, 0.04, 0.08), (0.12, 0.05, 0.04, 0.06, 0.05))
+TOUCHING = ((-0.05, 0.0, 0.05, 0.05, 0.08), (0.05, 0.0, 0.05, 0.05, 0.05))
+
+
+def _refiner():
+    return TableRefiner()  # min_area 300 at 640 x 480: 19 pixels here; the boxes cover 250-340
+
+
+def _iou(a, b):
+    return (a & b).sum() / (a | b).sum()
+
+
+def _is_box(out, s, k):
+    """out == k is box k down to its lowest centimetre (which counts as table), with hardly any
+    table (a convex hull's rounding)."""
+    mask = out == k
+    return _iou(mask, s.label == k) > 0.9 and (mask & (s.surface == 1)).sum() <= 0.03 * mask.sum()
+
+
+def test_a_mask_spilling_onto_the_table_is_cut_to_the_object():
+    s = make_scene(boxes=APART)
+    pred = s.label.copy()
+    spill = np.zeros_like(pred, dtype=bool)
+    ys, xs = np.nonzero(s.label == 1)
+    spill[ys.min() - 3: ys.max() + 4, xs.min() - 3: xs.max() + 4] = True
+    pred[spill & (s.label == 0)] = 1  # a blurred outline: table pixels around box 1
+    out, scores = _refiner()(pred, s.xyz, {1: 0.9, 2: 0.8})
+    assert sorted(np.unique(out)) == [0, 1, 2]
+    assert _is_box(out, s, 1) and _is_box(out, s, 2)
+    assert scores == {1: 0.9, 2: 0.8}
+
+
+def test_a_mask_on_the_table_top_is_dropped_and_a_missed_object_added():
+    s = make_scene(boxes=APART)
+    pred = np.zeros_like(s.label)
+    pred[s.label == 1] = 1
+    table = (s.surface == 1)
+    ys, xs = np.nonzero(table)
+    blob = np.zeros_like(table)
+    blob[ys.max() - 10: ys.max(), xs.min() + 5: xs.min() + 25] = True
+    pred[blob & table] = 2  # a confident mask on the bare table
+    out, scores = _refiner()(pred, s.xyz, {1: 0.9, 2: 0.95})
+    assert _is_box(out, s, 1) and _is_box(out, s, 2)  # box 2: from depth alone
+    assert scores == {1: 0.9, 2: 0.0}
+    no_added = TableRefiner(add_missed=False)(pred, s.xyz, {1: 0.9, 2: 0.95})[0]
+    assert sorted(np.unique(no_added)) == [0, 1]
+
+
+def test_touching_objects_are_split_where_the_model_splits_them():
+    s = make_scene(boxes=TOUCHING)
+    assert len(np.unique(s.label)) == 3
+    pred = s.label.copy()
+    # the model's masks are a little short of the boxes: the rest goes to the nearest one
+    inner = np.zeros_like(pred)
+    for k in (1, 2):
+        ys, xs = np.nonzero(s.label == k)
+        box = np.zeros_like(pred, dtype=bool)
+        box[ys.min() + 2: ys.max() - 1, xs.min() + 2: xs.max() - 1] = True
+        inner[box & (s.label == k)] = k
+    out, _ = _refiner()(inner, s.xyz, {1: 0.9, 2: 0.8})
+    assert _is_box(out, s, 1) and _is_box(out, s, 2)
+
+
+def test_one_mask_over_two_objects_apart_in_depth_is_split():
+    s = make_scene(boxes=APART)
+    pred = (s.label > 0).astype(np.int64)  # the model merged both boxes
+    out, scores = _refiner()(pred, s.xyz, {1: 0.7})
+    assert sorted(np.unique(out)) == [0, 1, 2]
+    assert {_is_box(out, s, 1), _is_box(out, s, 2)} == {True}
+    assert scores == {1: 0.7, 2: 0.7}
+
+
+def test_the_inside_of_an_objects_hull_that_its_mask_claims_is_kept():
+    s = make_scene(boxes=APART)
+    xyz = s.xyz.copy()
+    hole = np.zeros(s.label.shape, dtype=bool)
+    ys, xs = np.nonzero(s.label == 1)
+    cy, cx = int(ys.mean()), int(xs.mean())
+    hole[cy - 3: cy + 3, cx - 3: cx + 3] = True
+    xyz[hole] = 0  # missing depth inside the box (as inside a shiny bowl)
+    out, _ = _refiner()(s.label, xyz, {1: 0.9, 2: 0.8})
+    assert out[hole].tolist() == [1] * int(hole.sum()) and _is_box(out, s, 1)
+    # without the model's mask there, the hole stays out
+    assert not _refiner()(np.where(hole, 0, s.label), xyz, {1: 0.9, 2: 0.8})[0][hole].any()
+
+
+def test_no_table_leaves_the_label_map_as_it_is():
+    s = make_scene(boxes=APART)
+    empty = np.zeros_like(s.xyz)
+    out, scores = _refiner()(s.label, empty, {1: 0.5, 2: 0.4})
+    assert np.array_equal(out, s.label) and scores == {1: 0.5, 2: 0.4}
+
+
+def test_bad_arguments_are_named():
+    with pytest.raises(ValueError, match="min_support"):
+        TableRefiner(min_support=1.5)
+    s = make_scene(boxes=APART)
+    with pytest.raises(ValueError, match="differ in size"):
+        _refiner()(s.label[:10], s.xyz, {})
+
+
+def test_a_mask_split_along_a_smooth_surface_is_joined_again():
+    s = make_scene(boxes=APART)
+    pred = s.label.copy()
+    ys, xs = np.nonzero(s.label == 1)
+    cut = (s.label == 1) & (np.arange(pred.shape[1])[None, :] > xs.mean())
+    pred[cut] = 3  # the model cut box 1 in two along a printed pattern: no depth edge between
+    out, scores = _refiner()(pred, s.xyz, {1: 0.9, 2: 0.8, 3: 0.7})
+    assert sorted(np.unique(out)) == [0, 1, 2]
+    assert _is_box(out, s, 1) and _is_box(out, s, 2)
+    split = TableRefiner(min_edge_share=0.0)(pred, s.xyz, {1: 0.9, 2: 0.8, 3: 0.7})[0]
+    assert len(np.unique(split)) == 4  # without the depth-edge test the cut stays
+
+
+def test_a_mask_over_two_objects_and_the_table_between_gives_each_only_its_own_hull():
+    s = make_scene(boxes=APART)
+    ys, xs = np.nonzero(s.label > 0)
+    pred = np.zeros_like(s.label)
+    pred[ys.min(): ys.max() + 1, xs.min(): xs.max() + 1] = 1  # one blurred mask over both and the table
+    out, scores = _refiner()(pred, s.xyz, {1: 0.7})
+    assert sorted(np.unique(out)) == [0, 1, 2] and scores == {1: 0.7, 2: 0.7}
+    # the table between the boxes lies inside the hull of both boxes together, not of either:
+    # no table pixel more than 2 pixels from a box is given to an object
+    far = ndimage.distance_transform_edt(s.label == 0) > 2
+    assert not ((out > 0) & (s.surface == 1) & far).any()
+    assert min(_iou(out == k, s.label == k) for k in (1, 2)) > 0.85
+
+
+def test_min_support_decides_whether_a_partly_supported_mask_is_kept():
+    """A mask over a box and as much table again: about half its valid pixels are support.
+    min_support below that keeps it, above drops it (add_missed off: nothing comes back)."""
+    s = make_scene(boxes=APART)
+    box = s.label == 1
+    mask = box.copy()
+    while (mask & (s.surface == 1)).sum() < box.sum():
+        mask = ndimage.binary_dilation(mask)
+    label = mask.astype(np.int64)
+    kept, scores = TableRefiner(min_support=0.25, add_missed=False)(label, s.xyz, {1: 0.9})
+    assert _is_box(kept, s, 1) and scores == {1: 0.9}
+    dropped, scores = TableRefiner(min_support=0.75, add_missed=False)(label, s.xyz, {1: 0.9})
+    assert dropped.max() == 0 and scores == {}

@@ -1,0 +1,91 @@
+import pytest
+import torch
+
+from msm_plugin.modeling.zoom_in import ZoomInRefiner
+from msm_plugin.registry import build_meta_arch
+from helpers.zoomin_stages import GreyLevelStage, GroundTruthStage, paint
+
+
+def scene():
+    label = torch.zeros(40, 48, dtype=torch.long)
+    label[5:14, 5:14] = 1
+    label[20:29, 30:39] = 2
+    label[22:31, 8:17] = 3
+    xyz = torch.zeros(3, 40, 48)
+    xyz[2] = 1.0
+    return {"image": paint(label), "xyz": xyz, "label": label, "height": 40, "width": 48}
+
+
+def test_refiner_round_trip_and_batched_crops():
+    second = GreyLevelStage()
+    model = ZoomInRefiner(first_stage=GroundTruthStage(), second_stage=second, crop_size=13)
+    model.eval()
+    sample = scene()
+    outputs = model([sample, sample])
+    assert second.calls == [6]  # every crop of the batch in one second-stage call
+    for out in outputs:
+        assert torch.equal(out["label_map"], sample["label"])  # first-stage output kept
+        refined = out["refined_label_map"]
+        assert refined.dtype == torch.int64 and refined.shape == (40, 48)
+        assert torch.equal(refined, sample["label"])
+        masks = out["refined_instances"]["masks"]
+        assert masks.shape == (3, 40, 48) and masks.dtype == torch.bool
+        assert out["refined_instances"]["scores"].shape == (3,)
+
+
+def test_refiner_chunks_and_rgb_only():
+    second = GreyLevelStage()
+    model = ZoomInRefiner(
+        first_stage=GroundTruthStage(), second_stage=second, crop_size=13, max_crops_per_batch=2
+    ).eval()
+    sample = scene()
+    del sample["xyz"]
+    (out,) = model([sample])
+    assert second.calls == [2, 1]
+    assert torch.equal(out["refined_label_map"], sample["label"])
+
+
+def test_refiner_depth_filter_drops_object_without_depth():
+    sample = scene()
+    sample["xyz"][2, 22:31, 8:17] = 0.0  # object 3 has no depth
+    model = ZoomInRefiner(
+        first_stage=GroundTruthStage(), second_stage=GreyLevelStage(), crop_size=13,
+        depth_filter_threshold=0.5,
+    ).eval()
+    (out,) = model([sample])
+    refined = out["refined_label_map"]
+    assert torch.unique(refined).tolist() == [0, 1, 2]
+    assert (refined[22:31, 8:17] == 0).all()
+    assert torch.equal(refined[:20], sample["label"][:20])
+
+
+def test_refiner_rejects_crop_instances_outside_the_mask():
+    # The second stage sees the whole scene; a neighbour partly inside a crop must not be
+    # pasted from that crop (overlap < 50%), so it is not duplicated or enlarged.
+    label = torch.zeros(30, 30, dtype=torch.long)
+    label[4:13, 4:13] = 1
+    label[4:13, 14:23] = 2  # next to object 1, inside its padded box
+    sample = {"image": paint(label), "label": label, "xyz": torch.ones(3, 30, 30)}
+    model = ZoomInRefiner(
+        first_stage=GroundTruthStage(), second_stage=GreyLevelStage(), crop_size=13
+    ).eval()
+    (out,) = model([sample])
+    assert torch.equal(out["refined_label_map"], label)
+
+
+def test_refiner_no_objects_and_training_mode():
+    sample = scene()
+    sample["label"] = torch.zeros_like(sample["label"])
+    model = ZoomInRefiner(first_stage=GroundTruthStage(), second_stage=GreyLevelStage()).eval()
+    (out,) = model([sample])
+    assert (out["refined_label_map"] == 0).all()
+    assert out["refined_instances"]["masks"].shape == (0, 40, 48)
+    with pytest.raises(RuntimeError, match="inference-only"):
+        model.train()([sample])
+
+
+def test_refiner_is_registered():
+    model = build_meta_arch(
+        "ZoomInRefiner", first_stage=GroundTruthStage(), second_stage=GreyLevelStage()
+    )
+    assert isinstance(model, ZoomInRefiner) and model.crop_size == 224

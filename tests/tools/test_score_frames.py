@@ -1,0 +1,252 @@
+"""tools/score_frames.py: segment and score a folder of labelled frames with the baseline and a
+model, side by side; its outputs, its hand-checkable numbers and its errors."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from helpers.box_scene import CAMERA, make_scene
+from helpers.shared_data import FRAMES, ROOT, load_file_module
+
+SCORE = ROOT / "tools" / "score_frames.py"
+
+
+@pytest.fixture(scope="module")
+def sf():
+    return load_file_module(SCORE, "score_frames_tool")
+
+
+def _write_frame(folder: Path, stem: str, xyz: np.ndarray, label=None):
+    depth_mm = np.round(xyz[..., 2] * 1000).astype(np.uint16)
+    gray = (255 * np.clip(1.5 - xyz[..., 2], 0, 1)).astype(np.uint8)
+    cv2.imwrite(str(folder / f"{stem}-color.png"), cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR))
+    cv2.imwrite(str(folder / f"{stem}-depth.png"), depth_mm)
+    if label is not None:
+        cv2.imwrite(str(folder / f"{stem}-label.png"), label.astype(np.uint16))
+
+
+def _squares(h=60, w=80):
+    """Two equal 10 x 10 squares, apart and off the border: ids 1 and 2."""
+    lab = np.zeros((h, w), np.int64)
+    lab[20:30, 15:25] = 1
+    lab[20:30, 50:60] = 2
+    return lab
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    """000001: the box scene with its labels; 000002: the same, unlabelled; 000003: a flat
+    wall 0.8 m ahead labelled with two equal squares (nothing stands out of it)."""
+    d = tmp_path_factory.mktemp("frames")
+    scene = make_scene(floor_drop=0.7, noise=0.001)
+    _write_frame(d, "000001", scene.xyz, scene.label)
+    _write_frame(d, "000002", scene.xyz)
+    h, w = scene.label.shape
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    z = np.full((h, w), 0.8)
+    wall = np.stack([(u - CAMERA["cx"]) * z / CAMERA["fx"], (v - CAMERA["cy"]) * z / CAMERA["fy"], z], -1)
+    _write_frame(d, "000003", wall.astype(np.float32), _squares(h, w))
+    (d / "camera_params.json").write_text(json.dumps(
+        {"fx": CAMERA["fx"], "fy": CAMERA["fy"], "x_offset": CAMERA["cx"], "y_offset": CAMERA["cy"]}))
+    return d
+
+
+def test_scores_of_hand_made_predictions(sf, folder, tmp_path, monkeypatch):
+    """A stand-in model: the ground truth on 000001, one of the two equal squares on 000003."""
+    gt1 = cv2.imread(str(folder / "000001-label.png"), cv2.IMREAD_UNCHANGED).astype(np.int64)
+    one = _squares(*gt1.shape)
+    one[one == 2] = 0
+    predictions = {"000001": gt1 * 7, "000002": gt1, "000003": one}  # ids need not be the ground truth's
+    from msm_plugin.inference import Prediction
+
+    class StandIn:  # a Predictor without refinement
+        input_size = table_refiner = None
+
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def __call__(self, frame):
+            lab = predictions[frame.name]
+            return Prediction(label_map=lab, scores={i: 0.9 for i in range(1, 20)},
+                              confidence=np.zeros(lab.shape, np.float32), masks=lab[None] > 0, model_label_map=lab)
+
+    monkeypatch.setattr(sf, "Predictor", StandIn)
+    out = tmp_path / "out"
+    assert sf.main(["--input-dir", str(folder), "--output", str(out), "--table-filter", "--no-table-refine"]) == 0
+    report = json.loads((out / "scores.json").read_text())
+    assert report["methods"] == ["baseline", "model", "model+table"]
+    assert report["unlabelled"] == ["000002"]
+    frames = {f["name"]: f for f in report["frames"]}
+    assert frames["000002"]["scores"] == {} and not frames["000002"]["labelled"]
+    exact = frames["000001"]["scores"]["model"]
+    assert all(exact[k] == 1.0 for k in ("overlap_f", "boundary_f", "percent_75", "miou"))
+    # the boxes stand on the table: the filter keeps them
+    assert frames["000001"]["scores"]["model+table"]["overlap_f"] == 1.0
+    assert frames["000001"]["scores"]["baseline"]["overlap_f"] > 0.9
+    # one of two equal objects found exactly: P 1, R 1/2, F 2/3 (overlap and boundary), %75 1/2;
+    # mIoU is over the matched pair only: 1
+    half = frames["000003"]["scores"]["model"]
+    expected = {"overlap_p": 1, "overlap_r": 0.5, "overlap_f": 2 / 3, "boundary_p": 1, "boundary_r": 0.5,
+                "boundary_f": 2 / 3, "percent_75": 0.5, "miou": 1}
+    for key, value in expected.items():
+        assert half[key] == pytest.approx(value, rel=1e-9), key
+    # on a flat wall nothing stands above the plane: the filter drops the square, the baseline finds nothing
+    assert frames["000003"]["scores"]["model+table"]["n_pred"] == 0
+    assert frames["000003"]["scores"]["baseline"]["overlap_f"] == 0.0
+    mean = report["mean"]["model"]
+    assert mean["n_frames"] == 2 and mean["overlap_f"] == pytest.approx((1 + 2 / 3) / 2, rel=1e-9)
+    rows = (out / "scores.csv").read_text().splitlines()
+    assert rows[0].startswith("frame,method,overlap_p") and len(rows) == 1 + 2 * 3 + 3
+    for stem in ("000001", "000002", "000003"):
+        overlay = cv2.imread(str(out / "overlays" / f"{stem}.png"))
+        panels = 5 if stem != "000002" else 4  # image | ground truth | three methods
+        assert overlay.shape[0] == gt1.shape[0] and overlay.shape[1] == panels * gt1.shape[1] + 2 * (panels - 1)
+        saved = cv2.imread(str(out / "labels" / f"{stem}-model.png"), cv2.IMREAD_UNCHANGED)
+        assert np.array_equal(saved, predictions[stem])
+    assert not list(out.rglob("*.tmp-*"))
+
+
+def test_errors_are_clear_and_exit_2(sf, folder, tmp_path, capsys):
+    assert sf.main(["--input-dir", str(tmp_path / "none"), "--output", str(tmp_path / "o")]) == 2
+    assert "input folder not found" in capsys.readouterr().err
+    assert sf.main(["--input-dir", str(folder), "--output", str(tmp_path / "o"), "--methods", "baseline,ucn"]) == 2
+    assert "unknown ['ucn']" in capsys.readouterr().err
+    assert sf.main(["--input-dir", str(folder), "--output", str(tmp_path / "o"), "--methods", "baseline",
+                    "--table-filter"]) == 2
+    assert "add 'model'" in capsys.readouterr().err
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    scene = make_scene()
+    _write_frame(bad, "000001", scene.xyz, scene.label[:50])
+    assert sf.main(["--input-dir", str(bad), "--output", str(tmp_path / "o"), "--methods", "baseline"]) == 2
+    assert "camera file not found" in capsys.readouterr().err
+    (bad / "camera_params.json").write_text(json.dumps({"fx": 1.0, "fy": 1.0, "x_offset": 0.0}))
+    assert sf.main(["--input-dir", str(bad), "--output", str(tmp_path / "o"), "--methods", "baseline"]) == 2
+    assert "lack 'y_offset' or 'cy'" in capsys.readouterr().err
+    (bad / "camera_params.json").write_text(json.dumps(CAMERA))
+    assert sf.main(["--input-dir", str(bad), "--output", str(tmp_path / "o"), "--methods", "baseline"]) == 2
+    err = capsys.readouterr().err
+    assert "000001-label.png" in err and "160x50" in err
+
+
+def _cli(*args):
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+               OMP_NUM_THREADS="1")
+    return subprocess.run([sys.executable, str(SCORE), *args], capture_output=True, text=True, env=env, timeout=300)
+
+
+def test_cli_baseline_only(folder, tmp_path):
+    out = tmp_path / "out"
+    proc = _cli("--input-dir", str(folder), "--output", str(out), "--methods", "baseline", "--overlay-width", "40")
+    assert proc.returncode == 0, proc.stderr
+    assert "not scored (no label): 000002" in proc.stdout and "mean (2)" in proc.stdout
+    assert {p.name for p in out.iterdir()} == {"scores.json", "scores.csv", "overlays", "labels"}
+    assert sorted(p.name for p in (out / "overlays").iterdir()) == ["000001.png", "000002.png", "000003.png"]
+    assert cv2.imread(str(out / "overlays" / "000002.png")).shape[1] == 2 * 40 + 2
+
+
+def test_cli_with_the_default_model_at_a_tiny_size(folder, tmp_path):
+    from msm_plugin.model_zoo import DEFAULT_WEIGHTS
+
+    if not os.path.isfile(DEFAULT_WEIGHTS):
+        pytest.skip("no shipped model in msm_plugin/model_zoo")
+    out = tmp_path / "out"
+    proc = _cli("--input-dir", str(folder), "--output", str(out), "--table-filter", "--input-size", "32", "32")
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads((out / "scores.json").read_text())
+    assert report["settings"]["model"]["input_size"] == [32, 32]
+    for frame in report["frames"]:
+        if frame["labelled"]:
+            assert set(frame["scores"]) == {"baseline", "model", "model+refine", "model+table"}
+            # filtering only removes masks
+            assert frame["scores"]["model+table"]["n_pred"] <= frame["scores"]["model"]["n_pred"]
+
+
+def test_baseline_on_the_labelled_real_frame(sf):
+    if not (FRAMES / "000000-label.png").is_file():
+        pytest.skip(f"{FRAMES} is absent")
+    from msm_plugin.baselines import PlaneComponents
+    from msm_plugin.data.io import read_label
+    from msm_plugin.evaluation import uois_metrics
+
+    frame = sf.load_frame(color=str(FRAMES / "000000-color.png"), depth=str(FRAMES / "000000-depth.png"),
+                          camera=sf.read_camera(str(FRAMES / "camera_params.json")))
+    scores = uois_metrics(PlaneComponents()(frame.xyz), read_label(str(FRAMES / "000000-label.png")))
+    assert scores["n_pred"] >= 5 and scores["overlap_f"] > 0.5 and scores["boundary_f"] > 0.3
+
+
+def test_a_tabletop_layout_is_scored_with_each_scenes_camera(sf, tmp_path):
+    from msm_plugin.baselines import PlaneComponents
+    from msm_plugin.data.datasets.tabletop import load_tabletop
+    from msm_plugin.data.frame import read_rgbd_frame
+    from msm_plugin.data.io import read_label
+    from msm_plugin.scenegen import generate_dataset
+    from msm_plugin.evaluation import uois_metrics
+
+    root = tmp_path / "tod"
+    generate_dataset(str(root), fmt="tod", num_scenes=2, seed=3, height=60, width=80)
+    records = load_tabletop(str(root), split="train")
+    out = tmp_path / "out"
+    assert sf.main(["--tabletop", str(root), "--output", str(out), "--methods", "baseline"]) == 0
+    report = json.loads((out / "scores.json").read_text())
+    assert len(report["frames"]) == len(records) and all(f["labelled"] for f in report["frames"])
+    # the numbers of the baseline on each view, with the table label as background
+    r = records[-1]
+    _, xyz = read_rgbd_frame(color=r["file_name"], depth=r["depth_file_name"], camera=r["camera"])
+    gt = read_label(r["label_file_name"])
+    gt[np.isin(gt, [0, *r["background_labels"]])] = 0
+    expected = uois_metrics(PlaneComponents()(xyz), gt)
+    got = report["frames"][-1]["scores"]["baseline"]
+    assert got["n_gt"] == expected["n_gt"] > 0
+    assert abs(got["overlap_f"] - expected["overlap_f"]) < 1e-9
+    proc = _cli("--tabletop", str(root), "--input-dir", str(root), "--output", str(out))
+    assert proc.returncode == 2 and "not allowed with argument" in proc.stderr
+
+
+def test_the_mean_over_frames_is_the_mean_not_the_median(sf, tmp_path, monkeypatch):
+    """Three labelled frames scored overlap F 1, 2/3 and 0: the mean is 5/9, the median 2/3."""
+    from msm_plugin.inference import Prediction
+
+    d = tmp_path / "frames"
+    d.mkdir()
+    gt = _squares()
+    xyz = np.zeros(gt.shape + (3,), np.float32)
+    xyz[..., 2] = 0.8
+    for stem in ("000001", "000002", "000003"):
+        _write_frame(d, stem, xyz, gt)
+    one = gt.copy()
+    one[one == 2] = 0
+    predictions = {"000001": gt, "000002": one, "000003": np.zeros_like(gt)}
+
+    class StandIn:
+        input_size = table_refiner = None
+
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def __call__(self, frame):
+            lab = predictions[frame.name]
+            return Prediction(label_map=lab, scores={1: 0.9, 2: 0.9}, confidence=np.zeros(lab.shape, np.float32),
+                              masks=lab[None] > 0, model_label_map=lab)
+
+    monkeypatch.setattr(sf, "Predictor", StandIn)
+    out = tmp_path / "out"
+    assert sf.main(["--input-dir", str(d), "--output", str(out), "--methods", "model", "--camera",
+                    str(_camera_file(tmp_path))]) == 0
+    report = json.loads((out / "scores.json").read_text())
+    per_frame = [f["scores"]["model"]["overlap_f"] for f in report["frames"]]
+    assert per_frame == pytest.approx([1.0, 2 / 3, 0.0])
+    mean = report["mean"]["model"]
+    assert mean["n_frames"] == 3 and mean["overlap_f"] == pytest.approx(5 / 9, rel=1e-9)
+    assert mean["overlap_f"] != pytest.approx(float(np.median(per_frame)))
+
+
+def _camera_file(folder: Path) -> Path:
+    path = folder / "camera_params.json"
+    path.write_text(json.dumps({"fx": CAMERA["fx"], "fy": CAMERA["fy"], "x_offset": 40.0, "y_offset": 30.0}))
+    return path
