@@ -41,10 +41,10 @@ from msm_plugin.data.frame import Frame, find_frames, load_frame
 from msm_plugin.data.io import read_label
 from msm_plugin.evaluation import METRIC_KEYS, summarise_uois, uois_metrics
 from msm_plugin.geometry import filter_label_map_off_table
-from msm_plugin.inference import Predictor
+from msm_plugin.inference import Predictor, check_input_size, check_score_threshold
 from msm_plugin.structures import contiguous_labels
-from msm_plugin.utils.errors import UserInputError, report_user_errors
-from msm_plugin.utils.file_io import atomic_write
+from msm_plugin.utils.errors import UserInputError, report_user_errors, sigterm_as_interrupt
+from msm_plugin.utils.file_io import atomic_write, check_writable_dir
 from msm_plugin.utils.visualize import overlay, side_by_side
 
 METHODS = ("baseline", "model")
@@ -192,8 +192,31 @@ def _labelled_frames(args: argparse.Namespace, jobs: List[dict], camera: Optiona
         yield frame, gt
 
 
+OVERLAY_WIDTH_RANGE = (16, 8192)  # pixels of one panel of an overlay
+
+
+def _check_options(args: argparse.Namespace) -> None:
+    """The numbers and the output folder of the command line, before any frame is read or
+    scored: a bad one fails at once, not after all the scoring."""
+    lo, hi = OVERLAY_WIDTH_RANGE
+    if args.overlay_width is not None and not lo <= args.overlay_width <= hi:
+        raise UserInputError(f"--overlay-width {args.overlay_width}: give the width of one overlay panel in pixels, "
+                             f"between {lo} and {hi} (default: the frame's)")
+    args.input_size = check_input_size(args.input_size, "--input-size")
+    args.score_threshold = check_score_threshold(args.score_threshold, "--score-threshold")
+    check_writable_dir(args.output)
+    for sub in ("labels", "overlays"):
+        check_writable_dir(os.path.join(args.output, sub))
+    for name in ("scores.json", "scores.csv"):
+        path = os.path.join(args.output, name)
+        if os.path.isdir(path) and not os.path.islink(path):
+            raise UserInputError(f"{path} is a folder, where the scores are written: remove it or choose another "
+                                 "--output")
+
+
 def run(args: argparse.Namespace) -> dict:
     """Segment and score every frame; write the outputs; returns the scores.json content."""
+    _check_options(args)
     methods = _parse_methods(args.methods, args.table_filter)
     if args.tabletop:
         jobs, camera = load_tabletop(args.tabletop, split=args.split), None
@@ -303,7 +326,7 @@ def argument_parser() -> argparse.ArgumentParser:
     b.add_argument("--neighbour-gap", type=float, default=0.015, help="metres between neighbouring points")
     b.add_argument("--min-area", type=int, default=300, help="smallest object, pixels at 640 x 480")
     b.add_argument("--seed", type=int, default=0, help="RANSAC seed")
-    p.add_argument("--overlay-width", type=int, help="width of each overlay panel (default: the frame's)")
+    p.add_argument("--overlay-width", type=int, help="width of each overlay panel, 16-8192 pixels (default: the frame's)")
     p.add_argument("--debug", action="store_true", help="show the traceback of an error")
     return p
 
@@ -311,7 +334,7 @@ def argument_parser() -> argparse.ArgumentParser:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = argument_parser().parse_args(argv)
     try:
-        with report_user_errors("score_frames", debug=args.debug):
+        with report_user_errors("score_frames", debug=args.debug), sigterm_as_interrupt():
             report = run(args)
     except SystemExit as e:
         return int(e.code or 0)

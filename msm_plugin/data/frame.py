@@ -11,8 +11,18 @@ from typing import List, Mapping, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from ..structures import Camera
+from ..utils.errors import UserInputError
 from .io import DataFileError, check_depth_units, read_depth_m, read_image_bgr
 from .pcd import read_pcd_xyz
+
+
+# A frame whose depth is valid at fewer than this fraction of its pixels is refused like one
+# without any (a real RGB-D frame has 80-98 %; a handful of valid points is a broken or
+# misregistered depth image, and an RGB-D model would see next to nothing)
+MIN_VALID_DEPTH_FRACTION = 0.01
+# An organised cloud is an image: both sides at least this many points (WIDTH 1 x HEIGHT N
+# is a list of points written as a column)
+MIN_CLOUD_SIDE = 8
 
 
 def _read_color(path: str) -> np.ndarray:
@@ -28,13 +38,19 @@ def read_rgbd_frame(*, color: Optional[str] = None, depth: Optional[str] = None,
 
     Depth images: uint16 millimetres or floating-point metres (io.read_depth_m), turned into
     XYZ with ``camera`` (a Camera, or its dict {"fx", "fy", "cx", "cy"[, "width", "height"]}). A .pcd is read as
-    metres. A frame without any valid depth raises DataFileError unless ``allow_missing_depth``
-    (an RGB-D model then segments from colour alone).
+    metres; it must be organised (both sides at least ``MIN_CLOUD_SIDE``). A frame with valid
+    depth at fewer than ``MIN_VALID_DEPTH_FRACTION`` (1 %) of its pixels, or at none, raises
+    DataFileError unless ``allow_missing_depth`` (an RGB-D model then segments from colour,
+    and what depth there is).
     """
     if pcd is not None:
         if not os.path.isfile(pcd):
             raise FileNotFoundError(f"point cloud not found: {pcd!r}")
         xyz, rgb = read_pcd_xyz(pcd)
+        if min(xyz.shape[:2]) < MIN_CLOUD_SIDE:
+            raise DataFileError(f"{pcd}: not an organised point cloud of an image (WIDTH {xyz.shape[1]} x HEIGHT "
+                                f"{xyz.shape[0]}); segmentation needs one point per pixel of a depth image, both "
+                                f"sides at least {MIN_CLOUD_SIDE} (as a depth camera's driver saves it)")
         if color is not None:
             bgr = _read_color(color)
         elif rgb is not None:
@@ -64,11 +80,28 @@ def read_rgbd_frame(*, color: Optional[str] = None, depth: Optional[str] = None,
         cam.check_image(depth_m.shape[0], depth_m.shape[1], depth)
         xyz = cam.backproject(depth_m)
         source = depth
-    if not allow_missing_depth and not (xyz[..., 2] > 0).any():
-        raise DataFileError(f"{source!r} has no valid depth (every pixel 0 or NaN): an RGB-D model has nothing to go "
-                            "on; fix the depth, or allow it (msm-segment --allow-missing-depth) to segment from "
-                            "colour alone")
+    if not allow_missing_depth:
+        n_valid = int((xyz[..., 2] > 0).sum())
+        if n_valid == 0:
+            raise DataFileError(f"{source!r} has no valid depth (every pixel 0 or NaN): an RGB-D model has nothing to "
+                                "go on; fix the depth, or allow it (msm-segment --allow-missing-depth) to segment "
+                                "from colour alone")
+        if n_valid < MIN_VALID_DEPTH_FRACTION * n_pixels(xyz):
+            raise DataFileError(f"{source!r} has valid depth at only {n_valid} of {n_pixels(xyz)} pixels "
+                                f"({100 * n_valid / n_pixels(xyz):.2g} %, under {100 * MIN_VALID_DEPTH_FRACTION:g} %): "
+                                "an RGB-D model would see next to nothing; fix the depth, or allow it "
+                                "(msm-segment --allow-missing-depth) to segment mostly from colour")
     return bgr, xyz
+
+
+def n_pixels(image: np.ndarray) -> int:
+    """H * W of an (H, W, ...) array."""
+    return int(image.shape[0] * image.shape[1])
+
+
+def valid_depth_fraction(xyz: np.ndarray) -> float:
+    """The fraction of the pixels of (H, W, 3) ``xyz`` with depth (z > 0)."""
+    return float((xyz[..., 2] > 0).sum()) / max(n_pixels(xyz), 1)
 
 
 # ------------------------------------------------------------------ frames of a folder
@@ -91,13 +124,20 @@ def load_frame(*, color: Optional[str] = None, depth: Optional[str] = None, pcd:
     or from an organised .pcd (with its rgb field, or ``color``); see data.read_rgbd_frame."""
     bgr, xyz = read_rgbd_frame(color=color, depth=depth, pcd=pcd, camera=camera,
                                allow_missing_depth=allow_missing_depth)
+    return Frame(frame_name(color=color, pcd=pcd), bgr, xyz)
+
+
+def frame_name(*, color: Optional[str] = None, pcd: Optional[str] = None, **_: object) -> str:
+    """The stem a frame's outputs are named by: the .pcd's name, else the colour image's
+    without a -color / _color / -rgb / _rgb suffix (``000001-color.png`` -> ``000001``).
+    Takes a load_frame keyword dict (``frame_name(**job)``)."""
     if pcd is not None:
-        return Frame(os.path.splitext(os.path.basename(pcd))[0], bgr, xyz)
+        return os.path.splitext(os.path.basename(pcd))[0]
     stem = os.path.splitext(os.path.basename(color))[0]
     for suffix in ("-color", "_color", "-rgb", "_rgb"):
         if stem.endswith(suffix):
             stem = stem[: -len(suffix)]
-    return Frame(stem, bgr, xyz)
+    return stem
 
 
 def _by_stem(paths: Sequence[str], suffix: str, exts: Sequence[str]) -> Tuple[dict, List[str]]:
@@ -139,7 +179,9 @@ def find_frames(input_dir: str) -> List[dict]:
     """The frames of a folder as load_frame keyword dicts: NNNNNN-color.png + NNNNNN-depth.png
     (depth also .tif/.tiff/.exr) pairs, else rgb/ + depth/ subfolders with matching names, else
     *.pcd files. Colour or depth files without a partner are skipped with a UserWarning that
-    lists them; a folder with no frame raises FileNotFoundError."""
+    lists them; a folder with no frame raises FileNotFoundError; two frames whose outputs
+    would have one name (``frame_name``: ``rgb/a.png`` and ``rgb/a_rgb.png``) raise
+    UserInputError naming both."""
     if not os.path.isdir(input_dir):
         raise FileNotFoundError(f"input folder not found: {input_dir!r}")
     top = _listing(input_dir)
@@ -166,4 +208,13 @@ def find_frames(input_dir: str) -> List[dict]:
     if len(used) > 1:
         warnings.warn(f"{input_dir}: reading its {used[0][0]}; ignoring its "
                       + ", ".join(f"{len(frames)} {name}" for name, frames in used[1:]), UserWarning, stacklevel=2)
-    return used[0][1]
+    frames = used[0][1]
+    seen = {}
+    for job in frames:  # two inputs must not write the same outputs
+        name = frame_name(**job)
+        source = job.get("pcd") or job["color"]
+        if name in seen:
+            raise UserInputError(f"{input_dir}: {_names([seen[name], source], input_dir)} would both be written as "
+                                 f"{name}-*: rename one of them")
+        seen[name] = source
+    return frames

@@ -22,12 +22,59 @@ from torch import nn
 from msm_plugin.utils.arrays import as_numpy
 from msm_plugin.utils.errors import UserInputError
 
-__all__ = ["Prediction", "Predictor", "build_model"]
+__all__ = ["INPUT_SIZE_RANGE", "Prediction", "Predictor", "build_model", "check_finite_weights", "check_input_size",
+           "check_score_threshold"]
 
 logger = logging.getLogger(__name__)
 
 # where configs exported before the TableRefiner moved name it (old `demo.table_refine` entries)
 _LEGACY_TARGETS = {"msm_plugin.geometry.table_refine.TableRefiner": "msm_plugin.modeling.test_time.TableRefiner"}
+
+
+# the sides (pixels) an input size given by the user may have: at 32 the coarsest feature map
+# (1/32) has one cell; beyond 4096 a frame no longer fits a GPU's memory
+INPUT_SIZE_RANGE = (32, 4096)
+
+
+def check_input_size(size: Optional[Sequence[int]], where: str = "input_size") -> Optional[Tuple[int, int]]:
+    """(h, w) of ``size`` (None stays None); UserInputError naming ``where`` unless it is two
+    integers within ``INPUT_SIZE_RANGE``."""
+    if size is None:
+        return None
+    lo, hi = INPUT_SIZE_RANGE
+    try:
+        h, w = (int(s) for s in size)
+        ok = all(float(s) == int(s) for s in size)
+    except (TypeError, ValueError):
+        ok = False
+    if not ok or not (lo <= h <= hi and lo <= w <= hi):
+        shown = " ".join(map(str, size)) if isinstance(size, (list, tuple)) else repr(size)
+        raise UserInputError(f"{where} {shown}: give the model's input height and width in pixels, each "
+                             f"between {lo} and {hi} (e.g. 240 320)")
+    return h, w
+
+
+def check_score_threshold(value: Optional[float], where: str = "score_threshold") -> Optional[float]:
+    """``value`` as a float (None stays None); UserInputError naming ``where`` unless finite."""
+    if value is None:
+        return None
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        v = float("nan")
+    if not np.isfinite(v):
+        raise UserInputError(f"{where} {value}: must be a finite number (scores lie in [0, 1])")
+    return v
+
+
+def check_finite_weights(model: nn.Module, weights: str) -> None:
+    """UserInputError naming ``weights`` when a loaded tensor of ``model`` holds NaN or inf (a
+    run that diverged segments nothing)."""
+    bad = [name for name, t in model.state_dict().items()
+           if torch.is_tensor(t) and t.is_floating_point() and not bool(torch.isfinite(t).all())]
+    if bad:
+        raise UserInputError(f"{weights}: {len(bad)} tensor(s) hold NaN or inf (e.g. {bad[0]}): the run that wrote "
+                             "it diverged; use an earlier checkpoint of that run")
 
 
 @dataclass
@@ -38,7 +85,7 @@ class Prediction:
         label_map: (H, W) int64, 0 background, ids 1..N: the final masks (refined when a
             refinement stage ran).
         scores: {id: score} for every id of ``label_map`` (1.0 after zoom-in, 0.0 for an object
-            the table refiner added from depth alone).
+            the table refiner added from depth alone, which a ``score_threshold`` leaves out).
         confidence: (H, W) float32 in [0, 1], the first stage's per-pixel confidence.
         masks: (N, H, W) bool, row k is id k + 1 of ``label_map``.
         model_label_map: (H, W) int64, the first stage's own label map, before any refinement.
@@ -104,6 +151,7 @@ def build_model(config_file: str, weights: str, *, score_threshold: Optional[flo
         (cfg.model.model if _is_wrapper(cfg.model) else cfg.model).compile_backbone = True
     model = instantiate(cfg.model)
     Checkpointer(trained_model(model)).load(weights)
+    check_finite_weights(trained_model(model), weights)
     if not isinstance(model, TestTimeWrapper):
         demo = cfg.get("demo", None) or {}
         if demo:
@@ -127,8 +175,10 @@ class Predictor:
         config_file, weights: the model (a config of msm_plugin/configs or an exported YAML)
             and its checkpoint; both None: the shipped model (msm_plugin.model_zoo).
         device: "cpu" or "cuda".
-        score_threshold: keep instances scoring above it (default: the config's).
-        input_size: (h, w) the model runs at (default: the config's; None there: the frame's).
+        score_threshold: keep instances scoring above it (default: the config's); also the
+            table refiner's (its objects added from depth alone, score 0.0, are then left out).
+        input_size: (h, w) the model runs at, each side within ``INPUT_SIZE_RANGE`` (default:
+            the config's; None there: the frame's).
         table_refine: None: as the config says; False: off; True: on (an error when the
             config has no table refiner).
         zoom_in_config_file, zoom_in_weights: the zoom-in network, run as a ZoomInRefiner's
@@ -156,6 +206,8 @@ class Predictor:
         if (zoom_in_config_file is None) != (zoom_in_weights is None):
             raise UserInputError("zoom-in refinement needs both the zoom-in config file and its weights")
         _check_device(device)
+        input_size = check_input_size(input_size)
+        score_threshold = check_score_threshold(score_threshold)
         wrapper = build_model(config_file, weights, score_threshold=score_threshold,
                               compile_backbone=compile_backbone)
         if zoom_in_config_file is not None:
@@ -165,9 +217,12 @@ class Predictor:
         if table_refine is True and wrapper.table_refiner is None:
             raise UserInputError(f"{config_file} has no table refiner (its model is not a TestTimeWrapper with "
                                  "a table_refiner, nor has it a demo.table_refine entry)")
+        refiner = None if table_refine is False else wrapper.table_refiner
+        if refiner is not None and score_threshold is not None:
+            refiner.score_threshold = score_threshold  # the objects it adds are held to it too
         self._init(TestTimeWrapper(model=wrapper.model,
                                    input_size=wrapper.input_size if input_size is None else input_size,
-                                   table_refiner=None if table_refine is False else wrapper.table_refiner), device)
+                                   table_refiner=refiner), device)
 
     @classmethod
     def from_model(cls, model, *, input_size: Optional[Sequence[int]] = None, device: str = "cpu",

@@ -17,7 +17,12 @@ import numpy as np
 
 from msm_plugin.utils.errors import UserInputError
 
-__all__ = ["Camera", "CameraError"]
+__all__ = ["Camera", "CameraError", "FOV_RANGE_DEG"]
+
+# The plausible field of view of a pinhole camera, per axis: 2 atan(W / 2 fx) across the
+# image's width and 2 atan(H / 2 fy) across its height. Depth cameras see 40-100 degrees;
+# intrinsics in millimetres (fx 1.93) or normalised by the image size (fx 0.9) give ~180.
+FOV_RANGE_DEG = (5.0, 150.0)
 
 # The keys a camera JSON or dict may use: the authors' camera_params.json has x_offset / y_offset
 _KEYS = {"fx": ("fx",), "fy": ("fy",), "cx": ("x_offset", "cx"), "cy": ("y_offset", "cy")}
@@ -124,12 +129,26 @@ class Camera:
     # ------------------------------------------------------------ checks
     def check_image(self, height: int, width: int, where: str) -> None:
         """Raise CameraError naming ``where`` unless this camera suits a ``height`` x ``width``
-        image: its own size (if known) equal, the principal point within one image size of the
-        image (a principal point outside the image itself only warns: fine for a crop)."""
+        image: its own size (if known) equal; the field of view across each axis
+        (2 atan(W / 2 fx), 2 atan(H / 2 fy)) within ``FOV_RANGE_DEG`` (5-150 degrees: focal
+        lengths in pixels, not millimetres or normalised); the principal point within one
+        image size of the image (a principal point outside the image itself only warns: fine
+        for a crop)."""
         if self.width is not None and self.height is not None and (self.width, self.height) != (width, height):
             raise CameraError(f"{where}: the frame is {width}x{height} but the camera intrinsics are for "
                               f"{self.width}x{self.height} images (img_width/img_height); give intrinsics for this "
                               "resolution")
+        for axis, f, size in (("horizontal", "fx", width), ("vertical", "fy", height)):
+            focal = float(getattr(self, f))
+            fov = math.degrees(2.0 * math.atan(size / (2.0 * focal)))
+            lo, hi = FOV_RANGE_DEG
+            if not lo <= fov <= hi:
+                raise CameraError(
+                    f"{where}: camera {f} = {focal:g} gives a {fov:.1f} degree {axis} field of view for the "
+                    f"{width}x{height} frame, outside the plausible {lo:g}-{hi:g}; {f} must be in pixels "
+                    f"({size / (2 * math.tan(math.radians(hi / 2))):.0f}-{size / (2 * math.tan(math.radians(lo / 2))):.0f} "
+                    f"here: a real sensor has {f} of hundreds of pixels for a 640-wide image), not millimetres "
+                    "or normalised by the image size")
         cx, cy = float(self.cx), float(self.cy)
         if not (-width <= cx <= 2 * width and -height <= cy <= 2 * height):
             raise CameraError(f"{where}: principal point (cx, cy) = ({cx:g}, {cy:g}) lies far outside the "

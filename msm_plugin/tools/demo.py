@@ -11,27 +11,33 @@ OpenCV reads it); .pcd points are metres. Without --config-file/--weights the sh
 model for real frames (msm_plugin/model_zoo: 240 x 320, masks refined with the table plane) is used.
 Per frame it writes <stem>-label.png (uint16 ids, 0 background), <stem>-overlay.png,
 <stem>-confidence.png (heat map) and <stem>-instances.json (score, bbox [x, y, w, h], area,
-COCO RLE with ascii counts, for every id of the label map). Errors are one line (exit 2);
---debug shows the traceback.
+COCO RLE with ascii counts, for every id of the label map; score 0.0: an object the table
+refiner found from depth alone, left out under --score-threshold). The four files of a frame
+change together: after an error, Ctrl-C or SIGTERM a frame's files are all of this run or all
+as before. Errors are one line (exit 2); Ctrl-C exits 130, SIGTERM 143; --debug shows the
+traceback.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
+import re
 import sys
 import warnings
 from typing import List, Optional, Sequence
 
+import cv2
 import numpy as np
 
 from msm_plugin.data.camera import check_intrinsics, read_camera_json
-from msm_plugin.data.frame import Frame, find_frames, load_frame
-from msm_plugin.inference import Prediction, Predictor
-from msm_plugin.utils.errors import UserInputError, report_user_errors
-from msm_plugin.utils.file_io import check_writable_dir, write_image, write_json
+from msm_plugin.data.frame import MIN_VALID_DEPTH_FRACTION, Frame, find_frames, load_frame, valid_depth_fraction
+from msm_plugin.inference import Prediction, Predictor, check_input_size, check_score_threshold
+from msm_plugin.utils.errors import UserInputError, report_user_errors, sigterm_as_interrupt
+from msm_plugin.utils.file_io import OutputWriteError, atomic_write_group, check_writable_dir, finish_group_write
 
-__all__ = ["instances_json", "write_outputs", "main"]
+__all__ = ["finish_interrupted_writes", "instances_json", "main", "output_paths", "write_outputs"]
 
 logger = logging.getLogger("msm_plugin.demo")
 
@@ -43,6 +49,8 @@ def resolve_camera(args: argparse.Namespace, search_dirs: Sequence[str]) -> Opti
     if any(v is not None for v in given):
         if any(v is None for v in given):
             raise UserInputError("--fx, --fy, --cx and --cy must be given together")
+        if args.camera:
+            raise UserInputError(f"give the intrinsics once: --camera {args.camera} or --fx/--fy/--cx/--cy, not both")
         camera = {"fx": args.fx, "fy": args.fy, "cx": args.cx, "cy": args.cy}
         check_intrinsics(camera, "--fx/--fy/--cx/--cy")
         return camera
@@ -72,22 +80,71 @@ def instances_json(label_map: np.ndarray, scores: dict) -> List[dict]:
     return out
 
 
+OUTPUTS = (("label", "png"), ("overlay", "png"), ("confidence", "png"), ("instances", "json"))
+_JOURNAL = ".{name}.msm-segment-journal"
+_JOURNAL_RE = re.compile(r"^\.(?P<name>.+)\.msm-segment-journal$")
+# the temporaries of the four outputs (utils.file_io: .<final name>.XXXXXXXX.tmp)
+_TEMPORARY_RE = re.compile(r"^\..+-(label|overlay|confidence)\.png\.[a-z0-9_]{8}\.tmp$|"
+                           r"^\..+-instances\.json\.[a-z0-9_]{8}\.tmp$")
+
+
+def output_paths(output_dir: str, name: str) -> dict:
+    """{"label", "overlay", "confidence", "instances"}: the paths of frame ``name``'s outputs."""
+    return {k: os.path.join(output_dir, f"{name}-{k}.{ext}") for k, ext in OUTPUTS}
+
+
+def _encoded(path: str, image: np.ndarray) -> bytes:
+    """``image`` encoded by the extension of ``path``, as utils.file_io.write_image encodes it."""
+    try:
+        ok, buf = cv2.imencode(os.path.splitext(path)[1], image)
+    except cv2.error as e:
+        raise OutputWriteError(f"cannot encode {path!r}: {e.err}") from e
+    if not ok:
+        raise OutputWriteError(f"cannot encode {path!r}")
+    return buf.tobytes()
+
+
 def write_outputs(output_dir: str, frame: Frame, pred: Prediction) -> dict:
-    """Write the four files of a frame, each atomically (OutputWriteError names a file that
-    could not be written); returns their paths."""
+    """Write the four files of a frame together (utils.file_io.atomic_write_group): afterwards
+    all four are this run's, or, after an error, Ctrl-C or SIGTERM, all four are as before
+    (OutputWriteError names a file that could not be written); returns their paths."""
     from msm_plugin.utils.visualize import confidence_heatmap, overlay
 
     check_writable_dir(output_dir)
     label = pred.label_map
     if label.max(initial=0) > 65535:
         raise ValueError(f"{frame.name}: more than 65535 objects do not fit a uint16 label PNG")
-    paths = {k: os.path.join(output_dir, f"{frame.name}-{k}.{ext}")
-             for k, ext in (("label", "png"), ("overlay", "png"), ("confidence", "png"), ("instances", "json"))}
-    write_image(paths["label"], label.astype(np.uint16))
-    write_image(paths["overlay"], overlay(label, frame.bgr))
-    write_image(paths["confidence"], confidence_heatmap(pred.confidence))
-    write_json(paths["instances"], instances_json(label, pred.scores))
+    paths = output_paths(output_dir, frame.name)
+    content = {"label": _encoded(paths["label"], label.astype(np.uint16)),
+               "overlay": _encoded(paths["overlay"], overlay(label, frame.bgr)),
+               "confidence": _encoded(paths["confidence"], confidence_heatmap(pred.confidence)),
+               "instances": json.dumps(instances_json(label, pred.scores)).encode("utf-8")}
+    atomic_write_group([(paths[k], (lambda fh, data=content[k]: fh.write(data))) for k, _ in OUTPUTS],
+                       journal=os.path.join(output_dir, _JOURNAL.format(name=frame.name)))
     return paths
+
+
+def finish_interrupted_writes(output_dir: str) -> List[str]:
+    """Complete the frames whose outputs a hard kill (SIGKILL, a power cut) left half renamed
+    in ``output_dir`` (their journals), and remove the temporaries a kill left while a frame
+    was being written; returns the frame names completed. Call it before writing into the
+    folder, with no other msm-segment writing there."""
+    done = []
+    if not os.path.isdir(output_dir):
+        return done
+    for entry in sorted(os.listdir(output_dir)):
+        found = _JOURNAL_RE.match(entry)
+        if found:
+            finish_group_write(os.path.join(output_dir, entry))
+            done.append(found.group("name"))
+    for entry in sorted(os.listdir(output_dir)):
+        path = os.path.join(output_dir, entry)
+        if _TEMPORARY_RE.match(entry) and os.path.isfile(path) and not os.path.islink(path):
+            os.remove(path)
+    if done:
+        logger.warning(f"msm-segment: completed the outputs of {len(done)} frame(s) in {output_dir} that an earlier "
+                       f"run was killed while writing: {', '.join(done)}")
+    return done
 
 
 # ------------------------------------------------------------------ command line
@@ -115,9 +172,12 @@ def argument_parser() -> argparse.ArgumentParser:
     p.add_argument("--onnx", help="the graph tools/export_onnx.py wrote (with --backend onnxruntime)")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the backbone (first frame compiles; eager where compiling fails)")
-    p.add_argument("--score-threshold", type=float, help="keep instances scoring above it (config default)")
+    p.add_argument("--score-threshold", type=float,
+                   help="keep instances scoring above it (config default); also leaves out the objects the table "
+                        "refiner adds from depth alone (score 0.0)")
     p.add_argument("--input-size", type=int, nargs=2, metavar=("H", "W"),
-                   help="resize frames to this size for the model (default: the config's input size)")
+                   help="resize frames to this size for the model, each side 32-4096 (default: the config's input "
+                        "size)")
     p.add_argument("--no-table-refine", action="store_true",
                    help="keep the model's masks as they are (default: refine them with the table plane "
                         "when the config has a table refiner, as the shipped model's does)")
@@ -127,13 +187,27 @@ def argument_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _camera_flags(args: argparse.Namespace) -> List[str]:
+    return (["--camera"] if args.camera else []) + [f"--{k}" for k in ("fx", "fy", "cx", "cy")
+                                                     if getattr(args, k) is not None]
+
+
 def _jobs(args: argparse.Namespace):
     """(load_frame keyword dicts, camera or None) of the input arguments."""
     if args.input_dir:
         if args.color or args.depth or args.pcd:
             raise UserInputError("give --input-dir or --color/--depth/--pcd, not both")
-        return find_frames(args.input_dir), resolve_camera(args, [args.input_dir])
+        jobs = find_frames(args.input_dir)
+        if all("pcd" in job for job in jobs) and _camera_flags(args):
+            raise UserInputError(f"{' '.join(_camera_flags(args))}: the frames of {args.input_dir} are .pcd clouds, "
+                                 "which hold their own XYZ; drop the intrinsics")
+        return jobs, resolve_camera(args, [args.input_dir])
     if args.pcd:
+        if args.depth:
+            raise UserInputError(f"give --pcd {args.pcd} or --depth {args.depth}, not both (the .pcd holds the depth)")
+        if _camera_flags(args):
+            raise UserInputError(f"{' '.join(_camera_flags(args))}: --pcd {args.pcd} holds its own XYZ; drop the "
+                                 "intrinsics (they apply to a --depth image)")
         return [{"pcd": args.pcd, "color": args.color}], None
     if args.color and args.depth:
         return [{"color": args.color, "depth": args.depth}], resolve_camera(
@@ -156,6 +230,8 @@ def _onnx_predictor(args: argparse.Namespace) -> Predictor:
 
     model = OnnxRuntimeModel(onnx_file=args.onnx, score_threshold=args.score_threshold)
     refiner = None if args.no_table_refine else model.build_table_refiner()
+    if refiner is not None and args.score_threshold is not None:
+        refiner.score_threshold = args.score_threshold  # as Predictor does: added objects are held to it
     return Predictor.from_model(model, input_size=args.input_size or model.input_size, table_refine=refiner)
 
 
@@ -176,14 +252,22 @@ def _predictor(args: argparse.Namespace) -> Predictor:
                      zoom_in_weights=args.refine_weights if args.refine else None, compile_backbone=args.compile)
 
 
+def _check_options(args: argparse.Namespace) -> None:
+    """The numbers of the command line, before anything is read."""
+    args.input_size = check_input_size(args.input_size, "--input-size")
+    args.score_threshold = check_score_threshold(args.score_threshold, "--score-threshold")
+
+
 def run(args: argparse.Namespace) -> List[dict]:
     """Segment every frame the arguments name; returns the written paths per frame."""
+    _check_options(args)
     jobs, camera = _jobs(args)
     for job in jobs:  # fail on a missing file before loading the model
         for key in ("color", "depth", "pcd"):
             if job.get(key) and not os.path.isfile(job[key]):
                 raise FileNotFoundError(f"{key} file not found: {job[key]!r}")
     check_writable_dir(args.output)
+    finish_interrupted_writes(args.output)
 
     def load(job):
         return load_frame(camera=camera if "pcd" not in job else None, allow_missing_depth=args.allow_missing_depth,
@@ -196,9 +280,13 @@ def run(args: argparse.Namespace) -> List[dict]:
     written = []
     for k, job in enumerate(tqdm(jobs, desc="msm-segment", disable=len(jobs) < 2)):
         frame = first if k == 0 else load(job)
-        if not (frame.xyz[..., 2] > 0).any():
+        valid = valid_depth_fraction(frame.xyz)
+        if valid == 0:
             logger.warning("msm-segment: %s has no valid depth; its result is from colour alone "
                            "(--allow-missing-depth)", frame.name)
+        elif valid < MIN_VALID_DEPTH_FRACTION:
+            logger.warning("msm-segment: %s has valid depth at only %.2g %% of its pixels; its result is mostly "
+                           "from colour (--allow-missing-depth)", frame.name, 100 * valid)
         written.append(write_outputs(args.output, frame, predictor(frame)))
     return written
 
@@ -219,7 +307,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if not args.debug:  # one line per warning, without the source location
             warnings.showwarning = _show_warning
         try:
-            with report_user_errors("msm-segment", debug=args.debug):
+            with report_user_errors("msm-segment", debug=args.debug), sigterm_as_interrupt():
                 written = run(args)
         except SystemExit as e:
             return int(e.code or 0)

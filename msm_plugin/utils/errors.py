@@ -5,10 +5,13 @@ environment) shows the traceback of every error."""
 import builtins
 import contextlib
 import os
+import signal
 import sys
+import threading
 from typing import Iterator, Optional, Tuple
 
-__all__ = ["DEBUG_ENV", "UserFacingError", "UserInputError", "debug_requested", "report_user_errors"]
+__all__ = ["DEBUG_ENV", "Terminated", "UserFacingError", "UserInputError", "debug_requested", "report_user_errors",
+           "sigterm_as_interrupt"]
 
 DEBUG_ENV = "MSM_DEBUG"
 INTERRUPTED_EXIT_CODE = 130  # 128 + SIGINT, as a shell reports a Ctrl-C
@@ -32,6 +35,33 @@ class UserFacingError(Exception):
 
 class UserInputError(UserFacingError, ValueError):
     """A value the user gave (on the command line, in a config or as a file) cannot be used."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``kill``, a job scheduler, a container stopping), raised where the program is
+    as a Ctrl-C is, so that the same cleanup runs (``sigterm_as_interrupt``)."""
+
+    signum = signal.SIGTERM
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """Inside, SIGTERM raises :class:`Terminated` (a KeyboardInterrupt) instead of killing the
+    process on the spot: files being written are cleaned up as after Ctrl-C, and
+    ``report_user_errors`` ends the tool with ``<tool>: interrupted (SIGTERM)``, exit 143.
+    Only in the main thread (elsewhere the block runs as it is)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def raise_terminated(signum, frame):
+        raise Terminated()
+
+    old = signal.signal(signal.SIGTERM, raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 def debug_requested(debug: bool = False) -> bool:
@@ -86,7 +116,9 @@ def report_user_errors(prog: str, *, debug: bool = False, exit_code: int = 2) ->
     - A ``UserFacingError`` (or ``FileNotFoundError``) raised inside, also one that a
       DataLoader worker raised, is printed as ``<prog>: error: <headline>`` on stderr (its
       ``details()`` above it), and the tool exits with ``exit_code``.
-    - Ctrl-C (KeyboardInterrupt) prints ``<prog>: interrupted`` and exits with 130.
+    - Ctrl-C (KeyboardInterrupt) prints ``<prog>: interrupted`` and exits with 130; SIGTERM
+      inside ``sigterm_as_interrupt`` prints ``<prog>: interrupted (SIGTERM)`` and exits with
+      143 (128 + 15, as a shell reports it).
     - Any other exception (a bug) keeps its traceback.
     - ``debug=True`` or ``MSM_DEBUG=1`` re-raises every error with its traceback.
 
@@ -96,9 +128,12 @@ def report_user_errors(prog: str, *, debug: bool = False, exit_code: int = 2) ->
     debug = debug_requested(debug)
     try:
         yield
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
         if debug:
             raise
+        if isinstance(e, Terminated):
+            print(f"\n{prog}: interrupted (SIGTERM)", file=sys.stderr, flush=True)
+            raise SystemExit(128 + int(Terminated.signum)) from None
         print(f"\n{prog}: interrupted", file=sys.stderr, flush=True)
         raise SystemExit(INTERRUPTED_EXIT_CODE) from None
     except Exception as e:

@@ -5,6 +5,9 @@
   the final name: a failed write (full disk, quota, kill) leaves the previous file intact and
   no half-written one, and a symbolic link planted at the final name is replaced, never
   followed.
+- ``atomic_write_group`` writes several files that belong together (the outputs of one
+  frame) so that they change together: all new, or all as before, also when Ctrl-C or SIGTERM
+  arrives; ``finish_group_write`` completes such a write that a hard kill cut short.
 - ``open_for_append`` opens a log (``log.txt``, ``metrics.json``) for appending; it refuses a
   symbolic link at that name instead of appending to whatever it points to.
 
@@ -13,13 +16,17 @@ Every failure raises ``OutputWriteError`` naming the file; a full disk raises it
 """
 from __future__ import annotations
 
+import contextlib
 import errno
 import json
 import os
+import re
 import shutil
+import signal
 import stat
 import tempfile
-from typing import IO, Any, Callable, Optional
+import threading
+from typing import IO, Any, Callable, Iterator, List, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
@@ -30,7 +37,9 @@ __all__ = [
     "NoSpaceLeftError",
     "OutputWriteError",
     "atomic_write",
+    "atomic_write_group",
     "check_writable_dir",
+    "finish_group_write",
     "open_for_append",
     "write_image",
     "write_json",
@@ -95,6 +104,47 @@ def _why_not(path: str, e: OSError) -> str:
 KEPT = "the file was not written and any earlier version of it is unchanged; free some space or write elsewhere"
 
 
+def _stage(path: str, write_fn: Callable[[IO[bytes]], Any]) -> str:
+    """Write ``write_fn``'s content into a new temporary beside ``path`` (``.<name>.XXXXXXXX.tmp``,
+    fsynced, with the mode ``open()`` would give ``path``); returns its path. On any error
+    the temporary is removed and the error raised as it is."""
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write_fn(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        umask = os.umask(0)  # mkstemp makes the file 0600; give it the mode open() would
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+    except BaseException:
+        _remove_quietly(tmp)
+        raise
+    return tmp
+
+
+def _remove_quietly(path: str) -> None:
+    try:
+        os.remove(path)
+    except OSError:
+        pass
+
+
+def _write_error(path: str, e: BaseException, if_no_space: str) -> BaseException:
+    """The OutputWriteError to raise for ``e`` while writing ``path``; ``e`` itself for
+    anything but an OS error or a full disk (a bug, an unserialisable value)."""
+    if isinstance(e, OutputWriteError):
+        return e
+    reason = _no_space_reason(e)
+    if reason is not None:
+        folder = os.path.dirname(os.path.abspath(path))
+        return NoSpaceLeftError(f"no space left writing {path} ({reason}; {_free_space(folder)}): {if_no_space}")
+    if isinstance(e, OSError):
+        return OutputWriteError(f"cannot write {path!r}: {_why_not(path, e)}", code=e.errno)
+    return e
+
+
 def atomic_write(path: str, write_fn: Callable[[IO[bytes]], Any], *, if_no_space: str = KEPT) -> None:
     """Write ``path`` through ``write_fn(binary file)`` into a temporary file, then rename it.
 
@@ -115,35 +165,138 @@ def atomic_write(path: str, write_fn: Callable[[IO[bytes]], Any], *, if_no_space
         Any other exception of ``write_fn`` (a bug, or an unserialisable value) as it is.
     """
     path = str(path)
-    folder = os.path.dirname(os.path.abspath(path))
     tmp = None
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=folder)
-        with os.fdopen(fd, "wb") as fh:
-            write_fn(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        umask = os.umask(0)  # mkstemp makes the file 0600; give it the mode open() would
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
+        tmp = _stage(path, write_fn)
         os.replace(tmp, path)
         tmp = None
     except BaseException as e:
         if tmp is not None:
-            try:
-                os.remove(tmp)
-            except OSError:
-                pass
-        if isinstance(e, OutputWriteError):
+            _remove_quietly(tmp)
+        error = _write_error(path, e, if_no_space)
+        if error is e:
             raise
-        reason = _no_space_reason(e)
-        if reason is not None:
-            raise NoSpaceLeftError(
-                f"no space left writing {path} ({reason}; {_free_space(folder)}): {if_no_space}"
-            ) from e
-        if isinstance(e, OSError):
-            raise OutputWriteError(f"cannot write {path!r}: {_why_not(path, e)}", code=e.errno) from e
-        raise
+        raise error from e
+
+
+# ------------------------------------------------------------------ files that change together
+_JOURNAL_VERSION = 1
+
+
+@contextlib.contextmanager
+def _signals_deferred() -> Iterator[None]:
+    """SIGINT (Ctrl-C) and SIGTERM that arrive inside wait until the block is done, then go to
+    the handlers they would have gone to. Only the main thread can handle signals; elsewhere
+    the block runs as it is."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: List[int] = []
+    old = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        handler = signal.getsignal(sig)
+        if handler is None:  # installed outside Python: leave it
+            continue
+        old[sig] = handler
+        signal.signal(sig, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        for sig in dict.fromkeys(caught):
+            signal.raise_signal(sig)
+
+
+def atomic_write_group(files: Sequence[Tuple[str, Callable[[IO[bytes]], Any]]], *, journal: str,
+                       if_no_space: str = KEPT) -> None:
+    """Write several files of one folder so that they change together: afterwards all hold
+    the new content, or, when anything failed or was interrupted, all keep their earlier one.
+
+    1. Each file is written into its own temporary, as ``atomic_write`` does (an unpredictable
+       name in the folder, fsynced). An error, Ctrl-C or SIGTERM here removes them: nothing
+       changed.
+    2. ``journal`` (a file in the same folder, written atomically) lists the renames to come.
+    3. Each temporary is renamed over its final name; Ctrl-C and SIGTERM wait until the last
+       rename is done, and are handled then.
+    4. The journal is removed.
+
+    A hard kill (SIGKILL, a power cut) during step 3 leaves the journal behind:
+    ``finish_group_write(journal)``, called at the start of the next run, completes the renames
+    it lists (the content of every temporary was complete before the journal was written).
+
+    Args:
+        files: (final path, write_fn) pairs, all in one folder (see ``atomic_write``).
+        journal: the journal's path, in that folder.
+        if_no_space: what a ``NoSpaceLeftError`` tells the user to do.
+
+    Raises:
+        NoSpaceLeftError, OutputWriteError: as ``atomic_write``, naming the file.
+    """
+    folder = os.path.dirname(os.path.abspath(journal))
+    for path, _ in files:
+        if os.path.dirname(os.path.abspath(path)) != folder:
+            raise ValueError(f"atomic_write_group: {path} is not in the journal's folder {folder}")
+    staged: List[Tuple[str, str]] = []
+    path, committed = journal, False
+    try:
+        for path, write_fn in files:
+            staged.append((_stage(str(path), write_fn), str(path)))
+        path = journal
+        with _signals_deferred():
+            renames = [[os.path.basename(t), os.path.basename(p)] for t, p in staged]
+            data = json.dumps({"version": _JOURNAL_VERSION, "renames": renames}).encode("utf-8")
+            atomic_write(journal, lambda fh: fh.write(data), if_no_space=if_no_space)
+            committed = True  # from here on the journal completes the write
+            for tmp, path in staged:
+                os.replace(tmp, path)
+            path = journal
+            os.remove(journal)
+    except BaseException as e:
+        if not committed:
+            for tmp, _ in staged:
+                _remove_quietly(tmp)
+        error = _write_error(path, e, if_no_space)
+        if error is e:
+            raise
+        raise error from e
+
+
+def finish_group_write(journal: str) -> List[str]:
+    """Complete the renames of an ``atomic_write_group`` that a hard kill cut short, as its
+    left-over ``journal`` lists them, and remove the journal; returns the paths completed
+    (none when there is no journal). Only temporaries named as ``atomic_write`` names them,
+    renamed over their own final name in the journal's folder, are touched.
+
+    Raises:
+        OutputWriteError: the journal cannot be read or lists something else.
+    """
+    journal = str(journal)
+    if not os.path.lexists(journal):
+        return []
+    folder = os.path.dirname(os.path.abspath(journal))
+    try:
+        with open(journal, "rb") as fh:
+            renames = json.loads(fh.read().decode("utf-8"))["renames"]
+        pairs = [(str(t), str(p)) for t, p in renames]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise OutputWriteError(f"{journal}: not a journal of an interrupted write ({e}); remove it") from e
+    done = []
+    for tmp, final in pairs:
+        if os.path.basename(final) != final or final in ("", ".", "..") or not re.fullmatch(
+                re.escape(f".{final}.") + r"[a-z0-9_]{8}\.tmp", tmp):
+            raise OutputWriteError(f"{journal}: lists {tmp!r} -> {final!r}, not a rename of an interrupted write; "
+                                   "remove it")
+        src = os.path.join(folder, tmp)
+        if os.path.isfile(src) and not os.path.islink(src):
+            try:
+                os.replace(src, os.path.join(folder, final))
+            except OSError as e:
+                raise OutputWriteError(f"cannot complete the interrupted write of {os.path.join(folder, final)!r}: "
+                                       f"{e.strerror or e}") from e
+            done.append(os.path.join(folder, final))
+    os.remove(journal)
+    return done
 
 
 def write_text(path: str, text: str) -> None:

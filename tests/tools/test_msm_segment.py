@@ -245,7 +245,8 @@ def test_cli_a_failed_write_exits_non_zero_naming_the_file(tiny_model, synthetic
     r = _segment("--config-file", cfg, "--weights", w, *_pair_args(synthetic_pair), "--output", out,
                  preexec_fn=limit_file_size)
     _one_error_line(r, f"cannot write '{out / '000001-overlay.png'}'")
-    assert sorted(os.listdir(out)) == ["000001-label.png"]  # nothing half-written, no temporary file
+    # the frame's four files change together: none of them, nothing half-written, no temporary file
+    assert sorted(os.listdir(out)) == []
 
 
 def test_cli_an_unwritable_output_folder_fails_before_the_model(synthetic_pair, tmp_path):

@@ -75,6 +75,11 @@ class TableRefiner:
             ``edge_factor`` times the component's median neighbour spacing apart (a depth
             edge, not a smooth surface; the spacing follows the resolution and the distance).
         add_missed: support components no kept instance covers become objects of their own.
+            The model gave them no score: their score is 0.0.
+        score_threshold: None (default): keep every object; a number: the refined map holds
+            only objects scoring above it, so the objects added from depth alone (score 0.0)
+            are left out for any threshold >= 0 (msm-segment --score-threshold sets it with
+            the model's, so that every object written scores above the threshold given).
         min_height, neighbour_gap, min_area, plane_threshold, seed: the plane and component
             settings (as the baseline's; ``min_area`` in pixels of a 640 x 480 frame).
     """
@@ -82,7 +87,7 @@ class TableRefiner:
     def __init__(self, *, min_support: float = 0.3, min_share: float = 0.2, split_share: float = 0.2,
                  edge_factor: float = 3.0, min_edge_share: float = 0.25, add_missed: bool = True,
                  min_height: float = 0.01, neighbour_gap: float = 0.015, min_area: int = 300,
-                 plane_threshold: float = 0.01, seed: int = 0):
+                 plane_threshold: float = 0.01, seed: int = 0, score_threshold: Optional[float] = None):
         if not 0.0 <= min_support <= 1.0 or not 0.0 < min_share <= 1.0:
             raise ValueError(f"TableRefiner: need 0 <= min_support <= 1 and 0 < min_share <= 1, got "
                              f"{min_support}, {min_share}")
@@ -100,6 +105,10 @@ class TableRefiner:
         self.min_area = int(min_area)
         self.plane_threshold = float(plane_threshold)
         self.seed = int(seed)
+        self.score_threshold = None if score_threshold is None else float(score_threshold)
+
+    def _scored_out(self, score: float) -> bool:
+        return self.score_threshold is not None and not score > self.score_threshold
 
     def _join_smooth(self, split: np.ndarray, xyz: np.ndarray) -> np.ndarray:
         """(h, w) ids of one component split between masks: the masks whose common border
@@ -174,6 +183,8 @@ class TableRefiner:
         ids = [int(i) for i in np.unique(label_map) if i > 0]
         kept = []
         for i in ids:
+            if self._scored_out(float(scores.get(i, 0.0))):
+                continue
             m = label_map == i
             n_valid = int((m & valid).sum())
             if n_valid and (m & support).sum() >= self.min_support * n_valid:
@@ -192,7 +203,7 @@ class TableRefiner:
             takers = [int(i) for i in np.nonzero(counts)[0]
                       if counts[i] >= self.min_share * size or counts[i] >= 0.5 * own_support[i]]
             if not takers:
-                if self.add_missed:
+                if self.add_missed and not self._scored_out(0.0):
                     added.append(((box, comp), 0.0, None))
                 continue
             for i in takers:

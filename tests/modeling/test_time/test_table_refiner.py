@@ -149,3 +149,16 @@ def test_min_support_decides_whether_a_partly_supported_mask_is_kept():
     assert _is_box(kept, s, 1) and scores == {1: 0.9}
     dropped, scores = TableRefiner(min_support=0.75, add_missed=False)(label, s.xyz, {1: 0.9})
     assert dropped.max() == 0 and scores == {}
+
+
+def test_a_score_threshold_leaves_out_the_objects_added_from_depth():
+    """Objects found from depth alone have no model score (0.0): a threshold, as msm-segment
+    --score-threshold sets it, leaves them out, so that every object returned scores above it."""
+    s = make_scene(boxes=APART)
+    pred = np.zeros_like(s.label)
+    pred[s.label == 1] = 1  # the model misses box 2
+    out, scores = TableRefiner(score_threshold=0.5)(pred, s.xyz, {1: 0.9})
+    assert sorted(np.unique(out)) == [0, 1] and _is_box(out, s, 1) and scores == {1: 0.9}
+    out, scores = TableRefiner(score_threshold=0.95)(pred, s.xyz, {1: 0.9})  # box 1 scores below it too
+    assert not out.any() and scores == {}
+    assert TableRefiner(score_threshold=-1.0)(pred, s.xyz, {1: 0.9})[1] == {1: 0.9, 2: 0.0}  # below 0: all kept
