@@ -186,19 +186,27 @@ _JOURNAL_VERSION = 1
 @contextlib.contextmanager
 def _signals_deferred() -> Iterator[None]:
     """SIGINT (Ctrl-C) and SIGTERM that arrive inside wait until the block is done, then go to
-    the handlers they would have gone to. Only the main thread can handle signals; elsewhere
-    the block runs as it is."""
+    the handlers they would have gone to; a second one goes there at once (a write that
+    hangs can still be stopped). Only the main thread can handle signals; elsewhere the
+    block runs as it is."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     caught: List[int] = []
     old = {}
+
+    def defer(signum, frame):
+        if caught:  # asked twice: stop now
+            signal.signal(signum, old[signum])
+            signal.raise_signal(signum)
+        caught.append(signum)
+
     for sig in (signal.SIGINT, signal.SIGTERM):
         handler = signal.getsignal(sig)
         if handler is None:  # installed outside Python: leave it
             continue
         old[sig] = handler
-        signal.signal(sig, lambda signum, frame: caught.append(signum))
+        signal.signal(sig, defer)
     try:
         yield
     finally:
@@ -214,14 +222,14 @@ def atomic_write_group(files: Sequence[Tuple[str, Callable[[IO[bytes]], Any]]], 
     the new content, or, when anything failed or was interrupted, all keep their earlier one.
 
     1. Each file is written into its own temporary, as ``atomic_write`` does (an unpredictable
-       name in the folder, fsynced). An error, Ctrl-C or SIGTERM here removes them: nothing
-       changed.
+       name in the folder, fsynced). An error here removes them: nothing changed.
     2. ``journal`` (a file in the same folder, written atomically) lists the renames to come.
-    3. Each temporary is renamed over its final name; Ctrl-C and SIGTERM wait until the last
-       rename is done, and are handled then.
+    3. Each temporary is renamed over its final name.
     4. The journal is removed.
 
-    A hard kill (SIGKILL, a power cut) during step 3 leaves the journal behind:
+    Ctrl-C and SIGTERM wait until step 4 is done (the few milliseconds of writing a frame's
+    files), and are handled then; a second one is handled at once. A hard kill (SIGKILL, a
+    power cut, that second signal) during step 3 leaves the journal behind:
     ``finish_group_write(journal)``, called at the start of the next run, completes the renames
     it lists (the content of every temporary was complete before the journal was written).
 
@@ -240,10 +248,10 @@ def atomic_write_group(files: Sequence[Tuple[str, Callable[[IO[bytes]], Any]]], 
     staged: List[Tuple[str, str]] = []
     path, committed = journal, False
     try:
-        for path, write_fn in files:
-            staged.append((_stage(str(path), write_fn), str(path)))
-        path = journal
         with _signals_deferred():
+            for path, write_fn in files:
+                staged.append((_stage(str(path), write_fn), str(path)))
+            path = journal
             renames = [[os.path.basename(t), os.path.basename(p)] for t, p in staged]
             data = json.dumps({"version": _JOURNAL_VERSION, "renames": renames}).encode("utf-8")
             atomic_write(journal, lambda fh: fh.write(data), if_no_space=if_no_space)

@@ -37,7 +37,7 @@ def test_an_interruption_while_writing_keeps_every_old_file(tmp_path, error):
     assert _contents(tmp_path) == before  # the first two staged files were not put in place, no temporary left
 
 
-def test_a_signal_during_the_renames_waits_until_all_are_done(tmp_path, monkeypatch):
+def test_a_signal_while_the_group_is_written_waits_until_all_are_done(tmp_path, monkeypatch):
     atomic_write_group(_group(tmp_path, "old"), journal=str(tmp_path / ".a.journal"))
     real_replace = os.replace
     calls = []
@@ -86,3 +86,23 @@ def test_a_journal_that_names_other_files_is_refused(tmp_path):
     (tmp_path / ".a.journal").write_text("{broken")
     with pytest.raises(OutputWriteError, match="not a journal of an interrupted write"):
         finish_group_write(str(tmp_path / ".a.journal"))
+
+
+def test_a_second_signal_stops_at_once(tmp_path, monkeypatch):
+    real_replace = os.replace
+    calls = []
+
+    def replace_interrupting_twice(src, dst):
+        calls.append(dst)
+        if len(calls) in (2, 3):  # Ctrl-C, and Ctrl-C again
+            os.kill(os.getpid(), signal.SIGINT)
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", replace_interrupting_twice)
+    with pytest.raises(KeyboardInterrupt):
+        atomic_write_group(_group(tmp_path, "new"), journal=str(tmp_path / ".a.journal"))
+    monkeypatch.undo()
+    assert len(calls) == 3 and (tmp_path / ".a.journal").exists()  # stopped between renames
+    finish_group_write(str(tmp_path / ".a.journal"))
+    assert _contents(tmp_path) == {n: f"new {n}" for n in NAMES}
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
