@@ -257,3 +257,40 @@ def test_an_interrupted_rewrite_leaves_every_frame_all_old_or_all_new(tmp_path):
     assert results["sigint_staging_handler_restored"] and results["sigterm_renaming_handler_restored"]
     for out in ("sigint_staging", "sigterm_renaming"):
         assert sorted((tmp_path / out).iterdir()) == sorted(tmp_path / out / p.name for p in (tmp_path / "old").iterdir())
+
+
+def test_a_frame_left_half_renamed_by_a_hard_kill_is_completed_at_the_next_start(tmp_path, monkeypatch, caplog):
+    import os
+
+    from msm_plugin.data.frame import Frame
+    from msm_plugin.inference import Prediction
+    from msm_plugin.tools import demo
+
+    frame = Frame("000001", _color(), np.zeros((H, W, 3), np.float32))
+
+    def prediction(value):
+        label = np.zeros((H, W), np.int64)
+        label[: H // 2] = 1
+        return Prediction(label_map=label, scores={1: value}, confidence=np.full((H, W), value, np.float32),
+                          masks=label[None] == 1, model_label_map=label)
+
+    demo.write_outputs(str(tmp_path), frame, prediction(0.2))
+    real_replace, calls = os.replace, []
+
+    def die_after_two(src, dst):
+        if len(calls) == 3:  # the journal and two renames done: the process dies here
+            raise SystemExit("killed")
+        calls.append(dst)
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", die_after_two)
+    with pytest.raises(SystemExit):
+        demo.write_outputs(str(tmp_path), frame, prediction(0.9))
+    monkeypatch.undo()
+    (tmp_path / ".000002-overlay.png.abcd1234.tmp").write_bytes(b"cut short")  # a kill while staging
+    with caplog.at_level("WARNING", logger="msm_plugin.demo"):
+        assert demo.finish_interrupted_writes(str(tmp_path)) == ["000001"]
+    assert "completed the outputs of 1 frame(s)" in caplog.text and "000001" in caplog.text
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(os.path.basename(p) for p in
+                                                                demo.output_paths(str(tmp_path), "000001").values())
+    assert json.loads((tmp_path / "000001-instances.json").read_text())[0]["score"] == pytest.approx(0.9)
