@@ -22,7 +22,7 @@ __all__ = ["Camera", "CameraError", "FOV_RANGE_DEG"]
 # The plausible field of view of a pinhole camera, per axis: 2 atan(W / 2 fx) across the
 # image's width and 2 atan(H / 2 fy) across its height. Depth cameras see 40-100 degrees;
 # intrinsics in millimetres (fx 1.93) or normalised by the image size (fx 0.9) give ~180.
-FOV_RANGE_DEG = (5.0, 150.0)
+FOV_RANGE_DEG = (1.0, 150.0)
 
 # The keys a camera JSON or dict may use: the authors' camera_params.json has x_offset / y_offset
 _KEYS = {"fx": ("fx",), "fy": ("fy",), "cx": ("x_offset", "cx"), "cy": ("y_offset", "cy")}
@@ -130,7 +130,7 @@ class Camera:
     def check_image(self, height: int, width: int, where: str) -> None:
         """Raise CameraError naming ``where`` unless this camera suits a ``height`` x ``width``
         image: its own size (if known) equal; the field of view across each axis
-        (2 atan(W / 2 fx), 2 atan(H / 2 fy)) within ``FOV_RANGE_DEG`` (5-150 degrees: focal
+        (2 atan(W / 2 fx), 2 atan(H / 2 fy)) within ``FOV_RANGE_DEG`` (1-150 degrees: focal
         lengths in pixels, not millimetres or normalised); the principal point within one
         image size of the image (a principal point outside the image itself only warns: fine
         for a crop)."""

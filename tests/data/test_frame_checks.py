@@ -30,7 +30,7 @@ def _pair(folder, depth_mm, stem="f"):
 def test_focal_lengths_that_are_not_pixels_are_refused(fx, fy, cx, cy):
     cam = Camera(fx, fy, cx, cy)
     with pytest.raises(CameraError, match=r"cam.json: camera f[xy] = .* degree .* field of view for the 640x480 "
-                                          r"frame, outside the plausible 5-150; f[xy] must be in pixels"):
+                                          r"frame, outside the plausible 1-150; f[xy] must be in pixels"):
         cam.check_image(480, 640, "cam.json")
 
 

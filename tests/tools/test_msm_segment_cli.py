@@ -109,7 +109,7 @@ def results(tmp_path_factory):
         ("size_1", r"--input-size 1 1: .* each between 32 and 4096"),
         ("nan_threshold", r"--score-threshold nan: must be a finite number"),
         ("mm", r"000001-depth\.png: camera fx = 1\.93 gives a 173\.1 degree horizontal field of view for the 64x48 "
-               r"frame, outside the plausible 5-150; fx must be in pixels"),
+               r"frame, outside the plausible 1-150; fx must be in pixels"),
         ("normalised", r"000001-depth\.png: camera fx = 0\.905 gives a 17\d\.\d degree horizontal field of view"),
         ("sparse", r"sparse-depth\.png' has valid depth at only 1 of 3072 pixels .*--allow-missing-depth"),
         ("column", r"column\.pcd: not an organised point cloud of an image \(WIDTH 1 x HEIGHT 3072\)"),
