@@ -112,6 +112,10 @@ def run_child(spec: dict) -> dict:
     device = torch.device(spec["device"])
     cuda = device.type == "cuda"
     cfg = LazyConfig.load(spec.get("config") or str(ROOT / CONFIGS[spec["model"]]))
+    if "TestTimeWrapper" in str(cfg.model.get("_target_", "")):
+        # the first stage alone: its test-time input size and table refiner are not timed here
+        # (the wrapper's state dict is the wrapped model's, so the weights load into it)
+        cfg.model = cfg.model.model
     cfg.model.transformer_decoder.attention_impl = spec["impl"]
     channels_last = spec["channels_last"]
     if channels_last is None:  # as the config says (None there: at inference, i.e. here)
