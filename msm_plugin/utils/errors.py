@@ -59,10 +59,10 @@ def _from_worker(e: BaseException) -> Optional[Tuple[Optional[type], str]]:
     name, _, message = "\n".join(lines[i:]).partition(": ")
     cls = getattr(builtins, name, None)
     if "." in name:
-        from ..config.instantiate import locate
+        import pydoc  # the standard library's dotted-name lookup: utils imports nothing above it
 
         try:
-            cls = locate(name)
+            cls = pydoc.locate(name)
         except Exception:  # noqa: BLE001 - a class that is not importable here
             cls = None
     return (cls if isinstance(cls, type) else None), message
