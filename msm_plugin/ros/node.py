@@ -4,11 +4,13 @@
     msm-ros2 --ros-args -p color_topic:=/head_camera/rgb/image_raw \\
         -p depth_topic:=/head_camera/depth_registered/image_raw -p camera_info_topic:=/head_camera/rgb/camera_info
     msm-ros2 --ros-args --params-file msm_ros2.yaml -r __ns:=/perception
+    msm-ros2 --ros-args -p backend:=onnxruntime -p onnx:=model.onnx   # a graph from tools/export_onnx.py
 
 It subscribes to a colour image (bgr8/rgb8), the depth image aligned to it (16UC1 millimetres
 or 32FC1 metres) and the colour camera_info, pairs colour and depth by stamp (within
 ``slop``), segments each pair with msm_plugin.inference.Predictor (the model msm-segment
-uses, with the same defaults) and publishes, with the colour image's header:
+uses, with the same defaults; ``backend`` onnxruntime: msm-segment's ``--backend
+onnxruntime`` predictor) and publishes, with the colour image's header:
 
     ~/label       sensor_msgs/Image mono16: 0 background, 1..N objects
     ~/overlay     sensor_msgs/Image bgr8: the objects' colours and contours over the image
@@ -57,6 +59,7 @@ from .pairing import LatestSlot, StampPairer
 __all__ = ["SegmentationNode", "NodeStats", "main"]
 
 MODES = ("topic", "service")
+BACKENDS = ("torch", "onnxruntime")
 
 # name -> default; a type (no default) means "unset: the model's config decides"
 PARAMETERS = {
@@ -68,6 +71,8 @@ PARAMETERS = {
     "config_file": "",  # "": the shipped model (as msm-segment)
     "weights": "",
     "device": "cpu",
+    "backend": "torch",  # or "onnxruntime": the graph in ``onnx`` (tools/export_onnx.py), on the CPU
+    "onnx": "",
     "score_threshold": Parameter.Type.DOUBLE,
     "input_size": Parameter.Type.INTEGER_ARRAY,  # [H, W]
     "table_refine": True,  # refine the masks with the table plane where the config says so
@@ -75,7 +80,7 @@ PARAMETERS = {
     "zoom_in_weights": "",
     "markers": True,
     "reliable": False,  # subscribe reliably (default: best effort, which any driver's QoS matches)
-    "num_threads": 0,  # torch CPU threads (0: torch's default)
+    "num_threads": 0,  # torch (and onnxruntime) CPU threads (0: their default)
     "stats_period": 10.0,  # seconds between the latency / drop-count log lines (0: none)
 }
 
@@ -108,15 +113,42 @@ def stamp_ns(stamp) -> int:
 
 
 def build_predictor(params: dict):
-    """The Predictor the node's parameters describe."""
+    """The Predictor the node's parameters describe (checked by the node), as msm-segment builds it."""
     from msm_plugin.inference import Predictor
 
     size = params["input_size"]
+    if params["backend"] == "onnxruntime":
+        from msm_plugin.export import build_onnxruntime_predictor
+
+        return build_onnxruntime_predictor(params["onnx"], score_threshold=params["score_threshold"],
+                                           input_size=tuple(size) if size else None,
+                                           table_refine=params["table_refine"],
+                                           num_threads=params["num_threads"] or None)
     return Predictor(params["config_file"] or None, params["weights"] or None, device=params["device"],
                      score_threshold=params["score_threshold"], input_size=tuple(size) if size else None,
                      table_refine=None if params["table_refine"] else False,
                      zoom_in_config_file=params["zoom_in_config_file"] or None,
                      zoom_in_weights=params["zoom_in_weights"] or None)
+
+
+def check_backend(params: dict) -> None:
+    """UserInputError for a ``backend`` / ``onnx`` that does not fit the other parameters."""
+    backend = params["backend"]
+    if backend not in BACKENDS:
+        raise UserInputError(f"parameter backend is {backend!r}; expected one of {', '.join(BACKENDS)}")
+    if backend == "torch":
+        if params["onnx"]:
+            raise UserInputError("parameter onnx needs backend:=onnxruntime")
+        return
+    if not params["onnx"]:
+        raise UserInputError("parameter backend is 'onnxruntime' but onnx is empty: give onnx:=model.onnx "
+                             "(a graph from tools/export_onnx.py)")
+    for name in ("config_file", "weights", "zoom_in_config_file", "zoom_in_weights"):
+        if params[name]:
+            raise UserInputError(f"parameter {name} does not apply to backend onnxruntime (the graph is the model)")
+    if params["device"] != "cpu":
+        raise UserInputError(f"parameter device is {params['device']!r} but backend onnxruntime runs on the CPU: "
+                             "leave device at cpu")
 
 
 class SegmentationNode(Node):
@@ -128,7 +160,7 @@ class SegmentationNode(Node):
         Args:
             predictor: a msm_plugin.inference.Predictor (or anything with its ``predict(bgr,
                 xyz)``); None builds one from the node's parameters (config_file, weights,
-                device, score_threshold, input_size, table_refine, zoom_in_*).
+                device, backend, onnx, score_threshold, input_size, table_refine, zoom_in_*).
             node_name: the node's name (its outputs are ``/<namespace>/<node_name>/...``).
             node_kwargs: for rclpy.node.Node: context, namespace, parameter_overrides, cli_args.
         """
@@ -185,6 +217,7 @@ class SegmentationNode(Node):
             raise UserInputError(f"parameter input_size is {list(size)}; expected [H, W] of positive integers")
         if params["device"] not in ("cpu", "cuda"):
             raise UserInputError(f"parameter device is {params['device']!r}; expected cpu or cuda")
+        check_backend(params)
         return params
 
     # ------------------------------------------------------------------ inputs

@@ -152,11 +152,10 @@ def _onnx_predictor(args: argparse.Namespace) -> Predictor:
             raise UserInputError(f"{flag} does not apply to --backend onnxruntime (the graph is the model)")
     if args.device != "cpu":
         raise UserInputError("--backend onnxruntime runs on the CPU: drop --device cuda")
-    from msm_plugin.export import OnnxRuntimeModel
+    from msm_plugin.export import build_onnxruntime_predictor
 
-    model = OnnxRuntimeModel(onnx_file=args.onnx, score_threshold=args.score_threshold)
-    refiner = None if args.no_table_refine else model.build_table_refiner()
-    return Predictor.from_model(model, input_size=args.input_size or model.input_size, table_refine=refiner)
+    return build_onnxruntime_predictor(args.onnx, score_threshold=args.score_threshold, input_size=args.input_size,
+                                       table_refine=not args.no_table_refine)
 
 
 def _predictor(args: argparse.Namespace) -> Predictor:

@@ -1,0 +1,28 @@
+"""The Predictor of an exported graph: msm-segment ``--backend onnxruntime`` and the ROS 2
+node's ``backend: onnxruntime`` build it here, so both run the same stages."""
+from typing import Optional, Sequence
+
+from msm_plugin.inference import Predictor
+
+from .onnxruntime_model import OnnxRuntimeModel
+
+__all__ = ["build_onnxruntime_predictor"]
+
+
+def build_onnxruntime_predictor(onnx_file: str, *, score_threshold: Optional[float] = None,
+                                input_size: Optional[Sequence[int]] = None, table_refine: bool = True,
+                                num_threads: Optional[int] = None) -> Predictor:
+    """A CPU Predictor of ``onnx_file`` (from tools/export_onnx.py) in onnxruntime, with the
+    test-time stages of the config it was exported from.
+
+    Args:
+        onnx_file: the exported graph (FileNotFoundError or UserInputError naming it).
+        score_threshold: keep instances scoring above it (default: the exported model's).
+        input_size: (h, w) the model runs at (default: the exported config's).
+        table_refine: refine the masks with the exported config's table refiner, when it
+            had one (False: off).
+        num_threads: onnxruntime intra-op threads (None: onnxruntime's default).
+    """
+    model = OnnxRuntimeModel(onnx_file=onnx_file, num_threads=num_threads, score_threshold=score_threshold)
+    refiner = model.build_table_refiner() if table_refine else None
+    return Predictor.from_model(model, input_size=input_size or model.input_size, table_refine=refiner)
