@@ -17,6 +17,7 @@ from tqdm import tqdm
 import msm_plugin.scenegen  # noqa: F401  (registers the synthetic set names)
 from msm_plugin.data import DatasetCatalog, MetadataCatalog, RGBDDatasetMapper, register_all_builtin
 from msm_plugin.data.datasets.builtin import datasets_root
+from msm_plugin.data.datasets.coco import OUTSIDE_ROOT_ENV
 from msm_plugin.utils.errors import UserFacingError, UserInputError, report_user_errors
 
 
@@ -61,8 +62,17 @@ def main(argv=None) -> int:
     p.add_argument("--limit", type=int, default=0, help="check only the first N samples")
     p.add_argument("--max-instances", type=int, default=255,
                    help="flag label maps with more object ids than this (label noise; 0: no limit)")
+    p.add_argument("--allow-outside-root", action="store_true",
+                   help="COCO sets: accept image paths outside the image root (absolute or with ..); "
+                        "the same as MSM_ALLOW_OUTSIDE_ROOT=1")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     a = p.parse_args(argv)
+    if a.limit < 0:
+        p.error(f"--limit {a.limit} must be >= 0 (0: every sample)")
+    if a.max_instances < 0:
+        p.error(f"--max-instances {a.max_instances} must be >= 0 (0: no limit)")
+    if a.allow_outside_root:
+        os.environ[OUTSIDE_ROOT_ENV] = "1"
     if a.root:
         os.environ["MSM_DATASETS"] = a.root
         register_all_builtin(a.root)

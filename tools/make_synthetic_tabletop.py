@@ -18,6 +18,8 @@ the "sim" extra), e.g. a 240 x 320 training set on 2 processes:
         --generator pybullet --height 240 --width 320 --workers 2
 """
 import argparse
+import math
+import os
 import sys
 import time
 
@@ -57,6 +59,16 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if a.scenes < 1 or a.height < 8 or a.width < 8:
         p.error("--scenes must be >= 1 and --height/--width >= 8")
+    if a.frames_per_sequence < 1:
+        p.error(f"--frames-per-sequence {a.frames_per_sequence} must be >= 1")
+    if not 1 <= a.objects[0] <= a.objects[1]:
+        p.error(f"--objects {a.objects[0]} {a.objects[1]}: need 1 <= MIN <= MAX")
+    if not (math.isfinite(a.focal_scale) and a.focal_scale > 0):
+        p.error(f"--focal-scale {a.focal_scale:g} must be > 0")
+    if a.workers < 1:
+        p.error(f"--workers {a.workers} must be >= 1")
+    if os.path.exists(a.out) and not os.path.isdir(a.out):
+        p.error(f"--out {a.out!r} is a file; give a folder (the dataset root to write)")
     given = any(v is not None for v in (a.fx, a.fy, a.cx, a.cy))
     options = None
     if a.generator == "pybullet":

@@ -7,14 +7,20 @@ read_depth_m takes as metres, as depth cameras' SDKs write it.
 Label PNGs may be palette ("indexed") PNGs, as in the Tabletop Object Dataset; cv2 would
 expand those to colours, so palette PNGs are read with Pillow, as their indices. A writer for
 palette PNGs is here too, for the scene generator.
+
+Every image reader checks the file before decoding it: a frame larger than
+``max_image_pixels()`` (``MSM_MAX_IMAGE_PIXELS``, default 50 megapixels) is refused from its
+header's size, and a PNG without its IEND chunk or a JPEG without its end-of-image marker
+(a truncated file, which OpenCV would decode with grey rows) is refused as truncated.
 """
 from __future__ import annotations
 
 import io
 import logging
 import os
+import struct
 import warnings
-from typing import Optional
+from typing import Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
@@ -24,6 +30,13 @@ from msm_plugin.utils.file_io import atomic_write
 
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
 _EXR_SIG = b"\x76\x2f\x31\x01"
+
+_PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+_JPEG_SOI, _JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
+
+MAX_PIXELS_ENV = "MSM_MAX_IMAGE_PIXELS"
+DEFAULT_MAX_IMAGE_PIXELS = 50_000_000  # 50 MP: above any depth camera's frame, far below a decoding bomb
+DEFAULT_MAX_INSTANCES = 255  # object ids a label map may hold (the training mapper's default)
 
 logger = logging.getLogger(__name__)
 
@@ -36,8 +49,75 @@ class DepthUnitWarning(UserWarning):
     """Depth values that do not look like the unit the file is read in (mm or m)."""
 
 
+def max_image_pixels() -> int:
+    """The largest frame (height x width) the readers decode: ``MSM_MAX_IMAGE_PIXELS`` when
+    set (a positive integer), else 50,000,000."""
+    text = os.environ.get(MAX_PIXELS_ENV, "").strip()
+    if not text:
+        return DEFAULT_MAX_IMAGE_PIXELS
+    try:
+        value = int(float(text))
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise UserFacingError(f"{MAX_PIXELS_ENV}={text!r} must be a positive number of pixels")
+    return value
+
+
+def image_file_size(path: str) -> Optional[Tuple[int, int]]:
+    """(height, width) from an image file's header, without decoding its pixels (PNG's IHDR,
+    else Pillow's lazy open); None when neither can tell."""
+    with open(path, "rb") as fh:
+        head = fh.read(24)
+    if head.startswith(_PNG_SIG) and len(head) >= 24 and head[12:16] == b"IHDR":
+        width, height = struct.unpack(">II", head[16:24])
+        return int(height), int(width)
+    try:
+        from PIL import Image
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # Pillow's DecompressionBombWarning: we check the size ourselves
+            with Image.open(path) as im:
+                width, height = im.size
+        return int(height), int(width)
+    except Exception as e:  # noqa: BLE001 - a format Pillow cannot open (EXR): OpenCV decides
+        if type(e).__name__ == "DecompressionBombError":
+            return 1 << 31, 1  # larger than any limit
+        return None
+
+
+def check_image_file(path: str, what: str = "image") -> None:
+    """Refuse, naming ``path``, an image file that is missing, larger than ``max_image_pixels()``
+    (from its header, before any decoding) or truncated (a PNG without its IEND chunk, a JPEG
+    without its end-of-image marker)."""
+    path = str(path)
+    if not os.path.isfile(path):
+        raise DataFileError(f"{what} file not found: {path!r}")
+    size = image_file_size(path)
+    limit = max_image_pixels()
+    if size is not None and size[0] * size[1] > limit:
+        raise DataFileError(
+            f"{what} file {path!r} is {size[1]} x {size[0]} pixels, more than the limit of {limit:,} "
+            f"({MAX_PIXELS_ENV}); resize it, or raise {MAX_PIXELS_ENV} if it really is a frame")
+    with open(path, "rb") as fh:
+        head = fh.read(8)
+        fh.seek(0, os.SEEK_END)
+        fh.seek(max(0, fh.tell() - 64))
+        tail = fh.read()
+    if head.startswith(_PNG_SIG):
+        if not tail.endswith(_PNG_END):
+            raise DataFileError(f"{what} file {path!r} is a truncated PNG (no IEND chunk at its end): "
+                                "copy it again or re-export it")
+    elif head.startswith(_JPEG_SOI):
+        # Some writers pad after the marker; a multi-picture JPEG ends with its last picture's marker.
+        if not tail.rstrip(b"\x00\r\n ").endswith(_JPEG_EOI):
+            raise DataFileError(f"{what} file {path!r} is a truncated JPEG (no end-of-image marker): "
+                                "copy it again or re-export it")
+
+
 def read_image_bgr(path: str) -> np.ndarray:
-    """Read an 8-bit colour image as (H, W, 3) uint8 BGR."""
+    """Read an 8-bit colour image as (H, W, 3) uint8 BGR (checked by ``check_image_file`` first)."""
+    check_image_file(path, "image")
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise DataFileError(f"cannot read image file {path!r} (missing or not an image)")
@@ -46,6 +126,7 @@ def read_image_bgr(path: str) -> np.ndarray:
 
 def read_depth_mm(path: str) -> np.ndarray:
     """Read a depth PNG that must be single-channel uint16 millimetres: (H, W) uint16."""
+    check_image_file(path, "depth")
     depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if depth is None:
         raise DataFileError(f"cannot read depth file {path!r} (missing or not an image)")
@@ -102,8 +183,7 @@ def read_depth_m(path: str) -> np.ndarray:
     DataFileError naming the file; implausible units warn (DepthUnitWarning).
     """
     path = str(path)
-    if not os.path.isfile(path):
-        raise DataFileError(f"depth file not found: {path!r}")
+    check_image_file(path, "depth")
     with open(path, "rb") as fh:
         is_exr = fh.read(4) == _EXR_SIG
     try:
@@ -142,6 +222,7 @@ def read_palette_png(path: str) -> np.ndarray:
     with open(path, "rb") as fh:
         if fh.read(8) != _PNG_SIG:
             raise DataFileError(f"{path!r} is not a PNG file")
+    check_image_file(path, "PNG")
     try:
         with Image.open(path) as im:
             if im.mode != "P":
@@ -172,15 +253,37 @@ def write_palette_png(path: str, index: np.ndarray, palette: Optional[np.ndarray
     atomic_write(path, lambda fh: fh.write(buf.getvalue()))
 
 
-def read_label(path: str) -> np.ndarray:
-    """Read a label PNG as (H, W) int64 ids: palette PNGs by index, gray 8/16-bit as values."""
+def check_label_ids(label: np.ndarray, where: str, *, max_instances: Optional[int] = DEFAULT_MAX_INSTANCES,
+                    background_labels: Sequence[int] = ()) -> None:
+    """Raise DataFileError naming ``where`` when the (H, W) ``label`` map holds more than
+    ``max_instances`` object ids (ids other than 0 and ``background_labels``): label noise, or
+    a colour / depth image given as labels. ``max_instances`` 0 or None: no limit. The rule
+    the training mapper applies (``max_instances`` 255 there by default)."""
+    if not max_instances:
+        return
+    ids = np.unique(label)
+    n = int(((ids != 0) & ~np.isin(ids, list(background_labels))).sum())
+    if n > max_instances:
+        raise DataFileError(
+            f"label file {where!r} has {n} object ids, more than max_instances={max_instances} (tabletop "
+            "scenes have tens): label noise, or not a label map? Fix the labels, or raise the mapper's "
+            "max_instances in the config (e.g. dataloader.train.mapper.max_instances)")
+
+
+def read_label(path: str, *, max_instances: Optional[int] = DEFAULT_MAX_INSTANCES,
+               background_labels: Sequence[int] = ()) -> np.ndarray:
+    """Read a label PNG as (H, W) int64 ids: palette PNGs by index, gray 8/16-bit as values.
+
+    A map with more than ``max_instances`` object ids (255 by default; 0 or None: no limit)
+    raises DataFileError (``check_label_ids``, the rule training uses)."""
     path = str(path)
-    if not os.path.isfile(path):
-        raise DataFileError(f"label file not found: {path!r}")
+    check_image_file(path, "label")
     with open(path, "rb") as fh:
         head = fh.read(33)
     if head.startswith(_PNG_SIG) and len(head) >= 26 and head[12:16] == b"IHDR" and head[25] == 3:
-        return read_palette_png(path).astype(np.int64)
+        lab = read_palette_png(path).astype(np.int64)
+        check_label_ids(lab, path, max_instances=max_instances, background_labels=background_labels)
+        return lab
     lab = cv2.imread(path, cv2.IMREAD_UNCHANGED)
     if lab is None:
         raise DataFileError(f"cannot read label file {path!r} (missing or not an image)")
@@ -189,4 +292,6 @@ def read_label(path: str) -> np.ndarray:
             lab = lab[..., 0]
         else:
             raise DataFileError(f"label file {path!r} is a colour image {lab.shape}; expected integer ids")
-    return lab.astype(np.int64)
+    lab = lab.astype(np.int64)
+    check_label_ids(lab, path, max_instances=max_instances, background_labels=background_labels)
+    return lab

@@ -15,10 +15,31 @@ import torch
 
 from ..registry import DATASET_MAPPER_REGISTRY
 from ..structures import Camera, clean_xyz, contiguous_labels, label_map_to_masks, masks_to_label_map, model_input
-from .io import DataFileError, read_depth_mm, read_image_bgr, read_label
+from .io import DataFileError, check_label_ids, read_depth_mm, read_image_bgr, read_label
 from .pcd import read_pcd_xyz
 from .transforms import (chromatic_jitter, ellipse_dropout, gamma_depth_noise,
                          gaussian_process_noise, resize_sample, zoom_in_crop)
+
+
+def check_polygons(seg: list, height: int, width: int, what: str) -> None:
+    """Refuse, naming ``what``, COCO polygons that pycocotools would mis-decode or never finish
+    decoding: not lists of numbers, an odd number or fewer than 6 coordinates, a coordinate that
+    is not finite or lies more than one image size outside the (height, width) image."""
+    for p, poly in enumerate(seg):
+        if not isinstance(poly, (list, tuple)) or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) for v in poly):
+            raise DataFileError(f"{what}: polygon {p} must be a list of numbers [x1, y1, x2, y2, ...]")
+        if len(poly) % 2 or len(poly) < 6:
+            raise DataFileError(f"{what}: polygon {p} has {len(poly)} coordinates; a polygon needs an even "
+                                "number, at least 6 (x, y pairs of 3 or more points)")
+        xy = np.asarray(poly, dtype=np.float64).reshape(-1, 2)
+        if not np.isfinite(xy).all():
+            raise DataFileError(f"{what}: polygon {p} has a coordinate that is not finite (NaN or inf)")
+        lo, hi = -np.array([width, height], float), 2 * np.array([width, height], float)
+        if ((xy < lo) | (xy > hi)).any():
+            bad = xy[((xy < lo) | (xy > hi)).any(axis=1)][0]
+            raise DataFileError(f"{what}: polygon {p} has the point ({bad[0]:g}, {bad[1]:g}), far outside the "
+                                f"{width} x {height} image; fix the coordinates (pixels of this image)")
 
 
 def labels_from_annotations(annotations: Sequence[dict], height: int, width: int, where: str) -> np.ndarray:
@@ -28,6 +49,9 @@ def labels_from_annotations(annotations: Sequence[dict], height: int, width: int
     masks = []
     for k, ann in enumerate(annotations, start=1):
         seg = ann["segmentation"]
+        what = f"{where}: annotation {k}" + (f" (id {ann['id']})" if ann.get("id") is not None else "")
+        if isinstance(seg, list):
+            check_polygons(seg, height, width, what)
         try:
             if isinstance(seg, list):  # polygons
                 rle = mask_utils.merge(mask_utils.frPyObjects(seg, height, width))
@@ -123,7 +147,7 @@ class RGBDDatasetMapper:
             raise DataFileError(f"{name!r}: the dataset dict has neither pcd_file_name nor depth_file_name")
         xyz = clean_xyz(xyz, channel_dim=-1)  # missing depth (NaN in a .pcd) as 0
         if d.get("label_file_name"):
-            label = read_label(d["label_file_name"])
+            label = read_label(d["label_file_name"], max_instances=None)  # counted in check_instance_count
             lsrc = d["label_file_name"]
         elif "annotations" in d:
             label = labels_from_annotations(d["annotations"], image.shape[0], image.shape[1], name)
@@ -140,15 +164,7 @@ class RGBDDatasetMapper:
     def check_instance_count(self, label: np.ndarray, background_labels: Sequence[int], where: str) -> None:
         """Raise DataFileError naming ``where`` when ``label`` has more than ``max_instances`` object ids
         (checked before any per-id work: label noise with 10,000 ids would take minutes and gigabytes)."""
-        if self.max_instances is None:
-            return
-        ids = np.unique(label)
-        n = int(((ids != 0) & ~np.isin(ids, list(background_labels))).sum())
-        if n > self.max_instances:
-            raise DataFileError(
-                f"label file {where!r} has {n} object ids, more than max_instances={self.max_instances} (tabletop "
-                "scenes have tens): label noise, or not a label map? Fix the labels, or raise the mapper's "
-                "max_instances in the config (e.g. dataloader.train.mapper.max_instances)")
+        check_label_ids(label, where, max_instances=self.max_instances, background_labels=background_labels)
 
     def __call__(self, dataset_dict: dict, rng: Optional[np.random.Generator] = None) -> dict:
         rng = self._rng if rng is None else rng

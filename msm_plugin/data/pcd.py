@@ -25,6 +25,8 @@ except ImportError:  # pragma: no cover - depends on the install
 
 LZF_ENV = "MSM_PCD_LZF"
 LZF_BACKENDS = ("auto", "c", "python")
+# An LZF back-reference (3 bytes) copies at most 264 bytes: no stream decodes to more than 88x its size.
+LZF_MAX_RATIO = 88
 
 _HEADER_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA")
 _TYPES = {("F", 4): "<f4", ("F", 8): "<f8", ("U", 1): "u1", ("U", 2): "<u2", ("U", 4): "<u4",
@@ -77,7 +79,11 @@ def lzf_decompress(data: bytes, expected_size: int, backend: Optional[str] = Non
     """Decode an LZF stream (liblzf format) into exactly ``expected_size`` bytes.
 
     ``backend``: "auto" (default: python-lzf if installed), "c" or "python"; None reads
-    ``MSM_PCD_LZF`` (see ``lzf_backend``). Raises PCDError on a corrupt or mis-sized stream."""
+    ``MSM_PCD_LZF`` (see ``lzf_backend``). Raises PCDError on a corrupt or mis-sized stream,
+    and before any allocation when ``expected_size`` is more than ``len(data)`` can decode to."""
+    if expected_size > LZF_MAX_RATIO * len(data) + 64:
+        raise PCDError(f"LZF stream of {len(data)} bytes cannot decode to the {expected_size} bytes the header "
+                       f"says (at most {LZF_MAX_RATIO}x): the header or the file is corrupt")
     if lzf_backend(backend) == "c":
         if expected_size == 0:
             out = b""
@@ -171,6 +177,8 @@ def _parse_header(path: str, fh) -> PCDHeader:
         key = key.upper()
         if key not in _HEADER_KEYS:
             raise PCDError(f"{path}: unsupported header field {key!r}")
+        if key in values:
+            raise PCDError(f"{path}: the header has two {key} lines")
         values[key] = rest.split()
         if key == "DATA":
             break
@@ -179,13 +187,26 @@ def _parse_header(path: str, fh) -> PCDHeader:
             raise PCDError(f"{path}: header lacks the {key} field")
     fields = values["FIELDS"]
     n = len(fields)
-    try:
-        sizes = [int(s) for s in values["SIZE"]]
-        counts = [int(c) for c in values.get("COUNT", ["1"] * n)]
-        width, height = int(values["WIDTH"][0]), int(values["HEIGHT"][0])
-        points = int(values.get("POINTS", [width * height])[0])
-    except ValueError as e:
-        raise PCDError(f"{path}: non-integer SIZE/COUNT/WIDTH/HEIGHT/POINTS ({e})") from None
+    for key in ("WIDTH", "HEIGHT", "POINTS", "DATA"):
+        if key in values and len(values[key]) != 1:
+            raise PCDError(f"{path}: header {key} must be one value, got {' '.join(values[key]) or 'none'}")
+    duplicates = sorted({f for f in fields if fields.count(f) > 1})
+    if duplicates:
+        raise PCDError(f"{path}: FIELDS names {', '.join(duplicates)} more than once")
+
+    def integers(key, default=None):
+        texts = values.get(key, default)
+        try:
+            return [int(t) for t in texts]
+        except ValueError:
+            raise PCDError(f"{path}: header {key} must be integers, got {' '.join(texts)}") from None
+
+    sizes = integers("SIZE")
+    counts = integers("COUNT", ["1"] * n)
+    width, height = integers("WIDTH")[0], integers("HEIGHT")[0]
+    if width < 1 or height < 1:
+        raise PCDError(f"{path}: header WIDTH {width} x HEIGHT {height}: both must be >= 1")
+    points = integers("POINTS", [str(width * height)])[0]
     types = [t.upper() for t in values["TYPE"]]
     for key, lst in (("SIZE", sizes), ("TYPE", types), ("COUNT", counts)):
         if len(lst) != n:
@@ -203,7 +224,18 @@ def _parse_header(path: str, fh) -> PCDHeader:
     data = values["DATA"][0].lower()
     if data not in _DATA_KINDS:
         raise PCDError(f"{path}: unsupported DATA {data!r} (expected one of {_DATA_KINDS})")
-    viewpoint = tuple(float(v) for v in values.get("VIEWPOINT", [0, 0, 0, 1, 0, 0, 0]))
+    try:
+        viewpoint = tuple(float(v) for v in values.get("VIEWPOINT", [0, 0, 0, 1, 0, 0, 0]))
+    except ValueError:
+        viewpoint = ()
+    if len(viewpoint) != 7 or not all(np.isfinite(viewpoint)):
+        raise PCDError(f"{path}: header VIEWPOINT must be 7 numbers (tx ty tz qw qx qy qz), got "
+                       f"{' '.join(values['VIEWPOINT']) or 'none'}")
+    from .io import max_image_pixels
+
+    if points > max_image_pixels():
+        raise PCDError(f"{path}: WIDTH {width} x HEIGHT {height} is more than the limit of {max_image_pixels():,} "
+                       "points per frame (MSM_MAX_IMAGE_PIXELS)")
     return PCDHeader(fields, sizes, types, counts, width, height, points, data, viewpoint)
 
 

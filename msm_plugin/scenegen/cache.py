@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from typing import Optional, Tuple
 
 from ..data.datasets.builtin import datasets_root
-from ..utils.errors import UserInputError
+from ..utils.errors import UserFacingError, UserInputError
 from .cameras import tabletop_camera
 from .physics.depth_cameras import CAMERA_CHOICES
 from .physics.source import DEFAULT_OBJECTS
@@ -177,6 +177,15 @@ def ensure_cached(spec: SyntheticSetSpec, *, root: Optional[str] = None, progres
     if not os.path.isfile(os.path.join(final, _DONE)):
         if os.path.isdir(final):  # a folder without the marker was not made by us: do not use it
             raise FileExistsError(f"{final!r} exists but is not a complete synthetic set (no {_DONE}); remove it")
-        os.makedirs(os.path.dirname(final), exist_ok=True)
-        _generate(spec, final, progress, num_workers)
+        base = datasets_root(root)
+        for folder in (base, os.path.dirname(final)):
+            if os.path.exists(folder) and not os.path.isdir(folder):
+                raise UserInputError(f"datasets root {base!r} ($MSM_DATASETS): {folder!r} is a file, not a folder; "
+                                     "point MSM_DATASETS (or --root) at a folder")
+        try:
+            os.makedirs(os.path.dirname(final), exist_ok=True)
+            _generate(spec, final, progress, num_workers)
+        except (PermissionError, NotADirectoryError) as e:
+            raise UserFacingError(f"cannot write the synthetic set into {final!r} ({e.strerror or e}): make the "
+                                  "datasets root ($MSM_DATASETS) writable, or point it at another folder") from None
     return final

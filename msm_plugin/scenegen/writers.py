@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from typing import Optional
 
 import cv2
@@ -27,6 +28,7 @@ from .source import GENERATORS, LABEL_FIRST_OBJECT, RenderedView, SceneSource
 FORMATS = ("tod", "ocid", "osd", "coco")
 TOD_SPLIT_DIRS = {"train": "training_set", "test": "test_set"}
 COCO_JSON = "annotations/coco_anns_synthetic_{split}.json"
+_PLAIN_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*")
 
 
 def make_source(generator: str = "raycast", **options) -> SceneSource:
@@ -223,6 +225,13 @@ def generate_dataset(
         degrade = fmt in ("ocid", "osd") or generator == "pybullet"
     if fmt == "tod" and split not in TOD_SPLIT_DIRS:
         raise UserInputError(f"tod split must be one of {tuple(TOD_SPLIT_DIRS)}, got {split!r}")
+    if fmt == "coco" and not _PLAIN_NAME.fullmatch(str(split)):
+        raise UserInputError(f"coco split {split!r} must be a plain name (letters, digits, '_', '-', '.', not "
+                             "starting with '.'): it names files and folders inside the output root")
+    if int(frames_per_sequence) < 1:
+        raise UserInputError(f"frames_per_sequence must be >= 1, got {frames_per_sequence}")
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise UserInputError(f"output {out!r} is a file; give a folder (the dataset root to write)")
     os.makedirs(out, exist_ok=True)
     extra = {"split": split, "frames": frames_per_sequence, "pcd_data": pcd_data}
     if fmt == "osd":

@@ -6,10 +6,32 @@ import os
 from typing import List, Optional, Sequence
 
 from ..catalog import register_dataset
+from ..io import DataFileError
 
 SPLIT_DIRS = {"train": "training_set", "test": "test_set"}
 TOD_CAMERA = {"fx": 579.411, "fy": 579.411, "cx": 320.0, "cy": 240.0}
 OBJECT_VIEWS = (2, 3, 4, 5, 6)
+
+
+def _intrinsics(intr, desc_path: str):
+    """(camera dict, height, width) of a scene_description.txt's "camera_intrinsics"."""
+    if not isinstance(intr, dict):
+        raise DataFileError(f"{desc_path!r}: camera_intrinsics must be an object with fx, fy, cx, cy, height, width")
+    values = {}
+    for key in ("fx", "fy", "cx", "cy", "height", "width"):
+        if key not in intr:
+            raise DataFileError(f"{desc_path!r}: camera_intrinsics lacks {key!r} (needs fx, fy, cx, cy, height, width)")
+        v = intr[key]
+        try:
+            if isinstance(v, bool):
+                raise TypeError
+            values[key] = float(v)
+        except (TypeError, ValueError):
+            raise DataFileError(f"{desc_path!r}: camera_intrinsics {key!r} is {v!r}, not a number") from None
+        if key in ("height", "width") and (values[key] != int(values[key]) or values[key] < 1):
+            raise DataFileError(f"{desc_path!r}: camera_intrinsics {key!r} is {v!r}, not a positive integer")
+    camera = {k: values[k] for k in ("fx", "fy", "cx", "cy")}
+    return camera, int(values["height"]), int(values["width"])
 
 
 def load_tabletop(root: str, *, split: Optional[str] = "train", views: Sequence[int] = OBJECT_VIEWS) -> List[dict]:
@@ -36,11 +58,10 @@ def load_tabletop(root: str, *, split: Optional[str] = "train", views: Sequence[
                 with open(desc_path) as fh:
                     desc = json.load(fh)
             except (OSError, ValueError) as e:
-                raise ValueError(f"cannot parse {desc_path!r}: {e}") from None
+                raise DataFileError(f"cannot parse {desc_path!r}: {e}") from None
             intr = desc.get("camera_intrinsics") if isinstance(desc, dict) else None
             if intr:
-                camera = {k: float(intr[k]) for k in ("fx", "fy", "cx", "cy")}
-                height, width = int(intr["height"]), int(intr["width"])
+                camera, height, width = _intrinsics(intr, desc_path)
         for v in views:
             dicts.append({
                 "file_name": os.path.join(sdir, f"rgb_{v:05d}.jpeg"),
