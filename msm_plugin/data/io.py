@@ -33,6 +33,7 @@ _EXR_SIG = b"\x76\x2f\x31\x01"
 
 _PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 _JPEG_SOI, _JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
+_TAIL_BYTES = 1024  # the end-of-file markers are looked for in the last KiB (writers may append a few bytes)
 
 MAX_PIXELS_ENV = "MSM_MAX_IMAGE_PIXELS"
 DEFAULT_MAX_IMAGE_PIXELS = 50_000_000  # 50 MP: above any depth camera's frame, far below a decoding bomb
@@ -89,7 +90,7 @@ def image_file_size(path: str) -> Optional[Tuple[int, int]]:
 def check_image_file(path: str, what: str = "image") -> None:
     """Refuse, naming ``path``, an image file that is missing, larger than ``max_image_pixels()``
     (from its header, before any decoding) or truncated (a PNG without its IEND chunk, a JPEG
-    without its end-of-image marker)."""
+    without its end-of-image marker, in the last KiB)."""
     path = str(path)
     if not os.path.isfile(path):
         raise DataFileError(f"{what} file not found: {path!r}")
@@ -102,15 +103,16 @@ def check_image_file(path: str, what: str = "image") -> None:
     with open(path, "rb") as fh:
         head = fh.read(8)
         fh.seek(0, os.SEEK_END)
-        fh.seek(max(0, fh.tell() - 64))
+        fh.seek(max(0, fh.tell() - _TAIL_BYTES))
         tail = fh.read()
     if head.startswith(_PNG_SIG):
-        if not tail.endswith(_PNG_END):
+        if _PNG_END not in tail:
             raise DataFileError(f"{what} file {path!r} is a truncated PNG (no IEND chunk at its end): "
                                 "copy it again or re-export it")
     elif head.startswith(_JPEG_SOI):
-        # Some writers pad after the marker; a multi-picture JPEG ends with its last picture's marker.
-        if not tail.rstrip(b"\x00\r\n ").endswith(_JPEG_EOI):
+        # Entropy-coded data never holds FF D9 (an FF byte there is followed by 00 or a restart
+        # marker D0-D7), so the marker near the end means the scan ended; bytes after it are allowed.
+        if _JPEG_EOI not in tail:
             raise DataFileError(f"{what} file {path!r} is a truncated JPEG (no end-of-image marker): "
                                 "copy it again or re-export it")
 

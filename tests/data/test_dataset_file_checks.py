@@ -3,7 +3,6 @@ and the entry: truncated or oversized images, label noise, malformed .pcd header
 paths leaving the root, duplicate ids, orphan annotations, bad polygons, incomplete
 scene descriptions and an unusable datasets root."""
 import json
-import os
 import struct
 import zlib
 
@@ -38,6 +37,8 @@ def test_truncated_png_and_jpeg_are_refused(tmp_path):
         assert read_image_bgr(str(whole)).shape == (32, 40, 3)
         cut = tmp_path / f"cut.{ext}"
         cut.write_bytes(whole.read_bytes()[: whole.stat().st_size * 2 // 3])
+        (tmp_path / f"padded.{ext}").write_bytes(whole.read_bytes() + b"\x00" * 16)  # bytes after the end: fine
+        assert read_image_bgr(str(tmp_path / f"padded.{ext}")).shape == (32, 40, 3)
         if ext == "jpeg":
             assert cv2.imread(str(cut)) is not None  # what OpenCV alone gives: grey rows, no error
         with pytest.raises(DataFileError, match=rf"'.*cut\.{ext}' is a truncated"):
@@ -206,18 +207,17 @@ def test_a_datasets_root_that_is_a_file_is_named(tmp_path):
         synthetic_tabletop_dicts(root=str(tmp_path / "file"), num_scenes=1, height=16, width=16, progress=False)
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
-def test_a_read_only_datasets_root_is_named(tmp_path):
+def test_a_read_only_datasets_root_is_named(tmp_path, monkeypatch):
+    from msm_plugin.scenegen import cache
     from msm_plugin.scenegen.datasets import synthetic_tabletop_dicts
 
-    ro = tmp_path / "ro"
-    ro.mkdir()
-    ro.chmod(0o555)
-    try:
-        with pytest.raises(UserFacingError, match=r"cannot write the synthetic set into '.*ro/synthetic_tabletop/"):
-            synthetic_tabletop_dicts(root=str(ro), num_scenes=1, height=16, width=16, progress=False)
-    finally:
-        ro.chmod(0o755)
+    def refuse(*args, **kwargs):  # what a read-only folder gives (the tests may run as root, who may write)
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(cache, "_generate", refuse)
+    with pytest.raises(UserFacingError, match=r"cannot write the synthetic set into '.*ro/synthetic_tabletop/.*' "
+                                              r"\(Permission denied\): make the datasets root"):
+        synthetic_tabletop_dicts(root=str(tmp_path / "ro"), num_scenes=1, height=16, width=16, progress=False)
 
 
 @pytest.mark.parametrize("crop", ["min_instance_pixels", "resize"])
