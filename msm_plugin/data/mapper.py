@@ -42,6 +42,25 @@ def check_polygons(seg: list, height: int, width: int, what: str) -> None:
                                 f"{width} x {height} image; fix the coordinates (pixels of this image)")
 
 
+def check_rle(seg, height: int, width: int, what: str) -> None:
+    """Refuse, naming ``what``, an RLE whose "size" is not this (height, width) image (pycocotools
+    would allocate the size it claims) or whose uncompressed "counts" are not non-negative
+    integers summing to height x width."""
+    if not isinstance(seg, dict) or "counts" not in seg or "size" not in seg:
+        raise DataFileError(f"{what}: segmentation must be polygons or an RLE {{'size': [h, w], 'counts': ...}}")
+    size = seg["size"]
+    if not isinstance(size, (list, tuple)) or list(size) != [height, width]:
+        raise DataFileError(f"{what}: RLE size {seg['size']!r} is not the image's [{height}, {width}]")
+    counts = seg["counts"]
+    if isinstance(counts, list):
+        if not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in counts):
+            raise DataFileError(f"{what}: RLE counts must be non-negative integers")
+        if sum(counts) != height * width:
+            raise DataFileError(f"{what}: RLE counts sum to {sum(counts)}, not {height} x {width} = {height * width}")
+    elif not isinstance(counts, (str, bytes)):
+        raise DataFileError(f"{what}: RLE counts must be a list of integers or a compressed string")
+
+
 def labels_from_annotations(annotations: Sequence[dict], height: int, width: int, where: str) -> np.ndarray:
     """Paint COCO-format annotations (RLE or polygons) into an (H, W) int64 map, ids 1..N in order."""
     from pycocotools import mask as mask_utils
@@ -52,6 +71,8 @@ def labels_from_annotations(annotations: Sequence[dict], height: int, width: int
         what = f"{where}: annotation {k}" + (f" (id {ann['id']})" if ann.get("id") is not None else "")
         if isinstance(seg, list):
             check_polygons(seg, height, width, what)
+        else:
+            check_rle(seg, height, width, what)
         try:
             if isinstance(seg, list):  # polygons
                 rle = mask_utils.merge(mask_utils.frPyObjects(seg, height, width))

@@ -186,6 +186,18 @@ def test_bad_polygons_are_refused_before_decoding(polygon, message):
     assert ok.max() == 1
 
 
+@pytest.mark.parametrize("rle, message", [
+    ({"size": [100000, 100000], "counts": "PPYo1"}, r"RLE size \[100000, 100000\] is not the image's \[8, 8\]"),
+    ({"size": [8, 8], "counts": [10, 2**40]}, r"RLE counts sum to \d+, not 8 x 8 = 64"),
+    ({"size": [8, 8], "counts": [10, -4, 58]}, r"RLE counts must be non-negative integers"),
+    ({"counts": "abc"}, r"segmentation must be polygons or an RLE"),
+])
+def test_bad_rles_are_refused_before_decoding(rle, message):
+    with pytest.raises(DataFileError, match=rf"^img\.png: annotation 1: {message}"):
+        labels_from_annotations([{"segmentation": rle}], 8, 8, "img.png")
+    assert labels_from_annotations([{"segmentation": {"size": [8, 8], "counts": [10, 4, 50]}}], 8, 8, "i").sum() == 4
+
+
 @pytest.mark.parametrize("intrinsics, message", [
     ({"fx": 50, "fy": 50, "cx": 16, "cy": 12, "width": 32}, r"camera_intrinsics lacks 'height'"),
     ({"fx": "abc", "fy": 50, "cx": 16, "cy": 12, "width": 32, "height": 24}, r"camera_intrinsics 'fx' is 'abc', not a number"),
