@@ -18,7 +18,7 @@ import numpy as np
 from ..data.io import write_palette_png
 from ..data.pcd import write_pcd
 from ..structures import Camera
-from ..utils.errors import UserInputError
+from ..utils.errors import UserFacingError, UserInputError
 from ..utils.file_io import atomic_write, write_image, write_json
 from .cameras import tabletop_camera
 from .physics import PhysicsSource
@@ -232,7 +232,11 @@ def generate_dataset(
         raise UserInputError(f"frames_per_sequence must be >= 1, got {frames_per_sequence}")
     if os.path.exists(out) and not os.path.isdir(out):
         raise UserInputError(f"output {out!r} is a file; give a folder (the dataset root to write)")
-    os.makedirs(out, exist_ok=True)
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as e:  # a file on the way, a read-only or missing mount
+        raise UserFacingError(f"cannot create the output folder {out!r} ({e.strerror or e}); give a folder "
+                              "that can be written") from None
     extra = {"split": split, "frames": frames_per_sequence, "pcd_data": pcd_data}
     if fmt == "osd":
         extra["names"] = _osd_names(num_scenes)
