@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from typing import Optional
 
 import cv2
@@ -17,7 +18,7 @@ import numpy as np
 from ..data.io import write_palette_png
 from ..data.pcd import write_pcd
 from ..structures import Camera
-from ..utils.errors import UserInputError
+from ..utils.errors import UserFacingError, UserInputError
 from ..utils.file_io import atomic_write, write_image, write_json
 from .cameras import tabletop_camera
 from .physics import PhysicsSource
@@ -27,6 +28,7 @@ from .source import GENERATORS, LABEL_FIRST_OBJECT, RenderedView, SceneSource
 FORMATS = ("tod", "ocid", "osd", "coco")
 TOD_SPLIT_DIRS = {"train": "training_set", "test": "test_set"}
 COCO_JSON = "annotations/coco_anns_synthetic_{split}.json"
+_PLAIN_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*")
 
 
 def make_source(generator: str = "raycast", **options) -> SceneSource:
@@ -223,7 +225,18 @@ def generate_dataset(
         degrade = fmt in ("ocid", "osd") or generator == "pybullet"
     if fmt == "tod" and split not in TOD_SPLIT_DIRS:
         raise UserInputError(f"tod split must be one of {tuple(TOD_SPLIT_DIRS)}, got {split!r}")
-    os.makedirs(out, exist_ok=True)
+    if fmt == "coco" and not _PLAIN_NAME.fullmatch(str(split)):
+        raise UserInputError(f"coco split {split!r} must be a plain name (letters, digits, '_', '-', '.', not "
+                             "starting with '.'): it names files and folders inside the output root")
+    if int(frames_per_sequence) < 1:
+        raise UserInputError(f"frames_per_sequence must be >= 1, got {frames_per_sequence}")
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise UserInputError(f"output {out!r} is a file; give a folder (the dataset root to write)")
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as e:  # a file on the way, a read-only or missing mount
+        raise UserFacingError(f"cannot create the output folder {out!r} ({e.strerror or e}); give a folder "
+                              "that can be written") from None
     extra = {"split": split, "frames": frames_per_sequence, "pcd_data": pcd_data}
     if fmt == "osd":
         extra["names"] = _osd_names(num_scenes)
