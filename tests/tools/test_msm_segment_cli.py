@@ -130,12 +130,11 @@ def test_msm_segment_refuses_in_one_line(results, case, expected):
     assert not (work / "out").exists() or not list((work / "out").iterdir())  # nothing written
 
 
-@pytest.mark.xfail(reason="needs the truncated-JPEG check of msm_plugin.data.io (helper r1's part of issue 23)",
-                   strict=False)
 def test_msm_segment_refuses_a_truncated_jpeg(results):
-    found, _ = results
-    line = one_line(found["jpeg"], "msm-segment")
-    assert "cut-color.jpg" in line
+    found, work = results
+    line = one_line(found["jpeg"], "msm-segment")  # the image reader's check (msm_plugin.data.io)
+    assert "cut-color.jpg" in line and "truncated JPEG" in line
+    assert not (work / "out_jpeg").exists() or not list((work / "out_jpeg").iterdir())
 
 
 @pytest.mark.parametrize(
