@@ -104,8 +104,8 @@ def test_label_maps_equal_torch_on_the_real_frames(shipped):
 
 
 # ---------------------------------------------------------------- published sizes
-def _seeded(config_name):
-    cfg = LazyConfig.load(str(ROOT / "configs" / "tabletop" / config_name))
+def _seeded(config_name, overrides=()):
+    cfg = LazyConfig.apply_overrides(LazyConfig.load(str(ROOT / "configs" / "tabletop" / config_name)), list(overrides))
     torch.manual_seed(0)
     model = instantiate(cfg.model).eval()
     return cfg, model
@@ -133,11 +133,16 @@ def test_published_size_rgb_model_exports_at_a_fixed_size_only(tmp_path):
     """configs/tabletop/msmformer_rgb.py (ResNet-50, deformable-attention pixel decoder),
     seeded: its graph keeps the traced size, so --dynamic is refused; a fixed size matches."""
     torch.set_num_threads(2)
-    cfg, model = _seeded("msmformer_rgb.py")
+    # the refusal is the deformable pixel decoder's (its level shapes become constants): shown on
+    # the same architecture with one encoder and one decoder layer, half the cost of the full one
+    cfg, model = _seeded("msmformer_rgb.py", ["model.pixel_decoder.transformer_enc_layers=1",
+                                             "model.transformer_decoder.num_layers=1"])
     first_stage = build_first_stage(cfg.model, weights=model.state_dict())
     with pytest.raises(UserInputError, match="keeps the traced input size"):
         export_onnx(first_stage, str(tmp_path / "dyn.onnx"), height=32, width=32, dynamic=True)
     assert not (tmp_path / "dyn.onnx").exists()
+    cfg, model = _seeded("msmformer_rgb.py")
+    first_stage = build_first_stage(cfg.model, weights=model.state_dict())
     path = str(tmp_path / "rgb.onnx")
     export_onnx(first_stage, path, height=64, width=96)
     runner = OnnxRuntimeModel(onnx_file=path, num_threads=2)

@@ -24,7 +24,9 @@ from msm_plugin.ros.node import SegmentationNode
 TOPICS = {"color_topic": "/test_camera/color", "depth_topic": "/test_camera/depth",
           "camera_info_topic": "/test_camera/camera_info"}
 # a domain of its own per test process: parallel test runs on one machine do not see each other
-DOMAIN_ID = 50 + os.getpid() % 50
+# pytest-xdist workers (PYTEST_XDIST_WORKER = "gw0", "gw1", ...) get domains 25 apart
+_WORKER = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0")[2:] or 0)
+DOMAIN_ID = 50 + (_WORKER % 2) * 25 + os.getpid() % 25
 
 
 def make_frame(seed: int = 0, *, height: int = 120, width: int = 160):

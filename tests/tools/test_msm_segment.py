@@ -249,52 +249,78 @@ def test_cli_a_failed_write_exits_non_zero_naming_the_file(tiny_model, synthetic
     assert sorted(os.listdir(out)) == []
 
 
-def test_cli_an_unwritable_output_folder_fails_before_the_model(synthetic_pair, tmp_path):
-    (tmp_path / "taken").write_text("a file, not a folder")
-    r = _segment("--config-file", CONFIG, "--weights", tmp_path / "never-read.pth", *_pair_args(synthetic_pair),
-                 "--output", tmp_path / "taken" / "out")
-    _one_error_line(r, "output folder", "taken/out", "not writable")
+@pytest.fixture(scope="module")
+def error_runs(tmp_path_factory, synthetic_pair):
+    """The command lines with a bad input below, run in ONE subprocess (helpers/cli_batch.py:
+    the interpreter and torch start once); name -> (returncode, stdout, stderr) as a real run gives."""
+    from types import SimpleNamespace
+
+    from helpers.cli_batch import run_batch
+    from msm_plugin.data import write_pcd
+
+    work = tmp_path_factory.mktemp("segment_bad_inputs")
+    pair = synthetic_pair
+    args = ["--color", pair / "000001-color.png", "--depth", pair / "000001-depth.png"]
+    (work / "taken").write_text("a file, not a folder")
+    (work / "cam_size.json").write_text(json.dumps({"img_width": 640, "img_height": 480, "fx": 50, "fy": 50,
+                                                    "cx": 40, "cy": 30}))
+    (work / "cam_abc.json").write_text(json.dumps({"fx": "abc", "fy": 50, "x_offset": 40, "y_offset": 30}))
+    write_pcd(str(work / "flat.pcd"), np.random.default_rng(0).random((1, 300, 3)).astype(np.float32) + 0.5,
+              np.zeros((1, 300, 3), np.uint8))
+    cv2.imwrite(str(work / "zero-depth.png"), np.zeros((60, 80), np.uint16))
+    (work / "unmatched").mkdir()
+    shutil.copy(pair / "000001-depth.png", work / "unmatched" / "000002-depth.png")
+    shutil.copy(pair / "000001-color.png", work / "unmatched" / "000003-color.png")
+    tool = ROOT / "tools" / "demo.py"
+    cases = {
+        "unwritable": [tool, "--config-file", CONFIG, "--weights", work / "never-read.pth", *args,
+                       "--output", work / "taken" / "out"],
+        "fx_0": [tool, *args, "--fx", 0, "--fy", 50, "--cx", 40, "--cy", 30, "--output", work / "o"],
+        "camera_size": [tool, *args, "--camera", work / "cam_size.json", "--output", work / "o"],
+        "camera_abc": [tool, *args, "--camera", work / "cam_abc.json", "--output", work / "o"],
+        "camera_abc_debug": [tool, *args, "--camera", work / "cam_abc.json", "--output", work / "o", "--debug"],
+        "flat_pcd": [tool, "--pcd", work / "flat.pcd", "--output", work / "o"],
+        "zero_depth": [tool, "--color", pair / "000001-color.png", "--depth", work / "zero-depth.png",
+                       "--camera", pair / "camera_params.json", "--output", work / "o"],
+        "unmatched": [tool, "--input-dir", work / "unmatched", "--output", work / "o"],
+    }
+    results = run_batch([{"argv": argv} for argv in cases.values()], work)
+    runs = {name: SimpleNamespace(returncode=r["rc"], stdout=r["stdout"], stderr=r["stderr"])
+            for name, r in zip(cases, results)}
+    return runs, work, pair
 
 
-def test_cli_bad_intrinsics_are_refused(synthetic_pair, tmp_path):
-    r = _segment(*_pair_args(synthetic_pair), "--fx", 0, "--fy", 50, "--cx", 40, "--cy", 30, "--output", tmp_path)
-    _one_error_line(r, "--fx/--fy/--cx/--cy", "camera fx = 0.0", "> 0")
-    cam = tmp_path / "cam.json"
-    cam.write_text(json.dumps({"img_width": 640, "img_height": 480, "fx": 50, "fy": 50, "cx": 40, "cy": 30}))
-    r = _segment(*_pair_args(synthetic_pair), "--camera", cam, "--output", tmp_path)
-    _one_error_line(r, "000001-depth.png", "frame is 80x60", "for 640x480 images (img_width/img_height)")
+def test_cli_an_unwritable_output_folder_fails_before_the_model(error_runs):
+    runs, _, _ = error_runs
+    _one_error_line(runs["unwritable"], "output folder", "taken/out", "not writable")
 
 
-def test_cli_a_camera_value_that_is_not_a_number_names_file_and_key(synthetic_pair, tmp_path):
-    cam = tmp_path / "cam.json"
-    cam.write_text(json.dumps({"fx": "abc", "fy": 50, "x_offset": 40, "y_offset": 30}))
-    r = _segment(*_pair_args(synthetic_pair), "--camera", cam, "--output", tmp_path / "o")
-    _one_error_line(r, str(cam), "'fx' is 'abc', not a number")
-    r = _segment(*_pair_args(synthetic_pair), "--camera", cam, "--output", tmp_path / "o", "--debug")
+def test_cli_bad_intrinsics_are_refused(error_runs):
+    runs, _, _ = error_runs
+    _one_error_line(runs["fx_0"], "--fx/--fy/--cx/--cy", "camera fx = 0.0", "> 0")
+    _one_error_line(runs["camera_size"], "000001-depth.png", "frame is 80x60", "for 640x480 images (img_width/img_height)")
+
+
+def test_cli_a_camera_value_that_is_not_a_number_names_file_and_key(error_runs):
+    runs, work, _ = error_runs
+    _one_error_line(runs["camera_abc"], str(work / "cam_abc.json"), "'fx' is 'abc', not a number")
+    r = runs["camera_abc_debug"]
     assert r.returncode != 0 and "Traceback" in r.stderr and "'fx' is 'abc'" in r.stderr
 
 
-def test_cli_an_unorganised_pcd_is_refused(synthetic_pair, tmp_path):
-    from msm_plugin.data import write_pcd
-
-    write_pcd(str(tmp_path / "flat.pcd"), np.random.default_rng(0).random((1, 300, 3)).astype(np.float32) + 0.5,
-              np.zeros((1, 300, 3), np.uint8))
-    r = _segment("--pcd", tmp_path / "flat.pcd", "--output", tmp_path / "o")
-    _one_error_line(r, "flat.pcd", "unorganised point cloud (WIDTH 300 x HEIGHT 1)")
+def test_cli_an_unorganised_pcd_is_refused(error_runs):
+    runs, _, _ = error_runs
+    _one_error_line(runs["flat_pcd"], "flat.pcd", "unorganised point cloud (WIDTH 300 x HEIGHT 1)")
 
 
-def test_cli_a_frame_without_depth_is_refused(synthetic_pair, tmp_path):
-    cv2.imwrite(str(tmp_path / "zero-depth.png"), np.zeros((60, 80), np.uint16))
-    r = _segment("--color", synthetic_pair / "000001-color.png", "--depth", tmp_path / "zero-depth.png",
-                 "--camera", synthetic_pair / "camera_params.json", "--output", tmp_path / "o")
-    _one_error_line(r, "zero-depth.png", "no valid depth", "--allow-missing-depth")
+def test_cli_a_frame_without_depth_is_refused(error_runs):
+    runs, _, _ = error_runs
+    _one_error_line(runs["zero_depth"], "zero-depth.png", "no valid depth", "--allow-missing-depth")
 
 
-def test_cli_a_folder_of_unmatched_files_is_an_error_listing_them(synthetic_pair, tmp_path):
-    shutil.copy(synthetic_pair / "000001-depth.png", tmp_path / "000002-depth.png")
-    shutil.copy(synthetic_pair / "000001-color.png", tmp_path / "000003-color.png")
-    r = _segment("--input-dir", tmp_path, "--output", tmp_path / "o")
-    _one_error_line(r, "no frames in", "unmatched: 000002-depth.png, 000003-color.png")
+def test_cli_a_folder_of_unmatched_files_is_an_error_listing_them(error_runs):
+    runs, _, _ = error_runs
+    _one_error_line(runs["unmatched"], "no frames in", "unmatched: 000002-depth.png, 000003-color.png")
 
 
 def test_cli_float_depth_colour_only_frames_and_unmatched_files(tiny_model, synthetic_pair, tmp_path):
