@@ -11,6 +11,7 @@ import numpy as np
 
 from msm_plugin.registry import EVALUATOR_REGISTRY
 
+from ..utils.arrays import as_numpy
 from ..utils.comm import all_gather, is_main_process
 from ..utils.file_io import write_image, write_json, write_text
 from .evaluator import DatasetEvaluator
@@ -96,9 +97,9 @@ class UOISEvaluator(DatasetEvaluator):
         image = inp.get("image")
         if image is None:
             return
-        bgr = np.ascontiguousarray(image.detach().cpu().numpy().transpose(1, 2, 0)).astype(np.uint8)
-        pred = out["label_map"].detach().cpu().numpy()
-        gt = inp["label"].detach().cpu().numpy()
+        bgr = np.ascontiguousarray(as_numpy(image).transpose(1, 2, 0)).astype(np.uint8)
+        pred = as_numpy(out["label_map"])
+        gt = as_numpy(inp["label"])
         if pred.shape != bgr.shape[:2] or gt.shape != bgr.shape[:2]:
             return  # outputs at another size than the input image: nothing sensible to draw
         panels = [bgr, overlay(gt, bgr), overlay(pred, bgr)]

@@ -14,6 +14,7 @@ import torch
 
 from msm_plugin.modeling.meta_arch import batch_instance_inference
 from msm_plugin.structures import batch_inputs
+from msm_plugin.utils.arrays import as_numpy
 from msm_plugin.utils.errors import UserInputError
 
 from .onnx_export import METADATA_KEY, OUTPUT_NAMES, import_extra
@@ -124,8 +125,8 @@ class OnnxRuntimeModel:
         return batch
 
     def _run(self, images: torch.Tensor, xyz: Optional[torch.Tensor]) -> Dict[str, torch.Tensor]:
-        feeds = {"image": np.ascontiguousarray(images.cpu().numpy(), dtype=np.float32)}
+        feeds = {"image": np.ascontiguousarray(as_numpy(images), dtype=np.float32)}
         if "xyz" in self.input_names:
-            feeds["xyz"] = np.ascontiguousarray(xyz.cpu().numpy(), dtype=np.float32)
+            feeds["xyz"] = np.ascontiguousarray(as_numpy(xyz), dtype=np.float32)
         logits, masks = self.session.run(list(OUTPUT_NAMES), feeds)
         return {"pred_logits": torch.from_numpy(logits), "pred_masks": torch.from_numpy(masks)}

@@ -293,12 +293,13 @@ def to_prediction(out: Dict[str, Any], size: Tuple[int, int]) -> Prediction:
         scores = as_numpy(out["instances"]["scores"]).tolist()
     # id j + 1 is the j-th instance (refined_instances: row k is id k + 1)
     n = int(label.max(initial=0))
+    masks = label[None] == np.arange(1, n + 1).reshape(-1, 1, 1)
     score_of = {j + 1: float(s) for j, s in enumerate(scores)}
-    score_map = {i: score_of.get(i, 0.0) for i in range(1, n + 1) if (label == i).any()}
+    present = masks.any(axis=(1, 2))
+    score_map = {i: score_of.get(i, 0.0) for i in range(1, n + 1) if present[i - 1]}
     conf = out.get("confidence")
     conf = np.zeros((h, w), np.float32) if conf is None else as_numpy(conf).astype(np.float32)
     if conf.shape != (h, w):
         conf = cv2.resize(conf, (w, h), interpolation=cv2.INTER_LINEAR)
-    masks = label[None] == np.arange(1, n + 1).reshape(-1, 1, 1)
     return Prediction(label_map=label, scores=score_map, confidence=conf, masks=masks,
                       model_label_map=model_label, table_plane=out.get("table_plane"))

@@ -1,7 +1,7 @@
 """Depth -> XYZ, and resizing of aligned image / XYZ / label arrays."""
 from __future__ import annotations
 
-from typing import Mapping, Tuple, Union
+from typing import Mapping, Optional, Tuple, Union
 
 import cv2
 import numpy as np
@@ -15,13 +15,14 @@ def depth_to_xyz(depth_m: np.ndarray, camera: Union[Camera, Mapping[str, float]]
     return Camera.from_dict(camera).backproject(depth_m)
 
 
-def resize_rgbd(image: np.ndarray, xyz: np.ndarray, size: Tuple[int, int]):
-    """Resize (H, W, 3) image (bilinear) and (H, W, 3) xyz (nearest) to size (h, w).
+def resize_rgbd(image: np.ndarray, xyz: Optional[np.ndarray], size: Tuple[int, int]):
+    """Resize (H, W, 3) image (bilinear) and (H, W, 3) xyz (nearest; None for an RGB frame,
+    returned as None) to size (h, w).
 
     XYZ is metric, so resizing keeps it valid; nearest avoids mixing depths across edges."""
     h, w = size
     img = cv2.resize(image, (w, h), interpolation=cv2.INTER_LINEAR)
-    x = cv2.resize(xyz, (w, h), interpolation=cv2.INTER_NEAREST)
+    x = None if xyz is None else cv2.resize(xyz, (w, h), interpolation=cv2.INTER_NEAREST)
     return img, x
 
 

@@ -92,10 +92,7 @@ class TestTimeWrapper(nn.Module):
         device = x["image"].device
         bgr = _hwc(x["image"])
         xyz = x.get("xyz")
-        if xyz is not None:
-            bgr, xyz = resize_rgbd(bgr, _hwc(xyz), self.input_size)
-        else:
-            bgr, _ = resize_rgbd(bgr, np.zeros(bgr.shape, np.float32), self.input_size)
+        bgr, xyz = resize_rgbd(bgr, None if xyz is None else _hwc(xyz), self.input_size)
         return {**x, **model_input(bgr, xyz, height=x.get("height", size[0]), width=x.get("width", size[1]),
                                    device=device)}
 
