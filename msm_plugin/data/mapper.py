@@ -17,8 +17,9 @@ from ..registry import DATASET_MAPPER_REGISTRY
 from ..structures import Camera, clean_xyz, contiguous_labels, label_map_to_masks, masks_to_label_map, model_input
 from .io import DataFileError, check_label_ids, read_depth_mm, read_image_bgr, read_label
 from .pcd import read_pcd_xyz
-from .transforms import (chromatic_jitter, ellipse_dropout, gamma_depth_noise,
-                         gaussian_process_noise, resize_sample, zoom_in_crop)
+from .transforms import (chromatic_jitter, ellipse_dropout, gamma_depth_noise, gaussian_process_noise,
+                         random_scale_crop, resize_sample, zoom_in_crop)
+from .transforms import horizontal_flip as mirror_sample
 
 
 def check_polygons(seg: list, height: int, width: int, what: str) -> None:
@@ -105,6 +106,11 @@ class RGBDDatasetMapper:
         zoom_in: crop a padded square (uniform(0.05, 0.5) of its side) around a random object
             and resize it to ``crop_size`` (the zoom-in model's training input).
         image_size: optional (h, w) to resize every sample to (before cropping).
+        scale_jitter: optional (lo, hi): crop a random window of s x the sample's height and
+            width, s ~ uniform(lo, hi), and resize it to ``scale_jitter_size`` (objects
+            scaled by size / (s x sample size); XYZ values kept: a longer focal length).
+        scale_jitter_size: (h, w) of the scale-jittered sample; None: the sample's own size.
+        horizontal_flip: mirror the sample left-right with probability 0.5 (x negated).
         min_instance_pixels: drop instances smaller than this after resizing / cropping.
         max_instances: a label map with more object ids than this raises DataFileError (label
             noise, or a colour / depth image given as labels); 0 or None: no limit.
@@ -125,6 +131,9 @@ class RGBDDatasetMapper:
         crop_size: int = 224,
         crop_pad_range: Tuple[float, float] = (0.05, 0.5),
         image_size: Optional[Tuple[int, int]] = None,
+        scale_jitter: Optional[Tuple[float, float]] = None,
+        scale_jitter_size: Optional[Tuple[int, int]] = None,
+        horizontal_flip: bool = False,
         min_instance_pixels: int = 1,
         max_instances: Optional[int] = 255,
         seed: int = 0,
@@ -141,6 +150,13 @@ class RGBDDatasetMapper:
         self.crop_size = int(crop_size)
         self.crop_pad_range = tuple(crop_pad_range)
         self.image_size = tuple(image_size) if image_size is not None else None
+        self.scale_jitter = tuple(float(v) for v in scale_jitter) if scale_jitter is not None else None
+        if self.scale_jitter is not None and not (len(self.scale_jitter) == 2 and 0 < self.scale_jitter[0]
+                                                  <= self.scale_jitter[1] <= 1):
+            raise ValueError(f"RGBDDatasetMapper: scale_jitter must be (lo, hi) with 0 < lo <= hi <= 1, "
+                             f"got {scale_jitter}")
+        self.scale_jitter_size = tuple(int(v) for v in scale_jitter_size) if scale_jitter_size is not None else None
+        self.horizontal_flip = bool(horizontal_flip)
         self.min_instance_pixels = int(min_instance_pixels)
         self.max_instances = int(max_instances) if max_instances else None
         self.seed = seed
@@ -195,6 +211,11 @@ class RGBDDatasetMapper:
         label = contiguous_labels(label, background)
         if self.image_size is not None:
             image, xyz, label = resize_sample(image, xyz, label, self.image_size)
+        if self.scale_jitter is not None:
+            size = self.scale_jitter_size or label.shape
+            image, xyz, label = random_scale_crop(image, xyz, label, rng, scale_range=self.scale_jitter, size=size)
+        if self.horizontal_flip and rng.uniform() < 0.5:
+            image, xyz, label = mirror_sample(image, xyz, label)
         if self.zoom_in:
             image, xyz, label, _ = zoom_in_crop(image, xyz, label, rng, crop_size=self.crop_size,
                                                 pad_range=self.crop_pad_range)
