@@ -33,7 +33,7 @@ CACHE_FOLDER = "synthetic_tabletop"
 # Bump when the generator's output changes for the same parameters (invalidates caches).
 GENERATOR_VERSION = 1
 # Bump when the physics generator's output changes (only its caches carry it).
-SIM_VERSION = 3
+SIM_VERSION = 4
 _DONE = "COMPLETE.json"
 
 

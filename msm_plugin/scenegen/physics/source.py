@@ -17,6 +17,7 @@ from .sensor import SensorOptions
 from .world import PhysicsScene, World
 
 DEFAULT_OBJECTS = (1, 20)
+CROWDED_P = 1 / 3  # scenes with 10 or more objects (when objects allows), besides the uniform draw
 
 
 class PhysicsSource(SceneSource):
@@ -24,7 +25,8 @@ class PhysicsSource(SceneSource):
     on first use).
 
     Args:
-        objects: (min, max) objects dropped per scene (some may fall off and be removed).
+        objects: (min, max) objects per scene (some may fall off and be removed): a third of
+            the scenes draw from (max(min, 10), max), the others from (min, max).
         camera: "mixed" (RealSense or Kinect per scene), "realsense" or "kinect".
         sensor: the sensor model's default when the writer does not decide (see degrade).
         focal_scale: multiplies the camera's focal length (2: the central half of the view).
@@ -65,8 +67,12 @@ class PhysicsSource(SceneSource):
         hi = max(lo, min(hi, int(max_objects)))
         camera = pick_camera(self.camera_choice, rng)
         jitter_seed = int(rng.integers(2 ** 32))  # this unit's intrinsics jitter
-        scene = self.world.build(rng, num_objects=int(rng.integers(lo, hi + 1)), on_floor=on_floor,
-                                 max_steps=self.max_steps)
+        crowded = max(lo, min(10, hi))
+        if hi >= 10 and rng.uniform() < CROWDED_P:  # crowded scenes as real frames have them
+            num = int(rng.integers(crowded, hi + 1))
+        else:
+            num = int(rng.integers(lo, hi + 1))
+        scene = self.world.build(rng, num_objects=num, on_floor=on_floor, max_steps=self.max_steps)
         scene.camera = camera
         scene.info["intrinsics_seed"] = jitter_seed
         return scene

@@ -68,6 +68,7 @@ class PhysicsScene:
             "table": self.table,
             "physics_steps": self.steps,
             "objects_removed": self.removed,
+            "arrangement": self.info.get("arrangement"),
             "camera_model": getattr(self.camera, "name", None),
             "object_descriptions": [{"shape": b.mesh.name, "position": b.position.round(5).tolist(),
                                      "rotation": b.rotation.round(6).tolist(),
@@ -102,7 +103,7 @@ class World:
                                              physicsClientId=c)
             elif mesh.collision == "sphere":
                 col = p.createCollisionShape(p.GEOM_SPHERE, radius=float(he[0]), physicsClientId=c)
-            elif mesh.collision == "pieces" and (parts := assets.convex_pieces(mesh)):
+            elif mesh.collision == "pieces" and (parts := list(mesh.pieces) or assets.convex_pieces(mesh)):
                 pieces = [p.createCollisionShape(p.GEOM_MESH, vertices=x.tolist(), physicsClientId=c) for x in parts]
                 col = pieces[0]
             else:
@@ -142,9 +143,13 @@ class World:
     # ------------------------------------------------------------ scenes
     def build(self, rng: np.random.Generator, *, num_objects: int, on_floor: bool = False,
               max_steps: int = 1200, rest_speed: float = 0.01, ycb_p: float = 0.5,
-              primitive_p: float = 0.35) -> PhysicsScene:
-        """Build and settle a scene with ``num_objects`` dropped objects (those that fall off
-        the support or are still moving after ``max_steps`` steps of 1/240 s are removed)."""
+              primitive_p: float = 0.35, flat_p: float = 0.12,
+              arrangement: Optional[str] = None) -> PhysicsScene:
+        """Build and settle a scene with ``num_objects`` objects (those that fall off the
+        support or are still moving after ``max_steps`` steps of 1/240 s are removed): the
+        first few arranged as ``arrangement`` (one of ``ARRANGEMENTS``; None: drawn with their
+        probabilities), the others dropped over the cluster, ``flat_p`` of them flat objects
+        (paper, books, markers)."""
         p, c = self.p, self.client
         p.resetSimulation(physicsClientId=c)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
@@ -229,13 +234,21 @@ class World:
             focus_xy[side] = np.sign(rng.uniform(-1, 1)) * max(limit[side] - spread * 0.5, 0.0)
         keep: List[Body] = []
         steps = removed = 0
+        if arrangement is None:
+            arrangement = _pick_arrangement(rng) if num_objects >= 2 else "scatter"
         for _attempt in range(3):  # drop again in the rare case that everything fell off
             dropped: List[Body] = []
             aabbs = []
-            for _ in range(num_objects):
-                mesh = _random_object(rng, ycb_p=ycb_p, primitive_p=primitive_p)
+            placed = _arrange(rng, arrangement, num_objects, focus_xy, limit) if _attempt == 0 else []
+            items = [(m, q, np.asarray(pos)) for m, q, pos in placed]
+            for mesh, q, pos in items:  # the arrangement's objects, placed just above their rest
+                rot = np.asarray(p.getMatrixFromQuaternion(q)).reshape(3, 3)
+                ext = np.abs(rot) @ mesh.half_extents
+                aabbs.append((pos - ext, pos + ext))
+            for _ in range(num_objects - len(items)):  # the others dropped over the cluster
+                mesh = _random_object(rng, ycb_p=ycb_p, primitive_p=primitive_p, flat_p=flat_p)
                 he = mesh.half_extents
-                if rng.uniform() < 0.5:
+                if mesh.name == "marker" or rng.uniform() < 0.5:
                     q = p.getQuaternionFromEuler([0, 0, rng.uniform(0, 2 * np.pi)])  # as it stands
                 else:
                     v = rng.normal(size=4)
@@ -251,9 +264,11 @@ class World:
                         z = max(z, hi[2])
                 z += ext[2] + 0.003
                 aabbs.append((np.r_[xy - ext[:2], z - ext[2]], np.r_[xy + ext[:2], z + ext[2]]))
-                vol = float(np.prod(2 * he))
+                items.append((mesh, q, np.array([xy[0], xy[1], z])))
+            for mesh, q, pos in items:
+                vol = float(np.prod(2 * mesh.half_extents))
                 mass = float(np.clip(vol * rng.uniform(150, 700), 0.01, 2.0))
-                uid = self._add(mesh, mass=mass, position=(xy[0], xy[1], z), orientation=q)
+                uid = self._add(mesh, mass=mass, position=tuple(pos), orientation=q)
                 friction = float(rng.uniform(0.5, 1.0))
                 for link in range(-1, p.getNumJoints(uid, physicsClientId=c)):  # the base and any pieces
                     p.changeDynamics(uid, link, lateralFriction=friction, rollingFriction=0.002,
@@ -288,7 +303,7 @@ class World:
         focus = np.array([centre[0], centre[1], 0.0])
         return PhysicsScene(c, keep, background, table, focus, float(azimuth), light,
                             float(rng.uniform(0.2, 0.5)), steps=steps, removed=removed,
-                            info={"spread": float(spread)})
+                            info={"spread": float(spread), "arrangement": arrangement})
 
     def _speed(self, uid: int) -> float:
         lin, ang = self.p.getBaseVelocity(uid, physicsClientId=self.client)
@@ -296,8 +311,174 @@ class World:
         return max(float(np.linalg.norm(lin)), 0.05 * float(np.linalg.norm(ang)))
 
 
-def _random_object(rng: np.random.Generator, *, ycb_p: float, primitive_p: float) -> assets.Mesh:
-    """A YCB mesh, a primitive or a random mesh, scaled to a tabletop size (longest side 3-30 cm)."""
+# ---------------------------------------------------------------- arrangements
+# what a scene's first objects are arranged as (the others are dropped over the cluster)
+ARRANGEMENTS = {"scatter": 0.35, "row": 0.2, "cluster": 0.15, "stack": 0.15, "lean": 0.15}
+_LIFT = 0.002  # arranged objects start this far above where they rest
+
+
+def _pick_arrangement(rng: np.random.Generator) -> str:
+    names = list(ARRANGEMENTS)
+    return names[int(rng.choice(len(names), p=list(ARRANGEMENTS.values())))]
+
+
+def _yaw(theta: float) -> np.ndarray:
+    return Rotation.from_euler("z", theta).as_matrix()
+
+
+def _quat(rot: np.ndarray) -> tuple:
+    return tuple(Rotation.from_matrix(rot).as_quat().tolist())  # (x, y, z, w), as pybullet
+
+
+def _arrange(rng: np.random.Generator, arrangement: str, num_objects: int, focus_xy: np.ndarray,
+             limit: np.ndarray) -> list:
+    """The arranged objects of a scene: a list of (mesh, quaternion, position (3,)), each
+    placed ``_LIFT`` above where it rests, none overlapping another, centres within ``limit``.
+    "row": 3-6 objects side by side along a line, 0-1 cm apart (mostly boxes and cans);
+    "cluster": 3-6 boxes and cans pushed together (0-3 mm apart); "stack": 2-3 boxes and
+    books on top of each other; "lean": a board, book or can tilted 12-35 degrees against a box;
+    "scatter": none."""
+    if arrangement == "scatter":
+        return []
+    theta = rng.uniform(0, np.pi)
+    frame = _yaw(theta)
+    if arrangement == "row":
+        local = _row(rng, min(num_objects, int(rng.integers(3, 7))))
+    elif arrangement == "cluster":
+        local = _cluster(rng, min(num_objects, int(rng.integers(3, 7))))
+    elif arrangement == "stack":
+        local = _stack(rng, min(num_objects, int(rng.integers(2, 4))))
+    elif arrangement == "lean":
+        local = _lean(rng)
+    else:
+        raise ValueError(f"unknown arrangement {arrangement!r}; expected one of {tuple(ARRANGEMENTS)}")
+    centre = np.mean([pos[:2] for _, _, pos in local], 0)
+    out = []
+    for mesh, rot, pos in local:  # the group's frame: centred, turned by theta, moved to the focus
+        world_pos = frame @ (pos - np.r_[centre, 0.0]) + np.r_[focus_xy, 0.0]
+        if np.any(np.abs(world_pos[:2]) > limit):
+            continue  # beyond the support's edge: left out
+        out.append((mesh, _quat(frame @ rot), world_pos))
+    return out
+
+
+def _resting(mesh: assets.Mesh, rot: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) (3,) of the mesh's vertices turned by ``rot``, about its centre."""
+    v = mesh.vertices.astype(np.float64) @ rot.T
+    return v.min(0), v.max(0)
+
+
+def _upright_box_or_can(rng: np.random.Generator, *, ycb_p: float = 0.2) -> assets.Mesh:
+    u = rng.uniform()
+    if u < 0.5:
+        return assets.box(rng.uniform(0.02, 0.07), rng.uniform(0.02, 0.07), rng.uniform(0.025, 0.12))
+    if u < 1.0 - ycb_p:
+        return assets.cylinder(rng.uniform(0.02, 0.05), rng.uniform(0.05, 0.22))
+    return _random_object(rng, ycb_p=1.0, primitive_p=0.0)
+
+
+def _row(rng: np.random.Generator, k: int) -> list:
+    """k objects along local x, upright (yaw within a few degrees), 0-1 cm apart."""
+    out, x = [], 0.0
+    for i in range(k):
+        mesh = _upright_box_or_can(rng)
+        rot = _yaw(rng.normal(0.0, 0.05))
+        lo, hi = _resting(mesh, rot)
+        if i:
+            x += rng.uniform(0.0, 0.01)
+        out.append((mesh, rot, np.array([x - lo[0], rng.normal(0.0, 0.004), _LIFT - lo[2]])))
+        x += hi[0] - lo[0]
+    return out
+
+
+def _cluster(rng: np.random.Generator, k: int) -> list:
+    """k boxes and cans, each set against a side of one already placed, 0-3 mm apart."""
+    out, rects = [], []  # rects: (lo (2,), hi (2,)) in the group's frame
+    for i in range(k):
+        mesh = _upright_box_or_can(rng, ycb_p=0.0)
+        rot = _yaw(0.5 * np.pi * int(rng.integers(2)))
+        lo, hi = _resting(mesh, rot)
+        for _ in range(12):
+            if not rects:
+                xy = -(lo[:2] + hi[:2]) / 2
+                break
+            nlo, nhi = rects[int(rng.integers(len(rects)))]
+            axis, side = int(rng.integers(2)), int(rng.choice([-1, 1]))
+            xy = np.zeros(2)
+            gap = rng.uniform(0.0, 0.003)
+            xy[axis] = nhi[axis] + gap - lo[axis] if side > 0 else nlo[axis] - gap - hi[axis]
+            other = 1 - axis  # slid along the side, still facing the neighbour
+            xy[other] = rng.uniform(nlo[other] - hi[other] + 0.01, nhi[other] - lo[other] - 0.01)
+            if all(np.any(xy + hi[:2] <= r_lo + 1e-4) or np.any(xy + lo[:2] >= r_hi - 1e-4) for r_lo, r_hi in rects):
+                break
+        else:
+            continue  # no free side found: one object fewer
+        rects.append((xy + lo[:2], xy + hi[:2]))
+        out.append((mesh, rot, np.array([xy[0], xy[1], _LIFT - lo[2]])))
+    return out
+
+
+def _stack(rng: np.random.Generator, k: int) -> list:
+    """k boxes and books on top of each other, each smaller than the one below it."""
+    out, z = [], 0.0
+    hx, hy = rng.uniform(0.05, 0.12), rng.uniform(0.04, 0.09)
+    for i in range(k):
+        if i and rng.uniform() < 0.3:
+            mesh = _upright_box_or_can(rng)
+            if np.any(mesh.half_extents[:2] > [hx, hy]):
+                mesh = assets.box(hx * rng.uniform(0.5, 0.9), hy * rng.uniform(0.5, 0.9), rng.uniform(0.015, 0.05))
+        else:
+            thick = rng.uniform(0.006, 0.03) if rng.uniform() < 0.6 else rng.uniform(0.02, 0.06)
+            mesh = assets.box(hx, hy, thick, "book" if thick < 0.03 else "box")
+        rot = _yaw(rng.normal(0.0, 0.15))
+        lo, hi = _resting(mesh, rot)
+        slack = np.maximum(np.array([hx, hy]) - mesh.half_extents[:2], 0.0)
+        xy = rng.uniform(-0.5, 0.5, 2) * slack
+        out.append((mesh, rot, np.array([xy[0], xy[1], z + _LIFT - lo[2]])))
+        z += _LIFT + hi[2] - lo[2]
+        hx, hy = hx * rng.uniform(0.6, 1.0), hy * rng.uniform(0.6, 1.0)
+    return out
+
+
+def _lean(rng: np.random.Generator) -> list:
+    """A box standing, and a board, book or can tilted towards its +x face, the top against it."""
+    support = assets.box(rng.uniform(0.03, 0.08), rng.uniform(0.04, 0.1), rng.uniform(0.06, 0.13))
+    s_he = support.half_extents
+    alpha = rng.uniform(np.deg2rad(12), np.deg2rad(35))
+    for _ in range(10):
+        if rng.uniform() < 0.7:
+            c = rng.uniform(0.6, 1.0) * s_he[2] / np.cos(alpha)
+            leaner = assets.box(rng.uniform(0.003, 0.015), rng.uniform(0.03, 0.08), max(c, 0.03), "board")
+        else:
+            c = rng.uniform(0.6, 1.0) * s_he[2] / np.cos(alpha)
+            leaner = assets.cylinder(rng.uniform(0.012, 0.03), 2 * max(c, 0.03))
+        rot = Rotation.from_euler("y", -alpha).as_matrix()  # its top towards -x, the support
+        lo, hi = _resting(leaner, rot)
+        if hi[2] - lo[2] < 2 * s_he[2] * 0.95:
+            break
+    x = s_he[0] + 0.001 - lo[0]
+    y = rng.uniform(-0.4, 0.4) * max(s_he[1] - leaner.half_extents[1], 0.0)
+    return [(support, np.eye(3), np.array([0.0, 0.0, _LIFT + s_he[2]])),
+            (leaner, rot, np.array([x, y, _LIFT - lo[2]]))]
+
+
+def _flat_object(rng: np.random.Generator) -> assets.Mesh:
+    """A sheet of paper or card (1-5 mm), a book, or a marker (a thin cylinder lying down)."""
+    u = rng.uniform()
+    if u < 0.35:
+        return assets.box(rng.uniform(0.05, 0.15), rng.uniform(0.04, 0.11), rng.uniform(0.0005, 0.0025), "paper")
+    if u < 0.65:
+        return assets.box(rng.uniform(0.06, 0.13), rng.uniform(0.045, 0.1), rng.uniform(0.006, 0.025), "book")
+    return assets.lying(assets.cylinder(rng.uniform(0.005, 0.011), rng.uniform(0.09, 0.15), segments=12),
+                        "marker")
+
+
+def _random_object(rng: np.random.Generator, *, ycb_p: float, primitive_p: float,
+                   flat_p: float = 0.0) -> assets.Mesh:
+    """A flat object (``flat_p``), a YCB mesh, a primitive or a random mesh, scaled to a
+    tabletop size (longest side 3-30 cm)."""
+    if flat_p > 0 and rng.uniform() < flat_p:
+        return _flat_object(rng)
     u = rng.uniform()
     if u < ycb_p:
         names = assets.ycb_names()
