@@ -15,6 +15,7 @@ import hashlib
 import importlib.util
 import logging
 import os
+import sys
 import tempfile
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -203,6 +204,7 @@ def read_obj_parts(text: str) -> List[np.ndarray]:
 @contextlib.contextmanager
 def _quiet_stdout():
     """Silences the C-level standard output (V-HACD prints its progress there)."""
+    sys.stdout.flush()  # what Python printed before goes out first
     try:
         fd = os.dup(1)
     except OSError:
