@@ -59,6 +59,58 @@ def _hull_mask(mask: np.ndarray) -> np.ndarray:
     return out.astype(bool)
 
 
+def _accumulate(table: Dict[int, Tuple[int, int]], keys: np.ndarray, hits: np.ndarray) -> None:
+    """table[key] += (pairs with that key, those of them hit), for (n,) int keys and bool hits."""
+    uniq, inv = np.unique(keys, return_inverse=True)
+    n = np.bincount(inv, minlength=len(uniq))
+    e = np.bincount(inv, weights=hits.astype(np.float64), minlength=len(uniq))
+    for kval, nk, ek in zip(uniq.tolist(), n.tolist(), e.tolist()):
+        n0, e0 = table.get(int(kval), (0, 0))
+        table[int(kval)] = (n0 + int(nk), e0 + int(ek))
+
+
+def _normals(xyz: np.ndarray, step: int = 2) -> Tuple[np.ndarray, np.ndarray]:
+    """(h, w, 3) unit surface normals of (h, w, 3) points from central differences ``step``
+    pixels wide, and (h, w) bool: where the four points they use and the point itself are valid."""
+    valid = xyz[..., 2] > 0
+    dx, dy = np.zeros_like(xyz), np.zeros_like(xyz)
+    ok = np.zeros(valid.shape, dtype=bool)
+    s = step
+    dx[:, s:-s] = xyz[:, 2 * s:] - xyz[:, :-2 * s]
+    dy[s:-s] = xyz[2 * s:] - xyz[:-2 * s]
+    ok[s:-s, s:-s] = (valid[s:-s, 2 * s:] & valid[s:-s, :-2 * s] & valid[2 * s:, s:-s] & valid[:-2 * s, s:-s]
+                      & valid[s:-s, s:-s])
+    n = np.cross(dx, dy)
+    length = np.linalg.norm(n, axis=-1)
+    ok &= length > 0
+    return n / np.maximum(length, 1e-12)[..., None], ok
+
+
+def _creases(split: np.ndarray, xyz: np.ndarray, base: int, *, offset: int, max_angle: float
+             ) -> Dict[int, Tuple[int, int]]:
+    """a * base + b -> (border pixel pairs of masks a < b of ``split`` sampled, those whose
+    surface normals, ``offset`` pixels into either side, differ by more than ``max_angle``
+    degrees: a crease where two objects meet, not one smooth surface)."""
+    normals, ok = _normals(xyz, step=max(1, int(offset) // 2))
+    cos_max = np.cos(np.radians(max_angle))
+    out: Dict[int, Tuple[int, int]] = {}
+    k = int(offset)
+    for lab, nrm, good in ((split, normals, ok), (split.T, normals.transpose(1, 0, 2), ok.T)):
+        w = lab.shape[1]
+        if w < 2 * k + 1:
+            continue
+        # a border pair (x, x + 1), its samples at x - k + 1 and x + k (each k pixels from the border)
+        la, l0, l1, lb = (lab[:, j: j + w - 2 * k + 1] for j in (0, k - 1, k, 2 * k - 1))
+        na, nb = nrm[:, : w - 2 * k + 1], nrm[:, 2 * k - 1:]
+        ga, gb = good[:, : w - 2 * k + 1], good[:, 2 * k - 1:]
+        sel = (l0 > 0) & (l1 > 0) & (l0 != l1) & (la == l0) & (lb == l1) & ga & gb
+        if not sel.any():
+            continue
+        crease = np.abs(np.sum(na[sel] * nb[sel], axis=-1)) < cos_max
+        _accumulate(out, np.minimum(l0[sel], l1[sel]) * base + np.maximum(l0[sel], l1[sel]), crease)
+    return out
+
+
 class TableRefiner:
     """Refine a predicted label map with the table plane of the frame's depth (see the module).
 
@@ -85,7 +137,9 @@ class TableRefiner:
     """
 
     def __init__(self, *, min_support: float = 0.3, min_share: float = 0.2, split_share: float = 0.2,
-                 edge_factor: float = 3.0, min_edge_share: float = 0.25, add_missed: bool = True,
+                 min_enclosure: float = 0.3, edge_factor: float = 3.0, min_edge_share: float = 0.25,
+                 crease_angle: float = 30.0, max_crease_share: float = 0.5, normal_offset: int = 6,
+                 add_missed: bool = True,
                  min_height: float = 0.01, neighbour_gap: float = 0.015, min_area: int = 300,
                  plane_threshold: float = 0.01, seed: int = 0, score_threshold: Optional[float] = None):
         if not 0.0 <= min_support <= 1.0 or not 0.0 < min_share <= 1.0:
@@ -96,6 +150,12 @@ class TableRefiner:
         self.split_share = float(split_share)
         self.edge_factor = float(edge_factor)
         self.min_edge_share = float(min_edge_share)
+        self.min_enclosure = float(min_enclosure)
+        self.crease_angle = float(crease_angle)
+        self.max_crease_share = float(max_crease_share)
+        if normal_offset < 1:
+            raise ValueError(f"TableRefiner: need normal_offset >= 1, got {normal_offset}")
+        self.normal_offset = int(normal_offset)
         self.add_missed = bool(add_missed)
         if min_height < 0 or neighbour_gap <= 0 or min_area < 0:
             raise ValueError(f"TableRefiner: need min_height >= 0, neighbour_gap > 0, min_area >= 0; got "
@@ -111,34 +171,46 @@ class TableRefiner:
         return self.score_threshold is not None and not score > self.score_threshold
 
     def _join_smooth(self, split: np.ndarray, xyz: np.ndarray) -> np.ndarray:
-        """(h, w) ids of one component split between masks: the masks whose common border
-        crosses no depth edge joined (each group takes the id of its largest member)."""
+        """(h, w) ids of one component split between masks: the masks that meet along one
+        continuous surface joined (each group takes the id of its largest member)."""
         ids = [int(i) for i in np.unique(split) if i > 0]
-        pairs = {}  # a * (max id + 1) + b -> (pixel pairs across the a|b border, those across a depth edge)
+        base = max(ids) + 1
         shifts = (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
                   ((slice(None, -1), slice(None)), (slice(1, None), slice(None))))
         inside = [np.linalg.norm(xyz[a][(split[a] > 0) & (split[a] == split[b])] -
                                  xyz[b][(split[a] > 0) & (split[a] == split[b])], axis=-1) for a, b in shifts]
         spacing = float(np.median(np.concatenate(inside))) if sum(len(d) for d in inside) else 0.0
+        steps: Dict[int, Tuple[int, int]] = {}  # a * base + b -> (pixel pairs across the a|b border, depth steps)
         for a_sl, b_sl in shifts:
             la, lb = split[a_sl], split[b_sl]
             border = (la > 0) & (lb > 0) & (la != lb)
             if not border.any():
                 continue
             step = np.linalg.norm(xyz[a_sl][border] - xyz[b_sl][border], axis=-1) > self.edge_factor * spacing
-            lo, hi = np.minimum(la[border], lb[border]), np.maximum(la[border], lb[border])
-            key = lo * (max(ids) + 1) + hi
-            for kval in np.unique(key):
-                sel = key == kval
-                n, e = pairs.get(int(kval), (0, 0))
-                pairs[int(kval)] = (n + int(sel.sum()), e + int(step[sel].sum()))
-        # the masks whose common border crosses no depth edge form one object
+            _accumulate(steps, np.minimum(la[border], lb[border]) * base + np.maximum(la[border], lb[border]), step)
+        creases = _creases(split, xyz, base, offset=self.normal_offset, max_angle=self.crease_angle)
+        # each mask's outline: its pixel pairs with any other pixel (other masks, the rest of the box, beyond it)
+        padded = np.pad(split, 1)
+        outline = np.zeros(base, dtype=np.int64)
+        for a_sl, b_sl in shifts:
+            la, lb = padded[a_sl], padded[b_sl]
+            differ = la != lb
+            outline += np.bincount(la[differ], minlength=base) + np.bincount(lb[differ], minlength=base)
+        sizes = {i: int((split == i).sum()) for i in ids}
+        # one object: the smaller mask is largely enclosed by the larger one, and the surface runs
+        # on across their border: (almost) no depth step, normals that agree on most of it
+        joined = []
+        for kval, (n, e) in steps.items():
+            a, b = divmod(kval, base)
+            small = min((a, b), key=lambda i: (sizes[i], i))
+            m, c = creases.get(kval, (0, 0))
+            if (n >= self.min_enclosure * outline[small] and e < self.min_edge_share * n
+                    and m > 0 and c <= self.max_crease_share * m):
+                joined.append((a, b))
         index = {i: k for k, i in enumerate(ids)}
-        joined = [divmod(kval, max(ids) + 1) for kval, (n, e) in pairs.items() if e < self.min_edge_share * n]
         rows, cols = [index[a] for a, _ in joined], [index[b] for _, b in joined]
         graph = coo_matrix((np.ones(len(joined), dtype=np.int8), (rows, cols)), shape=(len(ids), len(ids)))
         _, group = connected_components(graph, directed=False)
-        sizes = {i: int((split == i).sum()) for i in ids}
         groups = {}
         for i, g in zip(ids, group):
             groups.setdefault(int(g), []).append(i)
