@@ -19,12 +19,16 @@ frame, on the other hand, marks an object's extent sharply wherever it stands on
 4. every support component goes to the kept instances that cover it: to one instance whole,
    split between several by their masks (touching objects that depth alone merges; a pixel
    no mask covers goes to the nearest covered one), or, covered by none, it becomes an object
-   of its own (one the model missed). Two masks keep their split of a component only where
-   the depth steps between them (touching objects meet at an occluding edge; a model that
-   cuts one object along a printed pattern cuts a smooth surface): the share of neighbouring
-   pixel pairs across their border that lie more than ``edge_factor`` times the component's
-   median neighbour spacing apart in 3-D must reach ``min_edge_share``, else the two are one
-   object;
+   of its own (one the model missed). A split the model made is kept: objects side by side
+   at one depth meet without a depth step, so its absence is no evidence of one object. Two
+   masks of a component are joined only on positive evidence that a print cut one surface:
+   the smaller is largely enclosed by the larger (at least ``min_enclosure`` of its outline's
+   pixel pairs lie on their common border) and the surface runs on across the border, with
+   no depth step (fewer than ``min_edge_share`` of the pixel pairs across it lie more than
+   ``edge_factor`` times the component's median neighbour spacing apart) and no crease (the
+   surface normals ``normal_offset`` pixels into either side differ by more than
+   ``crease_angle`` degrees on at most ``max_crease_share`` of it; where two objects touch,
+   their surfaces meet at an angle);
 5. an instance that received several large components apart in 3-D (objects the model
    merged) is split into one object per component;
 6. each resulting object keeps the pixels of its instance's mask that are not support but
@@ -90,7 +94,8 @@ def _creases(split: np.ndarray, xyz: np.ndarray, base: int, *, offset: int, max_
              ) -> Dict[int, Tuple[int, int]]:
     """a * base + b -> (border pixel pairs of masks a < b of ``split`` sampled, those whose
     surface normals, ``offset`` pixels into either side, differ by more than ``max_angle``
-    degrees: a crease where two objects meet, not one smooth surface)."""
+    degrees: a crease where two objects meet, not one smooth surface). The normals come from
+    central differences ``offset // 2`` pixels wide, so that a sample sees one side only."""
     normals, ok = _normals(xyz, step=max(1, int(offset) // 2))
     cos_max = np.cos(np.radians(max_angle))
     out: Dict[int, Tuple[int, int]] = {}
@@ -122,10 +127,14 @@ class TableRefiner:
             support lies in it (a small object touching a large one).
         split_share: an instance is split (step 5) when each of its components holds at
             least this fraction of its support pixels (and the components' minimum area).
-        edge_factor, min_edge_share: two masks split a support component only where at least
+        min_enclosure, edge_factor, min_edge_share, crease_angle, max_crease_share, normal_offset:
+            two masks that split a support component are joined only when at least
+            ``min_enclosure`` of the smaller one's outline borders the larger one, fewer than
             ``min_edge_share`` of the pixel pairs across their border are more than
             ``edge_factor`` times the component's median neighbour spacing apart (a depth
-            edge, not a smooth surface; the spacing follows the resolution and the distance).
+            step; the spacing follows the resolution and the distance) and at most
+            ``max_crease_share`` of the border's normal pairs, sampled ``normal_offset`` pixels
+            into either side, differ by more than ``crease_angle`` degrees (step 4).
         add_missed: support components no kept instance covers become objects of their own.
             The model gave them no score: their score is 0.0.
         score_threshold: None (default): keep every object; a number: the refined map holds
@@ -150,6 +159,10 @@ class TableRefiner:
         self.split_share = float(split_share)
         self.edge_factor = float(edge_factor)
         self.min_edge_share = float(min_edge_share)
+        for name, value in (("min_enclosure", min_enclosure), ("min_edge_share", min_edge_share),
+                            ("max_crease_share", max_crease_share)):
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"TableRefiner: need 0 <= {name} <= 1, got {value}")
         self.min_enclosure = float(min_enclosure)
         self.crease_angle = float(crease_angle)
         self.max_crease_share = float(max_crease_share)

@@ -4,7 +4,7 @@ import pytest
 from scipy import ndimage
 
 from msm_plugin.modeling.test_time import TableRefiner
-from helpers.box_scene import make_scene
+from helpers.box_scene import CAMERA, make_scene
 
 # two boxes apart, and two boxes touching (depth alone merges them; of different heights, so
 # that depth steps along their common border: flush boxes with coplanar faces look like one)
@@ -109,17 +109,35 @@ def test_bad_arguments_are_named():
         _refiner()(s.label[:10], s.xyz, {})
 
 
-def test_a_mask_split_along_a_smooth_surface_is_joined_again():
-    s = make_scene(boxes=APART)
-    pred = s.label.copy()
-    ys, xs = np.nonzero(s.label == 1)
-    cut = (s.label == 1) & (np.arange(pred.shape[1])[None, :] > xs.mean())
-    pred[cut] = 3  # the model cut box 1 in two along a printed pattern: no depth edge between
-    out, scores = _refiner()(pred, s.xyz, {1: 0.9, 2: 0.8, 3: 0.7})
-    assert sorted(np.unique(out)) == [0, 1, 2]
+def _large_scene(boxes):
+    """A 240 x 320 scene (the camera's focal lengths doubled): faces wide enough to sample
+    surface normals a few pixels either side of a border."""
+    return make_scene(height=240, width=320, camera={k: 2 * v for k, v in CAMERA.items()}, boxes=boxes)
+
+
+def test_objects_side_by_side_at_one_depth_stay_split_where_the_model_splits_them():
+    # two boxes of one height, flush: no depth step and no crease between them, one block to depth
+    s = _large_scene(((-0.05, 0.0, 0.05, 0.05, 0.08), (0.05, 0.0, 0.05, 0.05, 0.08)))
+    assert len(np.unique(s.label)) == 3
+    out, scores = _refiner()(s.label, s.xyz, {1: 0.9, 2: 0.8})
+    assert sorted(np.unique(out)) == [0, 1, 2] and scores == {1: 0.9, 2: 0.8}
     assert _is_box(out, s, 1) and _is_box(out, s, 2)
-    split = TableRefiner(min_edge_share=0.0)(pred, s.xyz, {1: 0.9, 2: 0.8, 3: 0.7})[0]
-    assert len(np.unique(split)) == 4  # without the depth-edge test the cut stays
+
+
+def test_a_fragment_cut_out_of_one_flat_face_is_joined_again():
+    s = _large_scene(((-0.1, 0.0, 0.1, 0.08, 0.05), (0.15, 0.05, 0.04, 0.06, 0.05)))
+    height = np.abs(s.xyz @ s.normal + s.offset)
+    top = (s.label == 1) & (np.abs(height - 0.05) < 0.002)  # box 1's top face
+    fragment = ndimage.binary_erosion(top, iterations=14)  # well inside it
+    assert 0 < fragment.sum() < 0.3 * (s.label == 1).sum()
+    pred = np.where(fragment, 3, s.label)  # the model cut a print out of the face
+    out, scores = _refiner()(pred, s.xyz, {1: 0.9, 2: 0.8, 3: 0.7})
+    assert sorted(np.unique(out)) == [0, 1, 2] and scores == {1: 0.9, 2: 0.8}
+    assert _is_box(out, s, 1) and _is_box(out, s, 2)
+    # the same face cut in two halves: neither half encloses the other, no evidence: kept split
+    ys, xs = np.nonzero(s.label == 1)
+    halves = np.where((s.label == 1) & (np.arange(pred.shape[1])[None, :] > xs.mean()), 3, s.label)
+    assert len(np.unique(_refiner()(halves, s.xyz, {1: 0.9, 2: 0.8, 3: 0.7})[0])) == 4
 
 
 def test_a_mask_over_two_objects_and_the_table_between_gives_each_only_its_own_hull():
