@@ -104,6 +104,8 @@ def test_no_table_leaves_the_label_map_as_it_is():
 def test_bad_arguments_are_named():
     with pytest.raises(ValueError, match="min_support"):
         TableRefiner(min_support=1.5)
+    with pytest.raises(ValueError, match="min_enclosure"):
+        TableRefiner(min_enclosure=2.0)
     s = make_scene(boxes=APART)
     with pytest.raises(ValueError, match="differ in size"):
         _refiner()(s.label[:10], s.xyz, {})
