@@ -222,7 +222,8 @@ class Predictor:
             refiner.score_threshold = score_threshold  # the objects it adds are held to it too
         self._init(TestTimeWrapper(model=wrapper.model,
                                    input_size=wrapper.input_size if input_size is None else input_size,
-                                   table_refiner=refiner), device)
+                                   table_refiner=refiner, edge_refiner=wrapper.edge_refiner,
+                                   edge_refine_last=wrapper.edge_refine_last), device)
 
     @classmethod
     def from_model(cls, model, *, input_size: Optional[Sequence[int]] = None, device: str = "cpu",
@@ -235,12 +236,14 @@ class Predictor:
 
         _check_device(device)
         refiner = TableRefiner() if table_refine is True else table_refine or None
+        edges = {}
         if isinstance(model, TestTimeWrapper):
             input_size = model.input_size if input_size is None else input_size
             refiner = model.table_refiner if table_refine is None else refiner
+            edges = dict(edge_refiner=model.edge_refiner, edge_refine_last=model.edge_refine_last)
             model = model.model
         self = cls.__new__(cls)
-        self._init(TestTimeWrapper(model=model, input_size=input_size, table_refiner=refiner), device)
+        self._init(TestTimeWrapper(model=model, input_size=input_size, table_refiner=refiner, **edges), device)
         return self
 
     def _init(self, wrapper, device: str) -> None:
