@@ -223,7 +223,7 @@ class Predictor:
         self._init(TestTimeWrapper(model=wrapper.model,
                                    input_size=wrapper.input_size if input_size is None else input_size,
                                    table_refiner=refiner, edge_refiner=wrapper.edge_refiner,
-                                   edge_refine_last=wrapper.edge_refine_last), device)
+                                   final_edge_refiner=wrapper.final_edge_refiner), device)
 
     @classmethod
     def from_model(cls, model, *, input_size: Optional[Sequence[int]] = None, device: str = "cpu",
@@ -231,7 +231,8 @@ class Predictor:
         """Wrap an already built model of the inference contract (docs/CONTRACTS.md), e.g. an
         ONNX runner. ``table_refine``: None or False: off; True: a ``TableRefiner()`` (its
         defaults are the shipped model's settings); a TableRefiner: refine with it. A
-        TestTimeWrapper ``model`` keeps its own stages unless these arguments say otherwise."""
+        TestTimeWrapper ``model`` keeps its own stages (its edge refiners too) unless these
+        arguments say otherwise."""
         from msm_plugin.modeling.test_time import TableRefiner, TestTimeWrapper
 
         _check_device(device)
@@ -240,7 +241,7 @@ class Predictor:
         if isinstance(model, TestTimeWrapper):
             input_size = model.input_size if input_size is None else input_size
             refiner = model.table_refiner if table_refine is None else refiner
-            edges = dict(edge_refiner=model.edge_refiner, edge_refine_last=model.edge_refine_last)
+            edges = dict(edge_refiner=model.edge_refiner, final_edge_refiner=model.final_edge_refiner)
             model = model.model
         self = cls.__new__(cls)
         self._init(TestTimeWrapper(model=model, input_size=input_size, table_refiner=refiner, **edges), device)

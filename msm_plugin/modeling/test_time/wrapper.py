@@ -47,9 +47,10 @@ class TestTimeWrapper(nn.Module):
     ``refined_label_map`` when it has one, else ``label_map``) is refined with the input's
     full-resolution XYZ (:class:`TableRefiner`). With an ``edge_refiner`` the outlines of that
     label map are snapped to the full-resolution frame's colour and depth edges
-    (:class:`EdgeRefiner`), before the table refiner or after it (``edge_refine_last``).
+    (:class:`EdgeRefiner`) before the table refiner, and with a ``final_edge_refiner`` the
+    outlines of the result once more (after the table refiner, whose outlines follow the depth).
 
-    Each output dict is the model's, plus, with a table or an edge refiner: ``"refined_label_map"``
+    Each output dict is the model's, plus, with any refiner: ``"refined_label_map"``
     (H, W) int64 and ``"refined_instances"`` ``{"masks": (N, H, W) bool, "scores": (N,)
     float}`` (row k is id k + 1; replacing a ZoomInRefiner's), and ``"table_plane"``, the
     frame's TablePlane (fitted once, None without one or without a table refiner). The evaluator scores
@@ -63,14 +64,14 @@ class TestTimeWrapper(nn.Module):
         model: the segmenter.
         input_size: (h, w) the model runs at, or None for the input's own size.
         table_refiner: a TableRefiner, or None to keep the model's masks.
-        edge_refiner: an EdgeRefiner, or None to keep the outlines.
-        edge_refine_last: with both refiners: False (default): the edge refiner sharpens the
-            model's label map and the table refiner refines the result; True: the edge
-            refiner sharpens the table refiner's result.
+        edge_refiner: an EdgeRefiner for the model's label map (before the table refiner), or
+            None to keep the model's outlines.
+        final_edge_refiner: an EdgeRefiner for the final label map (after the table
+            refiner), or None.
     """
 
     def __init__(self, *, model: nn.Module, input_size: Optional[Sequence[int]] = None, table_refiner=None,
-                 edge_refiner=None, edge_refine_last: bool = False):
+                 edge_refiner=None, final_edge_refiner=None):
         super().__init__()
         if input_size is not None and (len(input_size) != 2 or min(int(s) for s in input_size) < 1):
             raise ValueError(f"TestTimeWrapper: input_size must be (h, w) >= 1, got {input_size}")
@@ -78,7 +79,7 @@ class TestTimeWrapper(nn.Module):
         self.input_size = None if input_size is None else tuple(int(s) for s in input_size)
         self.table_refiner = table_refiner
         self.edge_refiner = edge_refiner
-        self.edge_refine_last = bool(edge_refine_last)
+        self.final_edge_refiner = final_edge_refiner
         self.register_state_dict_post_hook(_strip_inner_prefix)
         self.register_load_state_dict_pre_hook(_add_inner_prefix)
 
@@ -90,7 +91,7 @@ class TestTimeWrapper(nn.Module):
             raise ValueError("TestTimeWrapper: the table refiner needs 'xyz' in every input")
         with torch.no_grad():
             outputs = self.model([self._resized(x) for x in batched_inputs])
-            if self.table_refiner is None and self.edge_refiner is None:
+            if self.table_refiner is None and self.edge_refiner is None and self.final_edge_refiner is None:
                 return outputs
             return [self._refine(x, out) for x, out in zip(batched_inputs, outputs)]
 
@@ -121,16 +122,15 @@ class TestTimeWrapper(nn.Module):
         # id j + 1 is the j-th instance (the model's label map is painted in score order)
         scores = {j + 1: float(s) for j, s in enumerate(as_numpy(scores).tolist())}
         refined = as_numpy(label).astype(np.int64)
-        edges = self.edge_refiner is not None
-        if edges and not self.edge_refine_last:
-            refined = self._sharpen(x, refined, xyz)
+        if self.edge_refiner is not None:
+            refined = self._sharpen(self.edge_refiner, x, refined, xyz)
         plane = None
         if self.table_refiner is not None:
             plane = self.table_refiner.fit_plane(xyz)
             if plane is not None:
                 refined, scores = self.table_refiner(refined, xyz, scores, plane=plane)
-        if edges and self.edge_refine_last:
-            refined = self._sharpen(x, refined, xyz)
+        if self.final_edge_refiner is not None:
+            refined = self._sharpen(self.final_edge_refiner, x, refined, xyz)
         refined = torch.from_numpy(refined).to(label.device)
         ids = torch.arange(1, int(refined.max()) + 1 if refined.numel() else 1, device=refined.device)
         result = dict(out)
@@ -142,10 +142,11 @@ class TestTimeWrapper(nn.Module):
         result["table_plane"] = plane
         return result
 
-    def _sharpen(self, x: Dict[str, Any], label: np.ndarray, xyz: Optional[np.ndarray]) -> np.ndarray:
+    @staticmethod
+    def _sharpen(refiner, x: Dict[str, Any], label: np.ndarray, xyz: Optional[np.ndarray]) -> np.ndarray:
         """(H, W) int64 ``label`` with its outlines on the input's colour and depth edges."""
         bgr = np.clip(_hwc(x["image"]), 0, 255).astype(np.uint8)
-        return self.edge_refiner(label, bgr, xyz)
+        return refiner(label, bgr, xyz)
 
 
 def trained_model(model: nn.Module) -> nn.Module:

@@ -1,5 +1,5 @@
 """EdgeRefiner: a blocky (upsampled-looking) outline snaps to the frame's colour and depth edges;
-TestTimeWrapper runs it on a model's label map, before or after the table refiner."""
+TestTimeWrapper runs it on a model's label map (before the table refiner) and on the final one."""
 import numpy as np
 import pytest
 import torch
@@ -139,11 +139,11 @@ class _Blocky(nn.Module):
                 for _ in batched_inputs]
 
 
-@pytest.mark.parametrize("last", [False, True])
-def test_the_wrapper_sharpens_the_model_label_map(last):
+@pytest.mark.parametrize("where", [("edge_refiner",), ("final_edge_refiner",), ("edge_refiner", "final_edge_refiner")])
+def test_the_wrapper_sharpens_the_model_label_map(where):
     bgr, xyz, truth = _frame()
     blocky = _blocky(truth)
-    wrapper = test_time.TestTimeWrapper(model=_Blocky(blocky), edge_refiner=_refiner(), edge_refine_last=last).eval()
+    wrapper = test_time.TestTimeWrapper(model=_Blocky(blocky), **{k: _refiner() for k in where}).eval()
     (out,) = wrapper([model_input(bgr, xyz)])
     torch.testing.assert_close(out["label_map"], torch.from_numpy(blocky))  # the model's own, as it was
     refined = out["refined_label_map"]
