@@ -24,7 +24,7 @@ Training trains the wrapped MSMFormer (its checkpoints have the MSMFormer's tens
 from msm_plugin.config import LazyCall as L
 from msm_plugin.scenegen import synthetic_tabletop_dicts
 from msm_plugin.model_zoo import MAIN_JOB_WEIGHTS
-from msm_plugin.modeling.test_time import TableRefiner, TestTimeWrapper
+from msm_plugin.modeling.test_time import EdgeRefiner, TableRefiner, TestTimeWrapper
 
 from .msmformer_rgbd import dataloader, lr_multiplier, optimizer, train
 from .msmformer_rgbd import model as _msmformer
@@ -50,11 +50,15 @@ train.max_iter = ITERS
 train.checkpointer = dict(period=100, max_to_keep=2)
 optimizer.lr = 3e-4  # fine-tuning: 1e-3 is the main job's rate from random weights
 
-# At test time: the frame at the training size, the masks refined with the table plane at
-# full resolution (msm-segment --no-table-refine keeps the model's own). Physical settings
-# (1 cm over the table, 1.5 cm between neighbouring points), not tuned on any frame.
+# At test time: the frame at the training size; the model's outlines snapped to the frame's
+# colour and depth edges (EdgeRefiner: its masks come from a 60 x 80 grid), then refined with
+# the table plane at full resolution, then snapped again within 2 pixels (msm-segment
+# --no-table-refine keeps the model's own masks). Physical settings (1 cm over the table,
+# 1.5 cm between neighbouring points), not tuned on any frame; docs/RESULTS.md measures each stage.
 model = L(TestTimeWrapper)(
     model=_msmformer,
     input_size=[HEIGHT, WIDTH],
     table_refiner=L(TableRefiner)(min_support=0.3, min_share=0.2),
+    edge_refiner=L(EdgeRefiner)(),
+    final_edge_refiner=L(EdgeRefiner)(band=2, radius=10, step=2),
 )

@@ -8,7 +8,7 @@ model:
       in_channels: '${..backbone.embedding_dim}', mask_dim: 64, memory_stride: 2}
     transformer_decoder: {_target_: msm_plugin.registry.build_transformer_decoder, name: MSDecoder, in_channels: '${..pixel_decoder.in_channels}',
       num_classes: 2, hidden_dim: 64, num_queries: 20, nheads: 4, dim_feedforward: 128, num_layers: 3,
-      mask_dim: '${..pixel_decoder.mask_dim}', num_feature_levels: 1, attention_impl: sdpa}
+      mask_dim: '${..pixel_decoder.mask_dim}', num_feature_levels: 1, attention_impl: sparse}
     criterion:
       _target_: msm_plugin.modeling.criterion.SetCriterion
       num_classes: ${..transformer_decoder.num_classes}
@@ -29,4 +29,8 @@ model:
     topk: 20
     overlap_threshold: 0.5
   input_size: [240, 320]
-  table_refiner: {_target_: msm_plugin.modeling.test_time.table_refine.TableRefiner, min_support: 0.3, min_share: 0.2}
+  table_refiner: {_target_: msm_plugin.modeling.test_time.table_refine.TableRefiner, min_support: 0.3,
+    min_share: 0.2}
+  edge_refiner: {_target_: msm_plugin.modeling.test_time.edge_refine.EdgeRefiner}
+  final_edge_refiner: {_target_: msm_plugin.modeling.test_time.edge_refine.EdgeRefiner, band: 2, radius: 10,
+    step: 2}
