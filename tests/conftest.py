@@ -1,5 +1,6 @@
 """Settings every test shares."""
 import os
+import tempfile
 
 import pytest
 import torch
@@ -8,6 +9,10 @@ import torch
 # tiny tensors, where threads cost more than they save, and a test's thread count (so its
 # float reduction order) does not depend on which files were collected with it.
 THREADS = int(os.environ.get("MSM_TEST_THREADS", "1"))
+
+# Caches the code writes under the datasets root (generated sets, the physics generator's
+# V-HACD parts) go to a temporary folder, not ./datasets of the checkout the tests run in.
+os.environ.setdefault("MSM_DATASETS", tempfile.mkdtemp(prefix="msm_test_datasets_"))
 
 
 @pytest.fixture(autouse=True)

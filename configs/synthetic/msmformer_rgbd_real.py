@@ -60,5 +60,5 @@ model = L(TestTimeWrapper)(
     input_size=[HEIGHT, WIDTH],
     table_refiner=L(TableRefiner)(min_support=0.3, min_share=0.2),
     edge_refiner=L(EdgeRefiner)(),
-    final_edge_refiner=L(EdgeRefiner)(band=2, radius=10, step=2),
+    final_edge_refiner=L(EdgeRefiner)(band=2, radius=9, step=3),
 )

@@ -13,7 +13,7 @@ time and metrics: docs/RESULTS.md.
 """
 from .msmformer_rgbd_real import HEIGHT, WIDTH, dataloader, lr_multiplier, model, optimizer, train
 
-ITERS = 1200
+ITERS = 1100
 
 dataloader.train.dataset.num_scenes = 400  # x 5 views
 # The published augmentations (UOIS-Net / MSMFormer mapper): depth gamma noise, smooth XYZ

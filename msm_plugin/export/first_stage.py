@@ -116,7 +116,8 @@ def build_first_stage(model_cfg: DictConfig, *, weights: Union[None, str, dict] 
 
 def load_first_stage(config_file: str, weights: str, *, overrides: Sequence[str] = ()) -> Tuple[FirstStage, dict]:
     """``FirstStage`` of a config file's MSMFormer with its checkpoint, and the config's
-    test-time settings ``{"input_size": [h, w] or None, "table_refiner": config dict or None}``
+    test-time settings ``{"input_size": [h, w] or None, "table_refiner", "edge_refiner",
+    "final_edge_refiner": config dict or None}``
     (a TestTimeWrapper's, or an older export's ``demo`` entry's).
 
     The config's ``model`` is an MSMFormer, or a TestTimeWrapper around one (the shipped
@@ -139,10 +140,17 @@ def load_first_stage(config_file: str, weights: str, *, overrides: Sequence[str]
     if "transformer_decoder" not in node:
         raise UserInputError(f"{config_file}: its model has no transformer_decoder; only an MSMFormer exports")
     size = None if test_time is None else test_time.get("input_size", None)
-    refiner = None if test_time is None else test_time.get("table_refiner", test_time.get("table_refine", None))
+
+    def stage(*names):  # the first of ``names`` the test-time settings have, as a plain dict
+        specs = [test_time.get(n, None) for n in names] if test_time is not None else []
+        spec = next((x for x in specs if x is not None), None)
+        return None if spec is None else LazyConfig.to_container(
+            OmegaConf.to_container(spec, resolve=True) if isinstance(spec, DictConfig) else spec)
+
     settings = {
         "input_size": None if size is None else [int(size[0]), int(size[1])],
-        "table_refiner": None if refiner is None else LazyConfig.to_container(
-            OmegaConf.to_container(refiner, resolve=True) if isinstance(refiner, DictConfig) else refiner),
+        "table_refiner": stage("table_refiner", "table_refine"),
+        "edge_refiner": stage("edge_refiner"),
+        "final_edge_refiner": stage("final_edge_refiner"),
     }
     return build_first_stage(node, weights=weights), settings

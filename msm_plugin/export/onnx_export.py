@@ -129,7 +129,9 @@ def export_onnx(
         dynamic: free height and width.
         test_time: the config's test-time settings, stored for runners:
             ``{"input_size": (h, w) the frames are resized to, "table_refiner": a
-            TableRefiner config dict}``, either None (``load_first_stage`` gives them).
+            TableRefiner config dict, "edge_refiner" and "final_edge_refiner": EdgeRefiner
+            config dicts}``, each None or absent when the config has none
+            (``load_first_stage`` gives them).
         opset: ONNX opset.
         check_dynamic: run the check of a dynamic export (costs a small forward pass).
 
@@ -152,7 +154,8 @@ def export_onnx(
         "fixed_size": None if dynamic else [int(s) for s in size],
         "input_size": None if test_time is None or test_time.get("input_size") is None
         else [int(s) for s in test_time["input_size"]],
-        "table_refiner": None if test_time is None else test_time.get("table_refiner"),
+        **{name: None if test_time is None else test_time.get(name)
+           for name in ("table_refiner", "edge_refiner", "final_edge_refiner")},
     })
     proto = onnx.load_from_string(graph)
     entry = proto.metadata_props.add()

@@ -31,8 +31,9 @@ class OnnxRuntimeModel:
     around its network, in the same code.
 
     Attributes ``score_threshold``, ``topk`` and ``overlap_threshold`` are read at every
-    call. ``input_size`` and ``build_table_refiner()`` are the exported config's test-time
-    stages, for the Predictor that wraps the runner (msm-segment does so).
+    call. ``input_size``, ``build_table_refiner()`` and ``build_edge_refiners()`` are the
+    exported config's test-time stages, for the Predictor that wraps the runner (msm-segment
+    does so).
 
     Args:
         onnx_file: the exported graph.
@@ -72,12 +73,22 @@ class OnnxRuntimeModel:
         size = meta.get("input_size")
         self.input_size = None if size is None else (int(size[0]), int(size[1]))
         self.table_refiner_config: Optional[dict] = meta.get("table_refiner")
+        # absent from files exported before the edge refiners existed: none
+        self.edge_refiner_config: Optional[dict] = meta.get("edge_refiner")
+        self.final_edge_refiner_config: Optional[dict] = meta.get("final_edge_refiner")
 
     def build_table_refiner(self):
-        """The exported config's TableRefiner (msm_plugin.geometry), or None when it had none."""
+        """The exported config's TableRefiner (msm_plugin.modeling.test_time), or None when it had none."""
         from msm_plugin.config import instantiate
 
         return None if self.table_refiner_config is None else instantiate(self.table_refiner_config)
+
+    def build_edge_refiners(self):
+        """(edge_refiner, final_edge_refiner): the exported config's EdgeRefiners, None where it had none."""
+        from msm_plugin.config import instantiate
+
+        return tuple(None if c is None else instantiate(c)
+                     for c in (self.edge_refiner_config, self.final_edge_refiner_config))
 
     @property
     def device(self) -> torch.device:

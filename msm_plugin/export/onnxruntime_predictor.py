@@ -3,6 +3,7 @@ node's ``backend: onnxruntime`` build it here, so both run the same stages."""
 from typing import Optional, Sequence
 
 from msm_plugin.inference import Predictor, check_input_size, check_score_threshold
+from msm_plugin.modeling.test_time import TestTimeWrapper
 
 from .onnxruntime_model import OnnxRuntimeModel
 
@@ -13,7 +14,8 @@ def build_onnxruntime_predictor(onnx_file: str, *, score_threshold: Optional[flo
                                 input_size: Optional[Sequence[int]] = None, table_refine: bool = True,
                                 num_threads: Optional[int] = None) -> Predictor:
     """A CPU Predictor of ``onnx_file`` (from tools/export_onnx.py) in onnxruntime, with the
-    test-time stages of the config it was exported from.
+    test-time stages of the config it was exported from (input size, edge refiners, table
+    refiner), so its label maps are the torch Predictor's.
 
     Args:
         onnx_file: the exported graph (FileNotFoundError or UserInputError naming it).
@@ -31,4 +33,7 @@ def build_onnxruntime_predictor(onnx_file: str, *, score_threshold: Optional[flo
     refiner = model.build_table_refiner() if table_refine else None
     if refiner is not None and score_threshold is not None:
         refiner.score_threshold = score_threshold  # as Predictor: the objects it adds are held to it too
-    return Predictor.from_model(model, input_size=input_size or model.input_size, table_refine=refiner)
+    edge, final_edge = model.build_edge_refiners()
+    wrapper = TestTimeWrapper(model=model, input_size=input_size or model.input_size, table_refiner=refiner,
+                              edge_refiner=edge, final_edge_refiner=final_edge)
+    return Predictor.from_model(wrapper)

@@ -32,5 +32,5 @@ model:
   table_refiner: {_target_: msm_plugin.modeling.test_time.table_refine.TableRefiner, min_support: 0.3,
     min_share: 0.2}
   edge_refiner: {_target_: msm_plugin.modeling.test_time.edge_refine.EdgeRefiner}
-  final_edge_refiner: {_target_: msm_plugin.modeling.test_time.edge_refine.EdgeRefiner, band: 2, radius: 10,
-    step: 2}
+  final_edge_refiner: {_target_: msm_plugin.modeling.test_time.edge_refine.EdgeRefiner, band: 2, radius: 9,
+    step: 3}

@@ -179,8 +179,9 @@ def argument_parser() -> argparse.ArgumentParser:
                    help="resize frames to this size for the model, each side 32-4096 (default: the config's input "
                         "size)")
     p.add_argument("--no-table-refine", action="store_true",
-                   help="keep the model's masks as they are (default: refine them with the table plane "
-                        "when the config has a table refiner, as the shipped model's does)")
+                   help="do not refine the masks with the table plane (default: refine them when the config "
+                        "has a table refiner, as the shipped model's does); the config's edge refiners, which "
+                        "snap the outlines to colour and depth edges, still run")
     p.add_argument("--allow-missing-depth", action="store_true",
                    help="segment a frame without any valid depth from colour alone (refused by default)")
     p.add_argument("--debug", action="store_true", help="show the traceback of an error")

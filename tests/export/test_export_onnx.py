@@ -16,7 +16,8 @@ pytest.importorskip("onnx")
 pytest.importorskip("onnxruntime")
 
 from msm_plugin.config import LazyConfig, instantiate  # noqa: E402
-from msm_plugin.export import OnnxRuntimeModel, build_first_stage, export_onnx, load_first_stage  # noqa: E402
+from msm_plugin.export import (OnnxRuntimeModel, build_first_stage, build_onnxruntime_predictor, export_onnx,  # noqa: E402
+                               load_first_stage)
 from msm_plugin.inference import Predictor  # noqa: E402
 from msm_plugin.inference.predictor import build_model  # noqa: E402
 from msm_plugin.model_zoo import DEFAULT_CONFIG, DEFAULT_WEIGHTS  # noqa: E402
@@ -78,6 +79,13 @@ def test_the_file_carries_the_preprocessing_and_the_test_time_stages(shipped):
     assert runner.input_size == (240, 320)
     refiner = runner.build_table_refiner()
     assert type(refiner).__name__ == "TableRefiner"
+    # the edge refiners travel too, with the config's settings
+    wrapper = build_model(DEFAULT_CONFIG, DEFAULT_WEIGHTS)
+    edge, final_edge = runner.build_edge_refiners()
+    for got, want in ((edge, wrapper.edge_refiner), (final_edge, wrapper.final_edge_refiner)):
+        assert (got is None) == (want is None)
+        if want is not None:
+            assert type(got) is type(want) and vars(got) == vars(want)
     assert OnnxRuntimeModel(onnx_file=path, score_threshold=0.9).score_threshold == 0.9
 
 
@@ -87,9 +95,8 @@ def test_label_maps_equal_torch_on_the_real_frames(shipped):
     from msm_plugin.data.frame import find_frames, load_frame
 
     _, path = shipped
-    runner = OnnxRuntimeModel(onnx_file=path, num_threads=THREADS)
     torch_predictor = Predictor()
-    onnx_predictor = Predictor.from_model(runner, input_size=runner.input_size, table_refine=runner.build_table_refiner())
+    onnx_predictor = build_onnxruntime_predictor(path, num_threads=THREADS)  # msm-segment --backend onnxruntime
     camera = read_camera_json(str(FRAMES / "camera_params.json"))
     jobs = find_frames(str(FRAMES))
     assert jobs

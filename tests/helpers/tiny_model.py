@@ -14,13 +14,19 @@ TINY = ["backbone.width=4", "backbone.embedding_dim=8", "pixel_decoder.in_channe
         "topk=4", "score_threshold=0.0"]
 
 
-def tiny_config(input_size=(48, 64)):
-    """The real-frames config with a tiny, always-predicting MSMFormer inside its wrapper."""
+def tiny_config(input_size=(48, 64), *, edges: bool = False):
+    """The real-frames config with a tiny, always-predicting MSMFormer inside its wrapper.
+    ``edges``: keep its edge refiners (off by default: the tests of the input size and the
+    table refiner compare against the table refiner alone; tests/inference/test_predictor.py
+    checks the whole chain)."""
     from msm_plugin.config import LazyConfig
 
     cfg = LazyConfig.load(str(REAL_CONFIG))
     cfg = LazyConfig.apply_overrides(cfg, [f"model.model.{o}" for o in TINY])
     cfg.model.input_size = list(input_size)
+    if not edges:
+        cfg.model.edge_refiner = None
+        cfg.model.final_edge_refiner = None
     return cfg
 
 

@@ -49,6 +49,24 @@ def test_prediction_is_numpy_at_the_frame_size_with_masks_per_id(tiny, frame):
     _same(pred, p.predict(frame.bgr, frame.xyz))
 
 
+def test_the_real_config_chains_edge_table_and_edge_refiners(frame):
+    from msm_plugin.config import instantiate
+    from msm_plugin.modeling.test_time import EdgeRefiner
+
+    cfg = tiny_config(edges=True)
+    torch.manual_seed(0)
+    p = Predictor.from_model(instantiate(cfg.model))
+    w = p.model
+    assert isinstance(w.edge_refiner, EdgeRefiner) and isinstance(w.final_edge_refiner, EdgeRefiner)
+    assert w.final_edge_refiner.band < w.edge_refiner.band  # the second pass only trims the depth outlines
+    pred = p(frame)
+    scores = Predictor.from_model(w.model, input_size=w.input_size)(frame).scores  # the model's own
+    snapped = w.edge_refiner(pred.model_label_map, frame.bgr, frame.xyz)
+    assert not np.array_equal(snapped, pred.model_label_map)  # the box scene's outlines move
+    refined, _ = w.table_refiner(snapped, frame.xyz, scores, plane=pred.table_plane)
+    np.testing.assert_array_equal(pred.label_map, w.final_edge_refiner(refined, frame.bgr, frame.xyz))
+
+
 def test_the_table_refiner_refines_the_model_map_with_the_one_plane(tiny, frame):
     p = Predictor(tiny[0], tiny[2])
     pred = p(frame)

@@ -15,6 +15,7 @@ import torch
 from msm_plugin.config import ConfigOverrideError, LazyConfig, instantiate
 from msm_plugin.engine import check_eval_weights, do_train
 from msm_plugin.utils import seed_all_rng
+from helpers.cli_batch import run_batch
 from helpers.cli_env import cli_env
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -25,17 +26,10 @@ TINY_EVAL = ROOT / "tests" / "configs" / "engine_tiny_eval.py"
 
 
 def _run(*argv, cwd):
-    return subprocess.run([sys.executable, *map(str, argv)], capture_output=True, text=True, env=cli_env(),
-                          timeout=300, cwd=cwd)
-
-
-def _error_line(run, prog="train_net.py"):
-    """The one-line message; fails on a traceback or another status than 2."""
-    assert "Traceback" not in run.stdout + run.stderr, run.stdout[-2000:] + run.stderr[-3000:]
-    assert run.returncode == 2, run.stdout[-2000:] + run.stderr[-3000:]
-    last = run.stderr.strip().splitlines()[-1]
-    assert last.startswith(f"{prog}: error: "), run.stderr[-3000:]
-    return last
+    """One command line in its own subprocess, as a batched case's result dict."""
+    run = subprocess.run([sys.executable, *map(str, argv)], capture_output=True, text=True, env=cli_env(),
+                         timeout=300, cwd=cwd)
+    return {"rc": run.returncode, "stdout": run.stdout, "stderr": run.stderr}
 
 
 @pytest.fixture(scope="module")
@@ -49,33 +43,78 @@ def finished_run(tmp_path_factory):
     return out
 
 
-def _copy(run_dir, tmp_path):
-    return Path(shutil.copytree(run_dir, tmp_path / "run"))  # copy2 keeps the mtimes (their order)
+class _Hostile:
+    def __reduce__(self):
+        return (os.system, ("echo pwned > hostile_ran.txt",))
+
+
+@pytest.fixture(scope="module")
+def cli(finished_run, tmp_path_factory):
+    """The command lines of the tests below, run in one subprocess (helpers.cli_batch: the
+    interpreter and torch start once): name -> (result {"rc", "stderr", "stdout"}, the case's
+    files). The batch's working directory is ``paths["cwd"]``."""
+    work = tmp_path_factory.mktemp("cli")
+    paths = {"cwd": work}
+    for name in ("rerun", "resume"):  # copies (copy2 keeps the mtimes, so their order)
+        paths[name] = Path(shutil.copytree(finished_run, work / name))
+    final = paths["resume"] / "model_final.pth"
+    final.write_bytes(final.read_bytes()[:1000])  # cut short, e.g. by a full disk
+    paths["stale"] = paths["resume"] / ".model_0000009.pth.k2j9x8ab.tmp"  # left by a kill during a write
+    paths["stale"].write_bytes(b"partial")
+    paths["rerun_final"] = (paths["rerun"] / "model_final.pth").read_bytes()
+    paths["cut"] = work / "cut.pth"
+    paths["cut"].write_bytes((finished_run / "model_final.pth").read_bytes()[:3000])
+    paths["hostile"] = work / "hostile.pth"
+    torch.save({"model": {"w": torch.zeros(1)}, "x": _Hostile()}, paths["hostile"])
+    cases = {
+        # the first case sets up the console log: later cases' logs go to their own stdout too
+        "other_weights": [TRAIN_NET, "--config-file", TINY, "--weights", finished_run / "model_final.pth",
+                          f"train.output_dir={work / 'new'}", "model.hidden=16", "train.max_iter=1"],
+        "rerun": [TRAIN_NET, "--config-file", TINY, f"train.output_dir={paths['rerun']}", "train.max_iter=12"],
+        "eval_no_weights": [TRAIN_NET, "--config-file", TINY_EVAL, "--eval-only", f"train.output_dir={work / 'e'}"],
+        "bad_override": [TRAIN_NET, "--config-file", TINY, f"train.output_dir={work / 'o'}", "train.max_iter=abc"],
+        "resume": [TRAIN_NET, "--config-file", TINY, "--resume", f"train.output_dir={paths['resume']}",
+                   "train.max_iter=14"],
+        "truncated": [TRAIN_NET, "--config-file", TINY, "--weights", paths["cut"], f"train.output_dir={work / 'o2'}"],
+        "hostile": [CONVERT, paths["hostile"], work / "dst.pth", "--config-file", TINY],
+    }
+    results = run_batch([{"argv": argv} for argv in cases.values()], work)
+    return dict(zip(cases, results)), paths
+
+
+def _line(result, prog="train_net.py"):
+    """The one-line message of a case; fails on a traceback or another status than 2."""
+    text = result["stdout"][-2000:] + result["stderr"][-3000:]
+    assert "Traceback" not in result["stdout"] + result["stderr"], text
+    assert result["rc"] == 2, text
+    last = result["stderr"].strip().splitlines()[-1]
+    assert last.startswith(f"{prog}: error: "), text
+    return last
 
 
 # 1 ------------------------------------------------------------------------------------------
-def test_rerun_without_resume_refuses_to_overwrite_a_finished_run(finished_run, tmp_path):
-    run_dir = _copy(finished_run, tmp_path)
-    before = (run_dir / "model_final.pth").read_bytes()
-    line = _error_line(_run(TRAIN_NET, "--config-file", TINY, f"train.output_dir={run_dir}", "train.max_iter=12",
-                            cwd=tmp_path))
+def test_rerun_without_resume_refuses_to_overwrite_a_finished_run(cli):
+    results, paths = cli
+    run_dir = paths["rerun"]
+    line = _line(results["rerun"])
     assert f"train.output_dir={run_dir} already holds the checkpoints of a finished run (model_final.pth" in line
     assert "rerun with --resume" in line and "a new train.output_dir=" in line
-    assert (run_dir / "model_final.pth").read_bytes() == before
+    assert (run_dir / "model_final.pth").read_bytes() == paths["rerun_final"]
     assert not (run_dir / "config.yaml").exists()  # stopped before writing anything
 
 
 # 3 ------------------------------------------------------------------------------------------
-def test_weights_of_another_config_are_refused_listing_the_keys(finished_run, tmp_path):
+def test_weights_of_another_config_are_refused_listing_the_keys(finished_run, cli):
+    results, paths = cli
     final = finished_run / "model_final.pth"
-    run = _run(TRAIN_NET, "--config-file", TINY, "--weights", final, f"train.output_dir={tmp_path / 'new'}",
-               "model.hidden=16", "train.max_iter=1", cwd=tmp_path)
-    line = _error_line(run)
+    run = results["other_weights"]
+    line = _line(run)
     assert f"Checkpoint {final} (layout 'ours') does not fit the model; nothing was loaded." in line
     assert "0 missing, 0 unexpected, 6 shape mismatches" in line
     assert "--weights-non-strict (train.init_strict=False)" in line
-    assert "  backbone.0.weight: (8, 4) vs (16, 4)" in run.stderr  # the listing, above the line
-    assert "Skip loading" not in run.stdout and not (tmp_path / "new" / "model_final.pth").exists()
+    assert "  backbone.0.weight: (8, 4) vs (16, 4)" in run["stderr"]  # the listing, above the line
+    assert "Starting training" not in run["stdout"] and "Model:" in run["stdout"]  # its log is captured
+    assert "Skip loading" not in run["stdout"] and not (paths["cwd"] / "new" / "model_final.pth").exists()
 
 
 def test_init_strict_false_starts_from_what_fits(finished_run, tmp_path, caplog):
@@ -108,9 +147,8 @@ def test_msm_segment_refuses_weights_of_another_config(tmp_path, capsys):
 
 
 # 4 ------------------------------------------------------------------------------------------
-def test_eval_only_without_weights_is_refused(tmp_path):
-    line = _error_line(_run(TRAIN_NET, "--config-file", TINY_EVAL, "--eval-only", f"train.output_dir={tmp_path / 'e'}",
-                            cwd=tmp_path))
+def test_eval_only_without_weights_is_refused(cli):
+    line = _line(cli[0]["eval_no_weights"])
     assert "--eval-only needs trained weights" in line and "--weights FILE.pth" in line
     assert "train.init_checkpoint" in line
 
@@ -130,9 +168,8 @@ def test_eval_only_of_the_refine_config_needs_both_stages_weights():
 
 
 # 12 -----------------------------------------------------------------------------------------
-def test_a_wrong_typed_override_is_named(tmp_path):
-    line = _error_line(_run(TRAIN_NET, "--config-file", TINY, f"train.output_dir={tmp_path / 'o'}", "train.max_iter=abc",
-                            cwd=tmp_path))
+def test_a_wrong_typed_override_is_named(cli):
+    line = _line(cli[0]["bad_override"])
     assert line == ("train_net.py: error: Override train.max_iter=abc: expected an integer (the config has 20), "
                     "got the string 'abc'.")
 
@@ -149,15 +186,12 @@ def test_wrong_typed_overrides_of_the_main_job(override, expected):
 
 
 # 13, 18 -------------------------------------------------------------------------------------
-def test_resume_skips_a_truncated_last_checkpoint_and_removes_stale_temporaries(finished_run, tmp_path):
-    run_dir = _copy(finished_run, tmp_path)
+def test_resume_skips_a_truncated_last_checkpoint_and_removes_stale_temporaries(cli):
+    results, paths = cli
+    run_dir, stale = paths["resume"], paths["stale"]
     final = run_dir / "model_final.pth"
-    final.write_bytes(final.read_bytes()[:1000])  # cut short, e.g. by a full disk
-    stale = run_dir / ".model_0000009.pth.k2j9x8ab.tmp"  # left by a kill during a write
-    stale.write_bytes(b"partial")
-    run = _run(TRAIN_NET, "--config-file", TINY, "--resume", f"train.output_dir={run_dir}", "train.max_iter=14",
-               cwd=tmp_path)
-    assert run.returncode == 0, run.stderr[-3000:]
+    run = results["resume"]
+    assert run["rc"] == 0, run["stderr"][-3000:]
     log = (run_dir / "log.txt").read_text()
     assert f"Cannot resume from {final}: not a readable PyTorch checkpoint" in log
     assert f"Resumed from {run_dir / 'model_0000009.pth'}, the newest intact checkpoint" in log
@@ -166,33 +200,21 @@ def test_resume_skips_a_truncated_last_checkpoint_and_removes_stale_temporaries(
 
 
 # 14 -----------------------------------------------------------------------------------------
-def _truncated(finished_run, tmp_path):
-    path = tmp_path / "cut.pth"
-    path.write_bytes((finished_run / "model_final.pth").read_bytes()[:3000])
-    return path
-
-
-class _Hostile:
-    def __reduce__(self):
-        return (os.system, ("echo pwned > hostile_ran.txt",))
-
-
-def test_a_truncated_weights_file_is_named(finished_run, tmp_path):
-    path = _truncated(finished_run, tmp_path)
-    line = _error_line(_run(TRAIN_NET, "--config-file", TINY, "--weights", path, f"train.output_dir={tmp_path / 'o'}",
-                            cwd=tmp_path))
-    assert line.startswith(f"train_net.py: error: {path}: not a readable PyTorch checkpoint (3000 bytes;")
+def test_a_truncated_weights_file_is_named(cli):
+    results, paths = cli
+    line = _line(results["truncated"])
+    assert line.startswith(f"train_net.py: error: {paths['cut']}: not a readable PyTorch checkpoint (3000 bytes;")
     assert "truncated or corrupted" in line
 
 
-def test_convert_checkpoint_names_a_hostile_file(tmp_path):
+def test_convert_checkpoint_names_a_hostile_file(cli):
     # a truncated SRC goes through the same load_checkpoint_file (tests/test_checkpoint.py)
-    src, expected = tmp_path / "hostile.pth", "holds a pickled Python object (posix.system) that weights_only"
-    torch.save({"model": {"w": torch.zeros(1)}, "x": _Hostile()}, src)
-    line = _error_line(_run(CONVERT, src, tmp_path / "dst.pth", "--config-file", TINY, cwd=tmp_path),
-                       prog="convert_checkpoint.py")
+    results, paths = cli
+    src, expected = paths["hostile"], "holds a pickled Python object (posix.system) that weights_only"
+    line = _line(results["hostile"], prog="convert_checkpoint.py")
     assert line.startswith(f"convert_checkpoint.py: error: {src}: {expected}")
-    assert not (tmp_path / "dst.pth").exists() and not (tmp_path / "hostile_ran.txt").exists()
+    work = paths["cwd"]
+    assert not (work / "dst.pth").exists() and not (work / "hostile_ran.txt").exists()
 
 
 # 17 -----------------------------------------------------------------------------------------
@@ -212,8 +234,8 @@ runpy.run_path(sys.argv[0], run_name="__main__")
 
 def test_a_full_disk_names_the_file_and_keeps_the_previous_checkpoint(tmp_path):
     out = tmp_path / "run"
-    line = _error_line(_run("-c", _FULL_DISK, TRAIN_NET, "--config-file", TINY, f"train.output_dir={out}",
-                            "train.max_iter=12", cwd=tmp_path))
+    line = _line(_run("-c", _FULL_DISK, TRAIN_NET, "--config-file", TINY, f"train.output_dir={out}",
+                      "train.max_iter=12", cwd=tmp_path))
     assert line.startswith(f"train_net.py: error: no space left writing {out / 'model_0000009.pth'} (No space left")
     assert f"the last checkpoint, {out / 'model_0000004.pth'}, is intact" in line and "--resume" in line
     assert sorted(p.name for p in out.iterdir() if "pth" in p.name or p.name.endswith(".tmp")) == ["model_0000004.pth"]
