@@ -191,7 +191,6 @@ class Predictor:
                  table_refine: Optional[bool] = None, zoom_in_config_file: Optional[str] = None,
                  zoom_in_weights: Optional[str] = None, compile_backbone: bool = False):
         from msm_plugin.model_zoo import DEFAULT_CONFIG, DEFAULT_WEIGHTS
-        from msm_plugin.modeling.test_time import TestTimeWrapper
         from msm_plugin.modeling.zoom_in import ZoomInRefiner
 
         if config_file is None:
@@ -220,10 +219,8 @@ class Predictor:
         refiner = None if table_refine is False else wrapper.table_refiner
         if refiner is not None and score_threshold is not None:
             refiner.score_threshold = score_threshold  # the objects it adds are held to it too
-        self._init(TestTimeWrapper(model=wrapper.model,
-                                   input_size=wrapper.input_size if input_size is None else input_size,
-                                   table_refiner=refiner, edge_refiner=wrapper.edge_refiner,
-                                   final_edge_refiner=wrapper.final_edge_refiner), device)
+        self._init(wrapper.with_stages(input_size=wrapper.input_size if input_size is None else input_size,
+                                       table_refiner=refiner), device)
 
     @classmethod
     def from_model(cls, model, *, input_size: Optional[Sequence[int]] = None, device: str = "cpu",
@@ -237,14 +234,15 @@ class Predictor:
 
         _check_device(device)
         refiner = TableRefiner() if table_refine is True else table_refine or None
-        edges = {}
         if isinstance(model, TestTimeWrapper):
-            input_size = model.input_size if input_size is None else input_size
-            refiner = model.table_refiner if table_refine is None else refiner
-            edges = dict(edge_refiner=model.edge_refiner, final_edge_refiner=model.final_edge_refiner)
-            model = model.model
+            changes = {} if input_size is None else {"input_size": input_size}
+            if table_refine is not None:
+                changes["table_refiner"] = refiner
+            wrapper = model.with_stages(**changes)
+        else:
+            wrapper = TestTimeWrapper(model=model, input_size=input_size, table_refiner=refiner)
         self = cls.__new__(cls)
-        self._init(TestTimeWrapper(model=model, input_size=input_size, table_refiner=refiner, **edges), device)
+        self._init(wrapper, device)
         return self
 
     def _init(self, wrapper, device: str) -> None:

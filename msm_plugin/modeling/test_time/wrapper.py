@@ -83,6 +83,17 @@ class TestTimeWrapper(nn.Module):
         self.register_state_dict_post_hook(_strip_inner_prefix)
         self.register_load_state_dict_pre_hook(_add_inner_prefix)
 
+    def with_stages(self, **changes) -> "TestTimeWrapper":
+        """A wrapper of the same model with the same test-time stages, except those in
+        ``changes`` (any of input_size, table_refiner, edge_refiner, final_edge_refiner)."""
+        stages = dict(input_size=self.input_size, table_refiner=self.table_refiner,
+                      edge_refiner=self.edge_refiner, final_edge_refiner=self.final_edge_refiner)
+        unknown = sorted(set(changes) - set(stages))
+        if unknown:
+            raise TypeError(f"TestTimeWrapper.with_stages: unknown stage(s) {unknown}; expected {sorted(stages)}")
+        stages.update(changes)
+        return TestTimeWrapper(model=self.model, **stages)
+
     def forward(self, batched_inputs: List[Dict[str, Any]]):
         if self.training:
             return self.model(batched_inputs)
@@ -122,15 +133,18 @@ class TestTimeWrapper(nn.Module):
         # id j + 1 is the j-th instance (the model's label map is painted in score order)
         scores = {j + 1: float(s) for j, s in enumerate(as_numpy(scores).tolist())}
         refined = as_numpy(label).astype(np.int64)
+        bgr = None  # the full-resolution colour the edge refiners read, made once
+        if self.edge_refiner is not None or self.final_edge_refiner is not None:
+            bgr = np.clip(_hwc(x["image"]), 0, 255).astype(np.uint8)
         if self.edge_refiner is not None:
-            refined = self._sharpen(self.edge_refiner, x, refined, xyz)
+            refined = self.edge_refiner(refined, bgr, xyz)
         plane = None
         if self.table_refiner is not None:
             plane = self.table_refiner.fit_plane(xyz)
             if plane is not None:
                 refined, scores = self.table_refiner(refined, xyz, scores, plane=plane)
         if self.final_edge_refiner is not None:
-            refined = self._sharpen(self.final_edge_refiner, x, refined, xyz)
+            refined = self.final_edge_refiner(refined, bgr, xyz)
         refined = torch.from_numpy(refined).to(label.device)
         ids = torch.arange(1, int(refined.max()) + 1 if refined.numel() else 1, device=refined.device)
         result = dict(out)
@@ -142,11 +156,6 @@ class TestTimeWrapper(nn.Module):
         result["table_plane"] = plane
         return result
 
-    @staticmethod
-    def _sharpen(refiner, x: Dict[str, Any], label: np.ndarray, xyz: Optional[np.ndarray]) -> np.ndarray:
-        """(H, W) int64 ``label`` with its outlines on the input's colour and depth edges."""
-        bgr = np.clip(_hwc(x["image"]), 0, 255).astype(np.uint8)
-        return refiner(label, bgr, xyz)
 
 
 def trained_model(model: nn.Module) -> nn.Module:

@@ -158,3 +158,17 @@ def test_the_wrapper_without_refiners_returns_the_model_outputs():
     bgr, xyz, truth = _frame()
     (out,) = test_time.TestTimeWrapper(model=_Blocky(_blocky(truth))).eval()([model_input(bgr, xyz)])
     assert "refined_label_map" not in out
+
+
+def test_with_stages_keeps_the_model_and_the_other_stages():
+    first, final, table = _refiner(), _refiner(), test_time.TableRefiner()
+    model = _Blocky(_blocky(_frame()[2]))
+    wrapper = test_time.TestTimeWrapper(model=model, input_size=(24, 32), table_refiner=table,
+                                        edge_refiner=first, final_edge_refiner=final)
+    other = wrapper.with_stages(table_refiner=None, input_size=None)
+    assert other is not wrapper and other.model is model
+    assert other.table_refiner is None and other.input_size is None
+    assert other.edge_refiner is first and other.final_edge_refiner is final
+    assert wrapper.table_refiner is table and wrapper.input_size == (24, 32)  # unchanged
+    with pytest.raises(TypeError, match=r"unknown stage\(s\) \['zoom'\]"):
+        wrapper.with_stages(zoom=None)
