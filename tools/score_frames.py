@@ -15,9 +15,13 @@ camera, as ``tools/make_synthetic_tabletop.py --format tod`` writes it; table an
 labels are background).
 
 Methods: ``baseline`` (RANSAC table plane + 3-D connected components, depth only) and
-``model`` (an MSMFormer; default: the shipped model of msm_plugin/model_zoo). With
-``--table-filter`` the model is also scored with its masks off the table dropped
-(``model+table``). Writes scores.json (per frame and mean; metric values are fractions),
+``model`` (an MSMFormer; default: the shipped model of msm_plugin/model_zoo). Beside the
+model's own masks (``model``) come its test-time stages, each scored: ``model+zoom-in`` (each
+object segmented again on a zoomed crop: the shipped model's zoom-in network, or
+``--zoom-in-config-file`` / ``--zoom-in-weights``), ``model+edges`` (outlines snapped to colour and depth edges, no table refiner: what
+``msm-segment --no-table-refine`` writes) and ``model+refine`` (with the table refiner: what
+msm-segment writes). With ``--table-filter`` the model is also scored with its masks off the
+table dropped (``model+table``). Writes scores.json (per frame and mean; metric values are fractions),
 scores.csv, overlays/STEM.png (image | ground truth | each method) and labels/STEM-METHOD.png.
 """
 from __future__ import annotations
@@ -42,6 +46,8 @@ from msm_plugin.data.io import read_label
 from msm_plugin.evaluation import METRIC_KEYS, summarise_uois, uois_metrics
 from msm_plugin.geometry import filter_label_map_off_table
 from msm_plugin.inference import Predictor, check_input_size, check_score_threshold
+from msm_plugin.modeling.test_time import TestTimeWrapper
+from msm_plugin.modeling.zoom_in import ZoomInRefiner
 from msm_plugin.structures import contiguous_labels
 from msm_plugin.utils.errors import UserInputError, report_user_errors, sigterm_as_interrupt
 from msm_plugin.utils.file_io import atomic_write, check_writable_dir
@@ -50,6 +56,8 @@ from msm_plugin.utils.visualize import overlay, side_by_side
 METHODS = ("baseline", "model")
 FILTERED = "model+table"
 REFINED = "model+refine"  # the model refined with the table plane (msm-segment's output when the config has a refiner)
+ZOOMED = "model+zoom-in"  # the first stage's objects segmented again on zoomed crops (ZoomInRefiner)
+EDGED = "model+edges"  # the model's masks snapped to the edges, no table refiner (msm-segment --no-table-refine)
 COLUMNS = {"overlap_p": "Ov P", "overlap_r": "Ov R", "overlap_f": "Ov F", "boundary_p": "Bd P",
            "boundary_r": "Bd R", "boundary_f": "Bd F", "percent_75": "%75", "miou": "mIoU"}
 
@@ -172,6 +180,24 @@ def _parse_methods(text: str, table_filter: bool) -> List[str]:
     return list(dict.fromkeys(methods))
 
 
+def _test_time_stages(wrapper) -> tuple:
+    """(zoom-in, edge refiners): which of these stages the predictor's model runs."""
+    if not isinstance(wrapper, TestTimeWrapper):
+        return False, False
+    return (isinstance(wrapper.model, ZoomInRefiner),
+            wrapper.edge_refiner is not None or wrapper.final_edge_refiner is not None)
+
+
+def _without_table(pred, wrapper, frame: Frame) -> np.ndarray:
+    """What msm-segment --no-table-refine writes for ``frame``, from its prediction by the whole
+    pipeline: the edge-snapped model masks, then the final edge pass on them (no table refiner
+    between)."""
+    label = pred.stage_label_maps.get("edges", pred.stage_label_maps["model"])
+    if wrapper.final_edge_refiner is None:
+        return label
+    return wrapper.final_edge_refiner(label, frame.bgr, frame.xyz)
+
+
 def _labelled_frames(args: argparse.Namespace, jobs: List[dict], camera: Optional[dict]):
     """(Frame, ground truth (H, W) int64 or None) per job: a frame folder's jobs (find_frames)
     or a Tabletop layout's records (load_tabletop: own camera, background labels set to 0)."""
@@ -232,12 +258,19 @@ def run(args: argparse.Namespace) -> dict:
     if "model" in methods:
         if args.config_file and not args.weights:
             raise UserInputError("--config-file needs --weights")
+        if (args.zoom_in_config_file is None) != (args.zoom_in_weights is None):
+            raise UserInputError("--zoom-in-config-file and --zoom-in-weights go together")
         predictor = Predictor(args.config_file, args.weights, device=args.device,
                               score_threshold=args.score_threshold, input_size=args.input_size,
-                              table_refine=False if args.no_table_refine else None)
+                              table_refine=False if args.no_table_refine else None,
+                              zoom_in_config_file=args.zoom_in_config_file, zoom_in_weights=args.zoom_in_weights,
+                              zoom_in=False if args.no_zoom_in else None)
         refiner = predictor.table_refiner
-        if refiner is not None:  # msm-segment's result, beside the model's own masks
-            methods.insert(methods.index("model") + 1, REFINED)
+        wrapper = predictor.model
+        zoomed, edged = _test_time_stages(wrapper)
+        # each stage msm-segment runs, beside the model's own masks, in the order they run
+        stages = [m for m, on in ((ZOOMED, zoomed), (EDGED, edged), (REFINED, refiner is not None)) if on]
+        methods[methods.index("model") + 1:methods.index("model") + 1] = stages
     size = predictor.input_size if predictor is not None else None
     filter_kw = dict(min_above=args.filter_min_above, min_fraction_on_table=args.filter_min_fraction,
                      min_valid_fraction=args.filter_min_valid)
@@ -252,9 +285,15 @@ def run(args: argparse.Namespace) -> dict:
             pred = predictor(frame)
             labels["model"] = pred.model_label_map
             times["model"] = time.perf_counter() - t0  # with the refinement, when it ran
+            if zoomed:
+                labels[ZOOMED] = pred.stage_label_maps.get("model", pred.label_map)
+            if edged:
+                labels[EDGED] = _without_table(pred, wrapper, frame) if refiner is not None else pred.label_map
             if refiner is not None:
                 labels[REFINED] = pred.label_map
-                times[REFINED] = times["model"]
+            for m in (ZOOMED, EDGED, REFINED):
+                if m in labels:
+                    times[m] = times["model"]
             plane = pred.table_plane  # the one fit of this frame, shared with the baseline and the filter
         if plane is None and ("baseline" in methods or FILTERED in methods):
             t0 = time.perf_counter()
@@ -313,6 +352,9 @@ def argument_parser() -> argparse.ArgumentParser:
                    help="resize frames to this size for the model (default: the config's input size)")
     g.add_argument("--score-threshold", type=float, help="keep instances scoring above it (config default)")
     g.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    g.add_argument("--zoom-in-config-file", help="a zoom-in network's config (default: the shipped model's own)")
+    g.add_argument("--zoom-in-weights", help="the zoom-in network's checkpoint (.pth)")
+    g.add_argument("--no-zoom-in", action="store_true", help="leave out the shipped model's zoom-in network")
     g.add_argument("--no-table-refine", action="store_true",
                    help="do not score the model's masks refined with the table plane (model+refine, what "
                         "msm-segment writes when the config has a table refiner)")

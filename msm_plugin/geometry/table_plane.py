@@ -78,6 +78,9 @@ class TablePlane:
         return out
 
 
+_HULL_BLOCK = 1 << 20  # point-edge pairs per block of _hull_distance
+
+
 def _hull_distance(hull: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """(...,) distance inside a counter-clockwise convex polygon (V, 2) of points (..., 2):
     the smallest distance to an edge line, negative outside."""
@@ -90,10 +93,13 @@ def _hull_distance(hull: np.ndarray, uv: np.ndarray) -> np.ndarray:
     a, edge, length = a[keep], edge[keep], length[keep]
     inward = np.stack([-edge[:, 1], edge[:, 0]], axis=1) / length[:, None]  # left of each edge
     flat = uv.reshape(-1, 2)
-    dist = np.full(len(flat), np.inf)
-    # one edge at a time keeps the memory at O(points)
-    for k in range(len(a)):
-        np.minimum(dist, (flat - a[k]) @ inward[k], out=dist)
+    dist = np.empty(len(flat))
+    # all edges of a block of points in one product: (n, V) distances to the edge lines; blocks
+    # keep the memory at a few MB (a noisy table's hull has a hundred vertices or more)
+    offsets = np.einsum("ij,ij->i", a, inward)  # (V,): edge line k is {p : p . inward_k = offsets_k}
+    step = max(1, _HULL_BLOCK // len(a))
+    for start in range(0, len(flat), step):
+        dist[start:start + step] = (flat[start:start + step] @ inward.T - offsets).min(axis=1)
     return dist.reshape(uv.shape[:-1])
 
 
@@ -128,7 +134,11 @@ def _ransac_plane(points: np.ndarray, rng: np.random.Generator, *, distance_thre
         return None
     normals = normals[proper] / norms[proper, None]
     offsets = -np.einsum("ij,ij->i", normals, triples[proper, 0])
-    counts = (np.abs(sample @ normals.T + offsets) < distance_threshold).sum(axis=0)  # (I,)
+    # scored in float32 (twice as fast; a distance within float32 rounding of the threshold is a
+    # tie either way), refitted below in float64
+    distances = sample.astype(np.float32) @ normals.T.astype(np.float32)
+    distances += offsets.astype(np.float32)
+    counts = (np.abs(distances, out=distances) < distance_threshold).sum(axis=0)  # (I,)
     best = int(np.argmax(counts))
     normal, offset = normals[best], float(offsets[best])
     for _ in range(refine_steps):

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Dict, Optional, Sequence, Tuple
 
 import cv2
@@ -91,6 +91,9 @@ class Prediction:
         model_label_map: (H, W) int64, the first stage's own label map, before any refinement.
         table_plane: the frame's TablePlane (msm_plugin.geometry), fitted once by the table
             refiner, or None (no refiner, or no plane in the frame).
+        stage_label_maps: {stage: (H, W) int64} of the test-time stages that ran, in order
+            ("model": the refiners' input, a zoom-in's refined map if any; "edges", "table",
+            "final_edges"; empty without a refiner).
     """
 
     label_map: np.ndarray
@@ -99,6 +102,7 @@ class Prediction:
     masks: np.ndarray
     model_label_map: np.ndarray
     table_plane: Any = None
+    stage_label_maps: Dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def _is_wrapper(node: Any) -> bool:
@@ -182,17 +186,23 @@ class Predictor:
         table_refine: None: as the config says; False: off; True: on (an error when the
             config has no table refiner).
         zoom_in_config_file, zoom_in_weights: the zoom-in network, run as a ZoomInRefiner's
-            second stage on a crop of each object (both or neither).
+            second stage on a crop of each object (both or neither); the crops are square at the
+            zoom-in config's input size (e.g. 96 x 96), 224 x 224 where it has none.
+        zoom_in: None: the shipped zoom-in network with the shipped model, none with a config
+            of your own (unless its files are given); False: none; True: the given one, else
+            the shipped one (with any first stage).
         compile_backbone: torch.compile MSMFormer's backbone (eager where compiling fails).
     """
 
     def __init__(self, config_file: Optional[str] = None, weights: Optional[str] = None, *, device: str = "cpu",
                  score_threshold: Optional[float] = None, input_size: Optional[Sequence[int]] = None,
                  table_refine: Optional[bool] = None, zoom_in_config_file: Optional[str] = None,
-                 zoom_in_weights: Optional[str] = None, compile_backbone: bool = False):
-        from msm_plugin.model_zoo import DEFAULT_CONFIG, DEFAULT_WEIGHTS
+                 zoom_in_weights: Optional[str] = None, zoom_in: Optional[bool] = None,
+                 compile_backbone: bool = False):
+        from msm_plugin.model_zoo import DEFAULT_CONFIG, DEFAULT_WEIGHTS, DEFAULT_ZOOM_IN_CONFIG, DEFAULT_ZOOM_IN_WEIGHTS
         from msm_plugin.modeling.zoom_in import ZoomInRefiner
 
+        shipped_model = config_file is None
         if config_file is None:
             if weights is not None:
                 raise UserInputError("weights given without their config file")
@@ -204,6 +214,15 @@ class Predictor:
             raise UserInputError(f"the config file {config_file!r} needs its weights")
         if (zoom_in_config_file is None) != (zoom_in_weights is None):
             raise UserInputError("zoom-in refinement needs both the zoom-in config file and its weights")
+        if zoom_in is False and zoom_in_config_file is not None:
+            raise UserInputError("zoom-in turned off, but a zoom-in network given: drop one of them")
+        shipped_zoom_in = os.path.isfile(DEFAULT_ZOOM_IN_CONFIG) and os.path.isfile(DEFAULT_ZOOM_IN_WEIGHTS)
+        if zoom_in_config_file is None and (zoom_in is True or (zoom_in is None and shipped_model)):
+            if shipped_zoom_in:
+                zoom_in_config_file, zoom_in_weights = DEFAULT_ZOOM_IN_CONFIG, DEFAULT_ZOOM_IN_WEIGHTS
+            elif zoom_in is True:
+                raise FileNotFoundError(f"no shipped zoom-in network in {os.path.dirname(DEFAULT_ZOOM_IN_CONFIG)!r}: "
+                                        "give its config file and weights")
         _check_device(device)
         input_size = check_input_size(input_size)
         score_threshold = check_score_threshold(score_threshold)
@@ -212,7 +231,10 @@ class Predictor:
         if zoom_in_config_file is not None:
             second = build_model(zoom_in_config_file, zoom_in_weights, score_threshold=score_threshold,
                                  compile_backbone=compile_backbone)
-            wrapper.model = ZoomInRefiner(first_stage=wrapper.model, second_stage=second.model)
+            # crops at the size the zoom-in config runs its network at (square), else the published 224
+            size = second.input_size
+            crop = size[0] if size is not None and size[0] == size[1] else 224
+            wrapper.model = ZoomInRefiner(first_stage=wrapper.model, second_stage=second.model, crop_size=crop)
         if table_refine is True and wrapper.table_refiner is None:
             raise UserInputError(f"{config_file} has no table refiner (its model is not a TestTimeWrapper with "
                                  "a table_refiner, nor has it a demo.table_refine entry)")
@@ -304,4 +326,6 @@ def to_prediction(out: Dict[str, Any], size: Tuple[int, int]) -> Prediction:
     if conf.shape != (h, w):
         conf = cv2.resize(conf, (w, h), interpolation=cv2.INTER_LINEAR)
     return Prediction(label_map=label, scores=score_map, confidence=conf, masks=masks,
-                      model_label_map=model_label, table_plane=out.get("table_plane"))
+                      model_label_map=model_label, table_plane=out.get("table_plane"),
+                      stage_label_maps={k: as_numpy(v).astype(np.int64) for k, v in
+                                        (out.get("stage_label_maps") or {}).items()})

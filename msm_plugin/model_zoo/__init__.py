@@ -5,6 +5,9 @@ stored beside it as YAML.
 - ``real_msmformer_rgbd``: msm-segment's default, for real camera frames: a small MSMFormer
   RGB-D at 240 x 320 fine-tuned on the physics scenes (configs/synthetic/msmformer_rgbd_real.py),
   its masks refined with the table plane;
+- ``real_msmformer_rgbd_zoomin``: its zoom-in network, the same architecture fine-tuned on crops
+  around single objects (configs/synthetic/msmformer_rgbd_real_zoomin.py), which msm-segment
+  runs on a 96 x 96 crop of each object the first stage finds;
 - ``synthetic_msmformer_rgbd``: the main job's model (configs/synthetic/msmformer_rgbd.py,
   96 x 128 ray-cast scenes), which the real-frames model starts from."""
 from __future__ import annotations
@@ -13,12 +16,14 @@ import os
 
 import torch
 
-__all__ = ["MODEL_ZOO_DIR", "DEFAULT_CONFIG", "DEFAULT_WEIGHTS", "MAIN_JOB_CONFIG", "MAIN_JOB_WEIGHTS", "export_config",
-           "export_model"]
+__all__ = ["MODEL_ZOO_DIR", "DEFAULT_CONFIG", "DEFAULT_WEIGHTS", "DEFAULT_ZOOM_IN_CONFIG", "DEFAULT_ZOOM_IN_WEIGHTS",
+           "MAIN_JOB_CONFIG", "MAIN_JOB_WEIGHTS", "export_config", "export_model"]
 
 MODEL_ZOO_DIR = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_CONFIG = os.path.join(MODEL_ZOO_DIR, "real_msmformer_rgbd.yaml")
 DEFAULT_WEIGHTS = os.path.join(MODEL_ZOO_DIR, "real_msmformer_rgbd.pth")
+DEFAULT_ZOOM_IN_CONFIG = os.path.join(MODEL_ZOO_DIR, "real_msmformer_rgbd_zoomin.yaml")
+DEFAULT_ZOOM_IN_WEIGHTS = os.path.join(MODEL_ZOO_DIR, "real_msmformer_rgbd_zoomin.pth")
 MAIN_JOB_CONFIG = os.path.join(MODEL_ZOO_DIR, "synthetic_msmformer_rgbd.yaml")
 MAIN_JOB_WEIGHTS = os.path.join(MODEL_ZOO_DIR, "synthetic_msmformer_rgbd.pth")
 

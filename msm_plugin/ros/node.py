@@ -76,6 +76,7 @@ PARAMETERS = {
     "score_threshold": Parameter.Type.DOUBLE,
     "input_size": Parameter.Type.INTEGER_ARRAY,  # [H, W]
     "table_refine": True,  # refine the masks with the table plane where the config says so
+    "zoom_in": True,  # the shipped model's zoom-in network (False: leave it out; as msm-segment --no-zoom-in)
     "zoom_in_config_file": "",
     "zoom_in_weights": "",
     "markers": True,
@@ -128,7 +129,8 @@ def build_predictor(params: dict):
                      score_threshold=params["score_threshold"], input_size=tuple(size) if size else None,
                      table_refine=None if params["table_refine"] else False,
                      zoom_in_config_file=params["zoom_in_config_file"] or None,
-                     zoom_in_weights=params["zoom_in_weights"] or None)
+                     zoom_in_weights=params["zoom_in_weights"] or None,
+                     zoom_in=None if params["zoom_in"] else False)
 
 
 def check_backend(params: dict) -> None:

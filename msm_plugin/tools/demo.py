@@ -163,7 +163,11 @@ def argument_parser() -> argparse.ArgumentParser:
     for k in ("fx", "fy", "cx", "cy"):
         cam.add_argument(f"--{k}", type=float)
     p.add_argument("--output", required=True, help="output folder")
-    p.add_argument("--refine", action="store_true", help="zoom-in refinement with a second network")
+    p.add_argument("--refine", action="store_true",
+                   help="zoom-in refinement with a zoom-in network of your own (--refine-config-file, "
+                        "--refine-weights); the shipped model runs the shipped one without it")
+    p.add_argument("--no-zoom-in", action="store_true",
+                   help="leave out the shipped zoom-in network (the first stage's masks go to the refiners)")
     p.add_argument("--refine-config-file")
     p.add_argument("--refine-weights")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
@@ -222,7 +226,7 @@ def _onnx_predictor(args: argparse.Namespace) -> Predictor:
     if not args.onnx:
         raise UserInputError("--backend onnxruntime needs --onnx (a graph from tools/export_onnx.py)")
     for flag, given in (("--config-file", args.config_file), ("--weights", args.weights), ("--refine", args.refine),
-                        ("--compile", args.compile)):
+                        ("--no-zoom-in", args.no_zoom_in), ("--compile", args.compile)):
         if given:
             raise UserInputError(f"{flag} does not apply to --backend onnxruntime (the graph is the model)")
     if args.device != "cpu":
@@ -247,7 +251,8 @@ def _predictor(args: argparse.Namespace) -> Predictor:
     return Predictor(args.config_file, args.weights, device=args.device, score_threshold=args.score_threshold,
                      input_size=args.input_size, table_refine=False if args.no_table_refine else None,
                      zoom_in_config_file=args.refine_config_file if args.refine else None,
-                     zoom_in_weights=args.refine_weights if args.refine else None, compile_backbone=args.compile)
+                     zoom_in_weights=args.refine_weights if args.refine else None,
+                     zoom_in=False if args.no_zoom_in else None, compile_backbone=args.compile)
 
 
 def _check_options(args: argparse.Namespace) -> None:

@@ -95,7 +95,7 @@ def test_label_maps_equal_torch_on_the_real_frames(shipped):
     from msm_plugin.data.frame import find_frames, load_frame
 
     _, path = shipped
-    torch_predictor = Predictor()
+    torch_predictor = Predictor(zoom_in=False)  # the graph is the first stage: no zoom-in network
     onnx_predictor = build_onnxruntime_predictor(path, num_threads=THREADS)  # msm-segment --backend onnxruntime
     camera = read_camera_json(str(FRAMES / "camera_params.json"))
     jobs = find_frames(str(FRAMES))

@@ -30,23 +30,24 @@ def tiny_config(input_size=(48, 64), *, edges: bool = False):
     return cfg
 
 
-def save_tiny_model(folder: Path, *, legacy: bool = False, seed: int = 0) -> Tuple[str, str]:
-    """(config YAML, weights) of :func:`tiny_config`; ``legacy``: the YAML in the older layout
-    (the MSMFormer as ``model``, the test-time settings in a ``demo`` entry)."""
+def save_tiny_model(folder: Path, *, legacy: bool = False, seed: int = 0, edges: bool = False,
+                    name: str = "cfg.yaml") -> Tuple[str, str]:
+    """(config YAML, weights) of :func:`tiny_config` (with its edge refiners when ``edges``), as
+    ``name`` beside w.pth; ``legacy``: the YAML in the older layout (the MSMFormer as ``model``,
+    the test-time settings in a ``demo`` entry)."""
     from omegaconf import OmegaConf
 
     from msm_plugin.config import LazyConfig, instantiate
 
-    cfg = tiny_config()
+    cfg = tiny_config(edges=edges)
     torch.manual_seed(seed)
     model = instantiate(cfg.model)
     torch.save({"model": model.state_dict()}, folder / "w.pth")
     keep = LazyConfig.load(str(REAL_CONFIG), keys=["model"])
     keep.model = cfg.model
-    LazyConfig.save(keep, str(folder / "cfg.yaml"))
-    name = "cfg.yaml"
+    LazyConfig.save(keep, str(folder / name))
     if legacy:  # from the saved YAML, whose targets are names
-        wrapper = OmegaConf.to_container(LazyConfig.load(str(folder / "cfg.yaml")).model, resolve=False)
+        wrapper = OmegaConf.to_container(LazyConfig.load(str(folder / name)).model, resolve=False)
         refiner = dict(wrapper["table_refiner"])
         refiner["_target_"] = "msm_plugin.geometry.table_refine.TableRefiner"  # the old exports' name
         name = "legacy.yaml"

@@ -65,6 +65,34 @@ def test_the_real_config_chains_edge_table_and_edge_refiners(frame):
     assert not np.array_equal(snapped, pred.model_label_map)  # the box scene's outlines move
     refined, _ = w.table_refiner(snapped, frame.xyz, scores, plane=pred.table_plane)
     np.testing.assert_array_equal(pred.label_map, w.final_edge_refiner(refined, frame.bgr, frame.xyz))
+    # every stage's map comes with the prediction, in the order the stages ran
+    stages = pred.stage_label_maps
+    assert list(stages) == ["model", "edges", "table", "final_edges"]
+    for name, expected in (("model", pred.model_label_map), ("edges", snapped), ("table", refined),
+                           ("final_edges", pred.label_map)):
+        np.testing.assert_array_equal(stages[name], expected, err_msg=name)
+    assert Predictor.from_model(w.model, input_size=w.input_size)(frame).stage_label_maps == {}  # no stage ran
+
+
+def test_zoom_in_crops_come_at_the_zoom_in_configs_input_size(tiny, frame, tmp_path):
+    from msm_plugin.config import LazyConfig
+    from msm_plugin.modeling.zoom_in import ZoomInRefiner
+
+    cfg = LazyConfig.load(tiny[0])
+    cfg.model.input_size = [32, 32]
+    cfg.model.table_refiner = None
+    LazyConfig.save(cfg, str(tmp_path / "zoom.yaml"))
+    p = Predictor(tiny[0], tiny[2], zoom_in_config_file=str(tmp_path / "zoom.yaml"), zoom_in_weights=tiny[2])
+    zoom = p.model.model
+    assert isinstance(zoom, ZoomInRefiner) and zoom.crop_size == 32
+    pred = p(frame)
+    np.testing.assert_array_equal(pred.model_label_map, Predictor(tiny[0], tiny[2])(frame).model_label_map)
+    # the table refiner starts from the zoom-in's map (the two stages alone), not the first stage's
+    alone = Predictor.from_model(zoom, input_size=p.input_size)(frame)
+    np.testing.assert_array_equal(pred.stage_label_maps["model"], alone.label_map)
+    # a zoom-in config without a square input size: the published 224 x 224 crops
+    q = Predictor(tiny[0], tiny[2], zoom_in_config_file=tiny[0], zoom_in_weights=tiny[2])
+    assert q.model.model.crop_size == 224
 
 
 def test_the_table_refiner_refines_the_model_map_with_the_one_plane(tiny, frame):
@@ -143,3 +171,22 @@ def test_wrapper_state_dict_and_parameters_are_the_models():
     other.load_state_dict(wrapper.state_dict())
     for (k, a), (_, b) in zip(wrapper.state_dict().items(), other.state_dict().items()):
         assert torch.equal(a, b), k
+
+
+def test_the_shipped_model_runs_its_shipped_zoom_in_network_unless_told_not_to(tiny):
+    import os
+
+    from msm_plugin.model_zoo import DEFAULT_WEIGHTS, DEFAULT_ZOOM_IN_WEIGHTS
+    from msm_plugin.modeling.zoom_in import ZoomInRefiner
+
+    if not (os.path.isfile(DEFAULT_WEIGHTS) and os.path.isfile(DEFAULT_ZOOM_IN_WEIGHTS)):
+        pytest.skip("no shipped model and zoom-in network in msm_plugin/model_zoo")
+    shipped = Predictor().model.model
+    assert isinstance(shipped, ZoomInRefiner) and shipped.crop_size == 96
+    assert not isinstance(Predictor(zoom_in=False).model.model, ZoomInRefiner)
+    # a config of your own runs no zoom-in unless asked: then the shipped one, with its crop size
+    assert not isinstance(Predictor(tiny[0], tiny[2]).model.model, ZoomInRefiner)
+    asked = Predictor(tiny[0], tiny[2], zoom_in=True).model.model
+    assert isinstance(asked, ZoomInRefiner) and asked.crop_size == 96
+    with pytest.raises(UserInputError, match="zoom-in turned off"):
+        Predictor(tiny[0], tiny[2], zoom_in=False, zoom_in_config_file=tiny[0], zoom_in_weights=tiny[2])

@@ -200,6 +200,10 @@ def test_demo_refine_runs_the_zoom_in_second_stage(tiny_model, synthetic_pair, t
     assert all(inst["score"] == 1.0 for inst in instances)  # refined label maps carry no scores
     assert demo.main(["--config-file", cfg, "--weights", w, "--refine", "--input-dir", str(synthetic_pair),
                       "--output", str(tmp_path)]) == 2
+    # a zoom-in network given and turned off: refused, naming both
+    assert demo.main(["--config-file", cfg, "--weights", w, "--refine", "--refine-config-file", cfg,
+                      "--refine-weights", w, "--no-zoom-in", "--input-dir", str(synthetic_pair),
+                      "--output", str(tmp_path)]) == 2
 
 
 # ------------------------------------------------------------------ command line: bad inputs

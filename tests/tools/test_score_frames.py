@@ -65,7 +65,7 @@ def test_scores_of_hand_made_predictions(sf, folder, tmp_path, monkeypatch):
     from msm_plugin.inference import Prediction
 
     class StandIn:  # a Predictor without refinement
-        input_size = table_refiner = None
+        input_size = table_refiner = model = None
 
         def __init__(self, *args, **kwargs):
             pass
@@ -162,9 +162,43 @@ def test_cli_with_the_default_model_at_a_tiny_size(folder, tmp_path):
     assert report["settings"]["model"]["input_size"] == [32, 32]
     for frame in report["frames"]:
         if frame["labelled"]:
-            assert set(frame["scores"]) == {"baseline", "model", "model+refine", "model+table"}
+            assert set(frame["scores"]) == {"baseline", "model", "model+zoom-in", "model+edges", "model+refine",
+                                            "model+table"}
             # filtering only removes masks
             assert frame["scores"]["model+table"]["n_pred"] <= frame["scores"]["model"]["n_pred"]
+
+
+def test_each_test_time_stage_is_scored_as_msm_segment_runs_it(sf, folder, tmp_path):
+    """model (the first stage), model+zoom-in, model+edges (= the Predictor with the table
+    refiner off, what msm-segment --no-table-refine writes) and model+refine (msm-segment)."""
+    from helpers.tiny_model import save_tiny_model
+
+    from msm_plugin.config import LazyConfig
+    from msm_plugin.data.frame import find_frames, load_frame
+    from msm_plugin.inference import Predictor
+
+    config, weights = save_tiny_model(tmp_path, edges=True)
+    zoom = LazyConfig.load(config)
+    zoom.model.input_size = [32, 32]
+    zoom.model.table_refiner = zoom.model.edge_refiner = zoom.model.final_edge_refiner = None
+    LazyConfig.save(zoom, str(tmp_path / "zoom.yaml"))
+    stages = dict(zoom_in_config_file=str(tmp_path / "zoom.yaml"), zoom_in_weights=weights)
+    out = tmp_path / "out"
+    assert sf.main(["--input-dir", str(folder), "--output", str(out), "--config-file", config, "--weights", weights,
+                    "--zoom-in-config-file", stages["zoom_in_config_file"], "--zoom-in-weights", weights]) == 0
+    report = json.loads((out / "scores.json").read_text())
+    assert report["methods"] == ["baseline", "model", "model+zoom-in", "model+edges", "model+refine"]
+    camera = sf.read_camera(str(folder / "camera_params.json"))
+    job = next(j for j in find_frames(str(folder)) if "000001" in j["color"])
+    frame = load_frame(camera=camera, **job)
+    full = Predictor(config, weights, **stages)(frame)
+    no_table = Predictor(config, weights, table_refine=False, **stages)(frame)
+    for method, expected in (("model", full.model_label_map), ("model+zoom-in", full.stage_label_maps["model"]),
+                             ("model+edges", no_table.label_map), ("model+refine", full.label_map)):
+        saved = cv2.imread(str(out / "labels" / f"000001-{method}.png"), cv2.IMREAD_UNCHANGED)
+        np.testing.assert_array_equal(saved, expected, err_msg=method)
+    assert sf.main(["--input-dir", str(folder), "--output", str(out), "--config-file", config, "--weights", weights,
+                    "--zoom-in-weights", weights]) == 2  # one without the other
 
 
 def test_baseline_on_the_labelled_real_frame(sf):
@@ -224,7 +258,7 @@ def test_the_mean_over_frames_is_the_mean_not_the_median(sf, tmp_path, monkeypat
     predictions = {"000001": gt, "000002": one, "000003": np.zeros_like(gt)}
 
     class StandIn:
-        input_size = table_refiner = None
+        input_size = table_refiner = model = None
 
         def __init__(self, *args, **kwargs):
             pass

@@ -53,8 +53,10 @@ class TestTimeWrapper(nn.Module):
     Each output dict is the model's, plus, with any refiner: ``"refined_label_map"``
     (H, W) int64 and ``"refined_instances"`` ``{"masks": (N, H, W) bool, "scores": (N,)
     float}`` (row k is id k + 1; replacing a ZoomInRefiner's), and ``"table_plane"``, the
-    frame's TablePlane (fitted once, None without one or without a table refiner). The evaluator scores
-    ``refined_label_map`` as "uois+".
+    frame's TablePlane (fitted once, None without one or without a table refiner), and
+    ``"stage_label_maps"``: {stage: (H, W) int64 NumPy label map} of each stage that ran, in
+    order: "model" (the refiners' input), "edges", "table" (when a plane was found),
+    "final_edges". The evaluator scores ``refined_label_map`` as "uois+".
 
     The wrapper has no tensors of its own and its state dict is the model's (same names), so a
     checkpoint of the model loads into it and vice versa. In training mode it is the model
@@ -133,18 +135,20 @@ class TestTimeWrapper(nn.Module):
         # id j + 1 is the j-th instance (the model's label map is painted in score order)
         scores = {j + 1: float(s) for j, s in enumerate(as_numpy(scores).tolist())}
         refined = as_numpy(label).astype(np.int64)
+        stages = {"model": refined}  # each stage's label map, in order (score_frames scores them)
         bgr = None  # the full-resolution colour the edge refiners read, made once
         if self.edge_refiner is not None or self.final_edge_refiner is not None:
             bgr = np.clip(_hwc(x["image"]), 0, 255).astype(np.uint8)
         if self.edge_refiner is not None:
-            refined = self.edge_refiner(refined, bgr, xyz)
+            refined = stages["edges"] = self.edge_refiner(refined, bgr, xyz)
         plane = None
         if self.table_refiner is not None:
             plane = self.table_refiner.fit_plane(xyz)
             if plane is not None:
                 refined, scores = self.table_refiner(refined, xyz, scores, plane=plane)
+                stages["table"] = refined
         if self.final_edge_refiner is not None:
-            refined = self.final_edge_refiner(refined, bgr, xyz)
+            refined = stages["final_edges"] = self.final_edge_refiner(refined, bgr, xyz)
         refined = torch.from_numpy(refined).to(label.device)
         ids = torch.arange(1, int(refined.max()) + 1 if refined.numel() else 1, device=refined.device)
         result = dict(out)
@@ -154,6 +158,7 @@ class TestTimeWrapper(nn.Module):
             "scores": torch.tensor([scores.get(int(i), 0.0) for i in ids], dtype=torch.float32, device=refined.device),
         }
         result["table_plane"] = plane
+        result["stage_label_maps"] = stages
         return result
 
 
