@@ -18,11 +18,12 @@ Methods: ``baseline`` (RANSAC table plane + 3-D connected components, depth only
 ``model`` (an MSMFormer; default: the shipped model of msm_plugin/model_zoo). Beside the
 model's own masks (``model``) come its test-time stages, each scored: ``model+zoom-in`` (each
 object segmented again on a zoomed crop: the shipped model's zoom-in network, or
-``--zoom-in-config-file`` / ``--zoom-in-weights``), ``model+edges`` (outlines snapped to colour and depth edges, no table refiner: what
-``msm-segment --no-table-refine`` writes) and ``model+refine`` (with the table refiner: what
-msm-segment writes). With ``--table-filter`` the model is also scored with its masks off the
-table dropped (``model+table``). Writes scores.json (per frame and mean; metric values are fractions),
-scores.csv, overlays/STEM.png (image | ground truth | each method) and labels/STEM-METHOD.png.
+``--zoom-in-config-file`` / ``--zoom-in-weights``), ``model+edges`` (outlines snapped to
+colour and depth edges, no table refiner: what ``msm-segment --no-table-refine`` writes) and
+``model+refine`` (with the table refiner: what msm-segment writes). With ``--table-filter``
+the model is also scored with its masks off the table dropped (``model+table``). Writes
+scores.json (per frame and mean; metric values are fractions), scores.csv, overlays/STEM.png
+(image | ground truth | each method) and labels/STEM-METHOD.png.
 """
 from __future__ import annotations
 
