@@ -259,8 +259,6 @@ def run(args: argparse.Namespace) -> dict:
     if "model" in methods:
         if args.config_file and not args.weights:
             raise UserInputError("--config-file needs --weights")
-        if (args.zoom_in_config_file is None) != (args.zoom_in_weights is None):
-            raise UserInputError("--zoom-in-config-file and --zoom-in-weights go together")
         predictor = Predictor(args.config_file, args.weights, device=args.device,
                               score_threshold=args.score_threshold, input_size=args.input_size,
                               table_refine=False if args.no_table_refine else None,

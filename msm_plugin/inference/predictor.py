@@ -327,5 +327,5 @@ def to_prediction(out: Dict[str, Any], size: Tuple[int, int]) -> Prediction:
         conf = cv2.resize(conf, (w, h), interpolation=cv2.INTER_LINEAR)
     return Prediction(label_map=label, scores=score_map, confidence=conf, masks=masks,
                       model_label_map=model_label, table_plane=out.get("table_plane"),
-                      stage_label_maps={k: as_numpy(v).astype(np.int64) for k, v in
+                      stage_label_maps={k: as_numpy(v).astype(np.int64, copy=False) for k, v in
                                         (out.get("stage_label_maps") or {}).items()})
