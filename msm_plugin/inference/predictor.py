@@ -187,7 +187,8 @@ class Predictor:
             config has no table refiner).
         zoom_in_config_file, zoom_in_weights: the zoom-in network, run as a ZoomInRefiner's
             second stage on a crop of each object (both or neither); the crops are square at the
-            zoom-in config's input size (e.g. 96 x 96), 224 x 224 where it has none.
+            zoom-in config's input size (e.g. 96 x 96), 224 x 224 where it has none; an object
+            whose crop keeps no instance keeps its first-stage mask (``keep_unrefined``).
         zoom_in: None: the shipped zoom-in network with the shipped model, none with a config
             of your own (unless its files are given); False: none; True: the given one, else
             the shipped one (with any first stage).
@@ -234,7 +235,10 @@ class Predictor:
             # crops at the size the zoom-in config runs its network at (square), else the published 224
             size = second.input_size
             crop = size[0] if size is not None and size[0] == size[1] else 224
-            wrapper.model = ZoomInRefiner(first_stage=wrapper.model, second_stage=second.model, crop_size=crop)
+            # an object the zoom-in keeps nothing of keeps its first-stage mask (where no refined
+            # mask claims it): an empty or mis-segmented crop is no evidence the object is absent
+            wrapper.model = ZoomInRefiner(first_stage=wrapper.model, second_stage=second.model, crop_size=crop,
+                                          keep_unrefined=True)
         if table_refine is True and wrapper.table_refiner is None:
             raise UserInputError(f"{config_file} has no table refiner (its model is not a TestTimeWrapper with "
                                  "a table_refiner, nor has it a demo.table_refine entry)")

@@ -84,7 +84,7 @@ def test_zoom_in_crops_come_at_the_zoom_in_configs_input_size(tiny, frame, tmp_p
     LazyConfig.save(cfg, str(tmp_path / "zoom.yaml"))
     p = Predictor(tiny[0], tiny[2], zoom_in_config_file=str(tmp_path / "zoom.yaml"), zoom_in_weights=tiny[2])
     zoom = p.model.model
-    assert isinstance(zoom, ZoomInRefiner) and zoom.crop_size == 32
+    assert isinstance(zoom, ZoomInRefiner) and zoom.crop_size == 32 and zoom.keep_unrefined
     pred = p(frame)
     np.testing.assert_array_equal(pred.model_label_map, Predictor(tiny[0], tiny[2])(frame).model_label_map)
     # the table refiner starts from the zoom-in's map (the two stages alone), not the first stage's

@@ -2,7 +2,7 @@
 geometry, shared with the training crops, is ``msm_plugin.structures.crops``)."""
 from msm_plugin.structures.crops import crop_and_resize, pad_boxes, tight_boxes
 
-from .paste import filter_crop_labels, paste_crop_labels, paste_order
+from .paste import filter_crop_labels, paste_crop_labels, paste_order, paste_unrefined
 from .refiner import ZoomInRefiner
 
 __all__ = [
@@ -12,5 +12,6 @@ __all__ = [
     "pad_boxes",
     "paste_crop_labels",
     "paste_order",
+    "paste_unrefined",
     "tight_boxes",
 ]

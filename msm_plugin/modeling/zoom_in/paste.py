@@ -107,3 +107,41 @@ def paste_crop_labels(
         region[fg] = resized[fg] + offset
         offset += int(local.max().item()) if local.numel() else 0
     return renumber_labels(out)
+
+
+def paste_unrefined(
+    refined: Tensor, first_stage: Tensor, kept: Tensor, *, threshold: float = 0.5
+) -> Tensor:
+    """Give back the first-stage objects of which the second stage kept nothing.
+
+    Each such object keeps its first-stage pixels that no pasted crop instance claims, as a
+    new id, if they are at least ``threshold`` of its area (Mask2Former's overlap rule):
+    a crop the second stage leaves empty, or fills with instances that lie mostly outside
+    the object (a table patch joined to it, say), is no evidence that the object is not
+    there, while refined masks that cover it are.
+
+    Args:
+        refined: (H, W) int64 label map of the pasted crops (``paste_crop_labels``).
+        first_stage: (H, W) integer first-stage label map, ids 1..N (object i + 1 is crop i).
+        kept: (N, S, S) filtered crop label maps (``filter_crop_labels``).
+        threshold: minimum fraction of an object's area left unclaimed.
+
+    Returns:
+        (H, W) int64 label map, renumbered 1..M.
+    """
+    n = kept.shape[0]
+    if n == 0:
+        return refined
+    out = refined.clone()
+    empty = ~(kept > 0).flatten(1).any(dim=1)
+    free = refined == 0
+    next_id = int(refined.max().item()) + 1
+    for i in torch.nonzero(empty).flatten().tolist():
+        mask = first_stage == i + 1
+        visible = mask & free
+        area = int(mask.sum().item())
+        if area > 0 and int(visible.sum().item()) >= threshold * area:
+            out[visible] = next_id
+            free &= ~visible
+            next_id += 1
+    return renumber_labels(out)

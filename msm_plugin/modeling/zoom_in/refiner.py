@@ -16,7 +16,7 @@ from msm_plugin.structures import (
 )
 from msm_plugin.structures.crops import crop_rgbd, pad_boxes, tight_boxes
 
-from .paste import filter_crop_labels, paste_crop_labels, paste_order
+from .paste import filter_crop_labels, paste_crop_labels, paste_order, paste_unrefined
 
 
 @META_ARCH_REGISTRY.register()
@@ -38,6 +38,10 @@ class ZoomInRefiner(nn.Module):
     time). A crop instance is kept if >= ``overlap_threshold`` of its pixels fall inside the
     crop's first-stage mask; crops are pasted back (nearest) farthest first by mean depth so
     nearer objects win (by box area, largest first, without XYZ), and ids are renumbered.
+    With ``keep_unrefined``, an object of which no crop instance is kept keeps its
+    first-stage pixels that no pasted instance claims, when they are at least
+    ``overlap_threshold`` of it (``paste_unrefined``); without it (the published rule) it is
+    dropped.
 
     Each output dict is the first stage's, unchanged, plus ``"refined_label_map"`` (H, W)
     int64 and ``"refined_instances"`` ``{"masks": (N, H, W) bool, "scores": (N,) float}``
@@ -54,6 +58,8 @@ class ZoomInRefiner(nn.Module):
         depth_filter_threshold: minimum valid-depth fraction of a first-stage object, or
             None to skip the filter (0.5 OCID / demo, 0.8 OSD).
         max_crops_per_batch: crops per second-stage call, or None for all at once.
+        keep_unrefined: keep the first-stage mask of an object whose crop keeps no instance
+            (False: drop it, as the published pipeline does; msm-segment's Predictor: True).
     """
 
     def __init__(
@@ -66,6 +72,7 @@ class ZoomInRefiner(nn.Module):
         overlap_threshold: float = 0.5,
         depth_filter_threshold: Optional[float] = 0.5,
         max_crops_per_batch: Optional[int] = None,
+        keep_unrefined: bool = False,
     ):
         super().__init__()
         if crop_size < 1:
@@ -81,6 +88,7 @@ class ZoomInRefiner(nn.Module):
         self.overlap_threshold = overlap_threshold
         self.depth_filter_threshold = depth_filter_threshold
         self.max_crops_per_batch = max_crops_per_batch
+        self.keep_unrefined = keep_unrefined
 
     def forward(self, batched_inputs: List[Dict[str, Any]]) -> List[Dict[str, Any]]:
         if self.training:
@@ -129,6 +137,7 @@ class ZoomInRefiner(nn.Module):
             "xyz": crop_xyz,
             "masks": crop_masks,
             "boxes": boxes,
+            "label_map": label_map,
             "image_size": (height, width),
             "out_size": out_size,
         }
@@ -165,6 +174,8 @@ class ZoomInRefiner(nn.Module):
         kept = filter_crop_labels(crop_labels, crop["masks"], threshold=self.overlap_threshold)
         order = paste_order(kept, crop["boxes"], crop["xyz"])
         refined = paste_crop_labels(kept, crop["boxes"], order, height=height, width=width)
+        if self.keep_unrefined:
+            refined = paste_unrefined(refined, crop["label_map"], kept, threshold=self.overlap_threshold)
         if crop["out_size"] != (height, width):
             refined = renumber_labels(
                 resize_nearest(refined, height=crop["out_size"][0], width=crop["out_size"][1])

@@ -89,3 +89,60 @@ def test_refiner_is_registered():
         "ZoomInRefiner", first_stage=GroundTruthStage(), second_stage=GreyLevelStage()
     )
     assert isinstance(model, ZoomInRefiner) and model.crop_size == 224
+
+
+class _BlindStage(GreyLevelStage):
+    """Second stage that sees nothing in crops whose centre pixel has ``grey``."""
+
+    def __init__(self, grey):
+        super().__init__()
+        self.grey = grey
+
+    def forward(self, batched_inputs):
+        outs = super().forward(batched_inputs)
+        for x, out in zip(batched_inputs, outs):
+            s = x["image"].shape[-1]
+            if int(x["image"][0, s // 2, s // 2]) == self.grey:
+                out["label_map"] = torch.zeros_like(out["label_map"])
+        return outs
+
+
+def test_refiner_drops_or_keeps_an_object_its_crop_misses():
+    sample = scene()
+    second = _BlindStage(grey=40 * 2 + 20)  # object 2's crop comes back empty
+    published = ZoomInRefiner(first_stage=GroundTruthStage(), second_stage=second, crop_size=13).eval()
+    (out,) = published([sample])
+    assert (out["refined_label_map"][20:29, 30:39] == 0).all()  # dropped
+    assert torch.unique(out["refined_label_map"]).tolist() == [0, 1, 2]
+    keeping = ZoomInRefiner(first_stage=GroundTruthStage(), second_stage=second, crop_size=13,
+                            keep_unrefined=True).eval()
+    (out,) = keeping([sample])
+    refined = out["refined_label_map"]
+    assert torch.unique(refined).tolist() == [0, 1, 2, 3]
+    # the same partition as the first stage: object 2 back with its own first-stage pixels
+    for k in (1, 2, 3):
+        ids = torch.unique(refined[sample["label"] == k])
+        assert ids.numel() == 1 and int(ids) > 0
+    assert torch.equal(refined > 0, sample["label"] > 0)
+
+
+def test_paste_unrefined_leaves_claimed_pixels_to_the_refined_masks():
+    from msm_plugin.modeling.zoom_in import paste_unrefined
+
+    first = torch.zeros(10, 10, dtype=torch.long)
+    first[0:4, 0:4] = 1  # its crop kept an instance, which grew onto object 2
+    first[0:4, 4:8] = 2  # its crop kept nothing
+    first[6:9, 0:3] = 3  # its crop kept nothing and a refined mask covers most of it
+    refined = torch.zeros(10, 10, dtype=torch.long)
+    refined[0:4, 0:5] = 1
+    refined[5:9, 0:3] = 2
+    kept = torch.zeros(3, 5, 5, dtype=torch.long)
+    kept[0, 1:3, 1:3] = 1
+    out = paste_unrefined(refined, first, kept, threshold=0.5)
+    assert torch.equal(out[0:4, 0:5], refined[0:4, 0:5])  # refined pixels win
+    back = out[0:4, 5:8]
+    assert torch.unique(back).numel() == 1 and int(back[0, 0]) not in (0, 1, 2)  # 3/4 of object 2 free
+    assert torch.equal(out[5:9, 0:3], refined[5:9, 0:3])  # object 3 mostly claimed: left out
+    assert torch.unique(out).tolist() == [0, 1, 2, 3]
+    none = paste_unrefined(refined, first, kept, threshold=0.8)
+    assert torch.equal(none, refined)  # 3/4 < 0.8: object 2 stays out too
