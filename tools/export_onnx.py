@@ -2,6 +2,7 @@
 """Export MSMFormer's network (backbone, pixel decoder, transformer decoder) to ONNX.
 
     python tools/export_onnx.py --output model.onnx                 # the shipped model, 240 x 320
+    python tools/export_onnx.py --zoom-in --output zoom.onnx        # its zoom-in network, 96 x 96
     python tools/export_onnx.py --output model.onnx --dynamic       # any height and width
     python tools/export_onnx.py --config-file configs/tabletop/msmformer_rgbd.py \\
         --weights rgbd.pth --output rgbd.onnx --height 480 --width 640
@@ -10,7 +11,8 @@ The graph's inputs are "image" (B, 3, H, W) normalised and "xyz" (B, 3, H, W) me
 models), zero-padded to the model's size divisibility; its outputs are "pred_logits" and
 "pred_masks". The preprocessing and the instance post-processing stay in Python:
 msm_plugin.export.OnnxRuntimeModel runs the file as a model (``msm-segment --backend
-onnxruntime --onnx model.onnx``). The size defaults to the config's input size; --dynamic
+onnxruntime --onnx model.onnx``, with ``--zoom-in-onnx zoom.onnx`` for the zoom-in that the
+torch backend runs by default). The size defaults to the config's input size; --dynamic
 frees it (checked by onnxruntime at a second size; a model whose graph keeps the traced size
 is refused). Needs the ``onnx`` extra (pip install -e ".[onnx]").
 """
@@ -26,6 +28,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config-file", help="model config (.py or .yaml); default: the shipped model for real frames")
     p.add_argument("--weights", help="checkpoint (.pth); required with --config-file")
+    p.add_argument("--zoom-in", action="store_true",
+                   help="export the shipped zoom-in network instead of the shipped model (no --config-file)")
     p.add_argument("--output", required=True, help="the .onnx file to write")
     p.add_argument("--height", type=int, help="input height (default: the config's input size)")
     p.add_argument("--width", type=int, help="input width (default: the config's input size)")
@@ -38,12 +42,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> dict:
     from msm_plugin.export import ONNX_OPSET, export_onnx, load_first_stage
-    from msm_plugin.model_zoo import DEFAULT_CONFIG, DEFAULT_WEIGHTS
+    from msm_plugin.model_zoo import DEFAULT_CONFIG, DEFAULT_WEIGHTS, DEFAULT_ZOOM_IN_CONFIG, DEFAULT_ZOOM_IN_WEIGHTS
 
+    if args.zoom_in and (args.config_file is not None or args.weights is not None):
+        raise UserInputError("--zoom-in exports the shipped zoom-in network: drop --config-file and --weights "
+                             "(a zoom-in network of your own is exported like any model, with them)")
     if args.config_file is None:
         if args.weights is not None:
             raise UserInputError("--weights needs its --config-file")
-        config, weights = DEFAULT_CONFIG, DEFAULT_WEIGHTS
+        config, weights = (DEFAULT_ZOOM_IN_CONFIG, DEFAULT_ZOOM_IN_WEIGHTS) if args.zoom_in else (DEFAULT_CONFIG,
+                                                                                                  DEFAULT_WEIGHTS)
     elif args.weights is None:
         raise UserInputError("--config-file needs --weights")
     else:

@@ -41,9 +41,9 @@ ITERS = 2000
 model = L(TestTimeWrapper)(model=_wrapper.model, input_size=[TEST_CROP, TEST_CROP])
 
 dataloader.train.dataset.num_scenes = 400  # x 5 views: the physics generator's current scenes
-for mapper in (dataloader.train.mapper, dataloader.test.synthetic_test.mapper):
-    mapper.zoom_in = True
-    mapper.crop_size = CROP
+for _mapper in (dataloader.train.mapper, dataloader.test.synthetic_test.mapper):
+    _mapper.zoom_in = True
+    _mapper.crop_size = CROP
 dataloader.train.mapper.horizontal_flip = True
 
 train.output_dir = "./output/synthetic_msmformer_rgbd_real_zoomin"

@@ -172,6 +172,19 @@ def build_model(config_file: str, weights: str, *, score_threshold: Optional[flo
     return model.eval()
 
 
+def zoom_in_refiner(*, first_stage, second_stage, input_size: Optional[Sequence[int]] = None):
+    """msm-segment's zoom-in: a ZoomInRefiner (msm_plugin.modeling.zoom_in) of two models of
+    the inference contract (torch or onnxruntime), its crops square at the second stage's
+    ``input_size`` (h, w) when that is square (the zoom-in config's, e.g. 96 x 96), else the
+    published 224; an object whose crop keeps no instance keeps its first-stage mask where no
+    refined mask claims it (``keep_unrefined``: an empty or mis-segmented crop is no evidence
+    that the object is absent)."""
+    from msm_plugin.modeling.zoom_in import ZoomInRefiner
+
+    crop = int(input_size[0]) if input_size is not None and input_size[0] == input_size[1] else 224
+    return ZoomInRefiner(first_stage=first_stage, second_stage=second_stage, crop_size=crop, keep_unrefined=True)
+
+
 class Predictor:
     """Segment frames with a trained model, loaded once.
 
@@ -201,7 +214,6 @@ class Predictor:
                  zoom_in_weights: Optional[str] = None, zoom_in: Optional[bool] = None,
                  compile_backbone: bool = False):
         from msm_plugin.model_zoo import DEFAULT_CONFIG, DEFAULT_WEIGHTS, DEFAULT_ZOOM_IN_CONFIG, DEFAULT_ZOOM_IN_WEIGHTS
-        from msm_plugin.modeling.zoom_in import ZoomInRefiner
 
         shipped_model = config_file is None
         if config_file is None:
@@ -232,13 +244,8 @@ class Predictor:
         if zoom_in_config_file is not None:
             second = build_model(zoom_in_config_file, zoom_in_weights, score_threshold=score_threshold,
                                  compile_backbone=compile_backbone)
-            # crops at the size the zoom-in config runs its network at (square), else the published 224
-            size = second.input_size
-            crop = size[0] if size is not None and size[0] == size[1] else 224
-            # an object the zoom-in keeps nothing of keeps its first-stage mask (where no refined
-            # mask claims it): an empty or mis-segmented crop is no evidence the object is absent
-            wrapper.model = ZoomInRefiner(first_stage=wrapper.model, second_stage=second.model, crop_size=crop,
-                                          keep_unrefined=True)
+            wrapper.model = zoom_in_refiner(first_stage=wrapper.model, second_stage=second.model,
+                                            input_size=second.input_size)
         if table_refine is True and wrapper.table_refiner is None:
             raise UserInputError(f"{config_file} has no table refiner (its model is not a TestTimeWrapper with "
                                  "a table_refiner, nor has it a demo.table_refine entry)")

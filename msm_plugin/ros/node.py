@@ -4,7 +4,7 @@
     msm-ros2 --ros-args -p color_topic:=/head_camera/rgb/image_raw \\
         -p depth_topic:=/head_camera/depth_registered/image_raw -p camera_info_topic:=/head_camera/rgb/camera_info
     msm-ros2 --ros-args --params-file msm_ros2.yaml -r __ns:=/perception
-    msm-ros2 --ros-args -p backend:=onnxruntime -p onnx:=model.onnx   # a graph from tools/export_onnx.py
+    msm-ros2 --ros-args -p backend:=onnxruntime -p onnx:=model.onnx [-p zoom_in_onnx:=zoom.onnx]   # graphs from tools/export_onnx.py
 
 It subscribes to a colour image (bgr8/rgb8), the depth image aligned to it (16UC1 millimetres
 or 32FC1 metres) and the colour camera_info, pairs colour and depth by stamp (within
@@ -73,6 +73,7 @@ PARAMETERS = {
     "device": "cpu",
     "backend": "torch",  # or "onnxruntime": the graph in ``onnx`` (tools/export_onnx.py), on the CPU
     "onnx": "",
+    "zoom_in_onnx": "",  # with backend onnxruntime: the zoom-in network's graph (tools/export_onnx.py --zoom-in)
     "score_threshold": Parameter.Type.DOUBLE,
     "input_size": Parameter.Type.INTEGER_ARRAY,  # [H, W]
     "table_refine": True,  # refine the masks with the table plane where the config says so
@@ -124,7 +125,8 @@ def build_predictor(params: dict):
         return build_onnxruntime_predictor(params["onnx"], score_threshold=params["score_threshold"],
                                            input_size=tuple(size) if size else None,
                                            table_refine=params["table_refine"],
-                                           num_threads=params["num_threads"] or None)
+                                           num_threads=params["num_threads"] or None,
+                                           zoom_in_onnx=params["zoom_in_onnx"] or None)
     return Predictor(params["config_file"] or None, params["weights"] or None, device=params["device"],
                      score_threshold=params["score_threshold"], input_size=tuple(size) if size else None,
                      table_refine=None if params["table_refine"] else False,
@@ -134,13 +136,14 @@ def build_predictor(params: dict):
 
 
 def check_backend(params: dict) -> None:
-    """UserInputError for a ``backend`` / ``onnx`` that does not fit the other parameters."""
+    """UserInputError for a ``backend`` / ``onnx`` / ``zoom_in_onnx`` that does not fit the other parameters."""
     backend = params["backend"]
     if backend not in BACKENDS:
         raise UserInputError(f"parameter backend is {backend!r}; expected one of {', '.join(BACKENDS)}")
     if backend == "torch":
-        if params["onnx"]:
-            raise UserInputError("parameter onnx needs backend:=onnxruntime")
+        for name in ("onnx", "zoom_in_onnx"):
+            if params[name]:
+                raise UserInputError(f"parameter {name} needs backend:=onnxruntime")
         return
     if not params["onnx"]:
         raise UserInputError("parameter backend is 'onnxruntime' but onnx is empty: give onnx:=model.onnx "
@@ -162,7 +165,8 @@ class SegmentationNode(Node):
         Args:
             predictor: a msm_plugin.inference.Predictor (or anything with its ``predict(bgr,
                 xyz)``); None builds one from the node's parameters (config_file, weights,
-                device, backend, onnx, score_threshold, input_size, table_refine, zoom_in_*).
+                device, backend, onnx, zoom_in_onnx, score_threshold, input_size, table_refine,
+                zoom_in_*).
             node_name: the node's name (its outputs are ``/<namespace>/<node_name>/...``).
             node_kwargs: for rclpy.node.Node: context, namespace, parameter_overrides, cli_args.
         """

@@ -4,7 +4,7 @@
     msm-segment --input-dir data/demo --output out/            # NNNNNN-color/-depth.png, rgb/ + depth/, *.pcd
     msm-segment --pcd cloud.pcd --output out/
     msm-segment ... --config-file cfg.py --weights model_final.pth [--refine --refine-config-file ... --refine-weights ...]
-    msm-segment ... --backend onnxruntime --onnx model.onnx      # a graph from tools/export_onnx.py
+    msm-segment ... --backend onnxruntime --onnx model.onnx [--zoom-in-onnx zoom.onnx]   # graphs from tools/export_onnx.py
 
 Depth images are uint16 millimetres (PNG) or floating-point metres (float32 TIFF; EXR where
 OpenCV reads it); .pcd points are metres. Without --config-file/--weights the shipped
@@ -174,6 +174,8 @@ def argument_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", default="torch", choices=("torch", "onnxruntime"),
                    help="run the model in torch (default) or an exported graph (--onnx) in onnxruntime (CPU)")
     p.add_argument("--onnx", help="the graph tools/export_onnx.py wrote (with --backend onnxruntime)")
+    p.add_argument("--zoom-in-onnx", help="with --backend onnxruntime: the zoom-in network's graph "
+                                          "(tools/export_onnx.py --zoom-in), run on a crop of each object")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the backbone (first frame compiles; eager where compiling fails)")
     p.add_argument("--score-threshold", type=float,
@@ -222,7 +224,7 @@ def _jobs(args: argparse.Namespace):
 
 def _onnx_predictor(args: argparse.Namespace) -> Predictor:
     """The exported graph in onnxruntime, with the test-time stages (input size, table
-    refiner) of the config it was exported from."""
+    refiner) of the config it was exported from, and the zoom-in graph when given."""
     if not args.onnx:
         raise UserInputError("--backend onnxruntime needs --onnx (a graph from tools/export_onnx.py)")
     for flag, given in (("--config-file", args.config_file), ("--weights", args.weights), ("--refine", args.refine),
@@ -234,14 +236,14 @@ def _onnx_predictor(args: argparse.Namespace) -> Predictor:
     from msm_plugin.export import build_onnxruntime_predictor
 
     return build_onnxruntime_predictor(args.onnx, score_threshold=args.score_threshold, input_size=args.input_size,
-                                       table_refine=not args.no_table_refine)
+                                       table_refine=not args.no_table_refine, zoom_in_onnx=args.zoom_in_onnx)
 
 
 def _predictor(args: argparse.Namespace) -> Predictor:
     if args.backend == "onnxruntime":
         return _onnx_predictor(args)
-    if args.onnx:
-        raise UserInputError("--onnx needs --backend onnxruntime")
+    if args.onnx or args.zoom_in_onnx:
+        raise UserInputError(f"{'--onnx' if args.onnx else '--zoom-in-onnx'} needs --backend onnxruntime")
     if args.config_file and not args.weights:
         raise UserInputError("--config-file needs --weights")
     if args.weights and not args.config_file:

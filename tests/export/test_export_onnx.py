@@ -110,6 +110,33 @@ def test_label_maps_equal_torch_on_the_real_frames(shipped):
         assert_close_scaled(b.confidence, a.confidence, RTOL, msg=frame.name)
 
 
+@pytest.mark.skipif(not (FRAMES / "camera_params.json").is_file(), reason="../shared/real_frames is absent")
+def test_shipped_zoom_in_graph_gives_msm_segments_default_label_maps(shipped, tmp_path):
+    from msm_plugin.data.camera import read_camera_json
+    from msm_plugin.data.frame import find_frames, load_frame
+
+    _, path = shipped
+    export_cli = load_file_module(ROOT / "tools" / "export_onnx.py", "export_onnx_cli")
+    zoom = tmp_path / "zoom.onnx"
+    assert export_cli.main(["--zoom-in", "--output", str(zoom)]) == 0
+    assert OnnxRuntimeModel(onnx_file=str(zoom)).input_size == (96, 96)  # the zoom-in config's crop size
+    with pytest.raises(SystemExit) as e:  # --zoom-in is the shipped network: no config of one's own
+        export_cli.main(["--zoom-in", "--config-file", DEFAULT_CONFIG, "--weights", DEFAULT_WEIGHTS,
+                         "--output", str(tmp_path / "x.onnx")])
+    assert e.value.code == 2 and not (tmp_path / "x.onnx").exists()
+    torch_predictor = Predictor()  # msm-segment's default: the shipped model and its zoom-in network
+    onnx_predictor = build_onnxruntime_predictor(path, zoom_in_onnx=str(zoom), num_threads=THREADS)
+    camera = read_camera_json(str(FRAMES / "camera_params.json"))
+    jobs = [j for j in find_frames(str(FRAMES)) if "000006" in str(j)]  # 13 objects
+    assert jobs
+    for job in jobs:
+        frame = load_frame(camera=camera, **job)
+        a, b = torch_predictor(frame), onnx_predictor(frame)
+        assert not np.array_equal(a.stage_label_maps["model"], a.model_label_map)  # the zoom-in changed masks
+        np.testing.assert_array_equal(b.stage_label_maps["model"], a.stage_label_maps["model"], err_msg=frame.name)
+        np.testing.assert_array_equal(b.label_map, a.label_map, err_msg=frame.name)
+
+
 # ---------------------------------------------------------------- published sizes
 def _seeded(config_name, overrides=()):
     cfg = LazyConfig.apply_overrides(LazyConfig.load(str(ROOT / "configs" / "tabletop" / config_name)), list(overrides))
@@ -199,6 +226,24 @@ def test_a_fixed_size_graph_refuses_another_size_naming_the_file(tiny):
         runner([_rgbd_input(96, 128)])
 
 
+def test_a_zoom_in_graph_runs_as_the_torch_zoom_in(tiny):
+    from msm_plugin.modeling.zoom_in import ZoomInRefiner
+
+    cfg, weights, _, fixed, dynamic = tiny
+    frame, _ = box_frame()
+    torch_predictor = Predictor(cfg, weights, zoom_in_config_file=cfg, zoom_in_weights=weights)
+    # the tiny config's input size is not square: 224 x 224 crops, which the dynamic graph takes
+    onnx_predictor = build_onnxruntime_predictor(fixed, zoom_in_onnx=dynamic, num_threads=THREADS)
+    a_zoom, b_zoom = torch_predictor.model.model, onnx_predictor.model.model
+    assert isinstance(b_zoom, ZoomInRefiner) and isinstance(b_zoom.second_stage, OnnxRuntimeModel)
+    assert (b_zoom.crop_size, b_zoom.keep_unrefined) == (a_zoom.crop_size, a_zoom.keep_unrefined) == (224, True)
+    a, b = torch_predictor(frame), onnx_predictor(frame)
+    assert a.model_label_map.max() >= 1
+    np.testing.assert_array_equal(b.model_label_map, a.model_label_map)
+    np.testing.assert_array_equal(b.stage_label_maps["model"], a.stage_label_maps["model"])
+    np.testing.assert_array_equal(b.label_map, a.label_map)
+
+
 def test_runner_errors_name_the_file(tmp_path):
     import onnx
     from onnx import TensorProto, helper
@@ -250,6 +295,7 @@ def test_export_cli_and_msm_segment_onnxruntime_give_the_torch_outputs(tiny, tmp
         assert a == (tmp_path / "onnx" / name).read_bytes(), name
     assert demo.main(args + ["--backend", "onnxruntime", "--output", str(tmp_path / "x")]) == 2  # no --onnx
     assert demo.main(args + ["--onnx", str(onnx_file), "--output", str(tmp_path / "x")]) == 2  # no --backend
+    assert demo.main(args + ["--zoom-in-onnx", str(onnx_file), "--output", str(tmp_path / "x")]) == 2
 
 
 # ---------------------------------------------------------------- the benchmark

@@ -46,10 +46,23 @@ def test_onnxruntime_backend_label_is_the_runners(onnx_file):
         np.testing.assert_array_equal(g.label_at(5 * SEC), want.label_map)
 
 
+def test_onnxruntime_backend_runs_the_zoom_in_graph(onnx_file):
+    from msm_plugin.export import build_onnxruntime_predictor
+    from msm_plugin.modeling.zoom_in import ZoomInRefiner
+
+    with RosGraph(None, namespace="/t_onnx_zoom", backend="onnxruntime", onnx=onnx_file, zoom_in_onnx=onnx_file,
+                  num_threads=1) as g:
+        zoom = g.node.predictor.model.model
+        assert isinstance(zoom, ZoomInRefiner) and isinstance(zoom.second_stage, OnnxRuntimeModel)
+        want = build_onnxruntime_predictor(onnx_file, zoom_in_onnx=onnx_file, num_threads=1).model.model
+        assert (zoom.crop_size, zoom.keep_unrefined) == (want.crop_size, True)
+
+
 @pytest.mark.parametrize("params, match", [
     ({"backend": "tensorrt"}, "parameter backend is 'tensorrt'; expected one of torch, onnxruntime"),
     ({"backend": "onnxruntime"}, "onnx is empty"),
     ({"onnx": "model.onnx"}, "parameter onnx needs backend:=onnxruntime"),
+    ({"zoom_in_onnx": "zoom.onnx"}, "parameter zoom_in_onnx needs backend:=onnxruntime"),
     ({"backend": "onnxruntime", "onnx": "model.onnx", "device": "cuda"}, "device is 'cuda' but backend onnxruntime"),
     ({"backend": "onnxruntime", "onnx": "model.onnx", "config_file": "c.yaml", "weights": "w.pth"},
      "parameter config_file does not apply to backend onnxruntime"),
