@@ -13,8 +13,10 @@ held-out scenes, made the same way with the test mapper's fixed seed.
 
 At test time msm_plugin.modeling.zoom_in.ZoomInRefiner runs it on a 96 x 96 crop of each
 first-stage object (cut from the frame at 240 x 320, as the first stage sees it) and pastes the
-crops back, before the edge and table refiners. It is shipped beside the first stage
-(msm_plugin/model_zoo/real_msmformer_rgbd_zoomin.*) and msm-segment runs it by default
+crops back, before the edge and table refiners. Its second stage
+(configs/synthetic/msmformer_rgbd_real_zoomin_96.py) trains it on at 96 x 96; that network is
+shipped beside the first stage (msm_plugin/model_zoo/real_msmformer_rgbd_zoomin.*) and msm-segment
+runs it by default
 (``--no-zoom-in`` leaves it out); a zoom-in network of your own:
 
     msm-segment --input-dir FRAMES --output out/ --refine \\
