@@ -6,8 +6,9 @@ stored beside it as YAML.
   RGB-D at 240 x 320 fine-tuned on the physics scenes (configs/synthetic/msmformer_rgbd_real.py),
   its masks refined with the table plane;
 - ``real_msmformer_rgbd_zoomin``: its zoom-in network, the same architecture fine-tuned on crops
-  around single objects (configs/synthetic/msmformer_rgbd_real_zoomin.py), which msm-segment
-  runs on a 96 x 96 crop of each object the first stage finds;
+  around single objects (configs/synthetic/msmformer_rgbd_real_zoomin.py at 128 x 128, then
+  configs/synthetic/msmformer_rgbd_real_zoomin_96.py at 96 x 96), which msm-segment runs on a
+  96 x 96 crop of each object the first stage finds;
 - ``synthetic_msmformer_rgbd``: the main job's model (configs/synthetic/msmformer_rgbd.py,
   96 x 128 ray-cast scenes), which the real-frames model starts from."""
 from __future__ import annotations
