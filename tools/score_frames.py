@@ -293,15 +293,16 @@ def run(args: argparse.Namespace) -> dict:
             for m in (ZOOMED, EDGED, REFINED):
                 if m in labels:
                     times[m] = times["model"]
-            plane = pred.table_plane  # the one fit of this frame, shared with the baseline and the filter
-        if plane is None and ("baseline" in methods or FILTERED in methods):
+            plane = pred.table_plane  # the pipeline's plane (chosen with the model's masks), for the filter
+        if "baseline" in methods:
+            # the baseline fits its own plane: depth alone, no model's masks
+            t0 = time.perf_counter()
+            labels["baseline"] = baseline(frame.xyz)
+            times["baseline"] = time.perf_counter() - t0
+        if plane is None and FILTERED in methods:
             t0 = time.perf_counter()
             plane = baseline.fit_plane(frame.xyz)
             plane_time = time.perf_counter() - t0
-        if "baseline" in methods:
-            t0 = time.perf_counter()
-            labels["baseline"] = baseline(frame.xyz, plane)
-            times["baseline"] = plane_time + time.perf_counter() - t0
         if FILTERED in methods:
             t0 = time.perf_counter()
             # scored by its masks alone: the filtered map does not depend on the scores

@@ -3,7 +3,7 @@ of msm_plugin but utils): the table plane, the points above the table and their 
 components, and the filter of masks off the table."""
 from .components import above_table, components_3d, min_pixels
 from .table_filter import filter_instances_off_table, filter_label_map_off_table
-from .table_plane import TablePlane, check_xyz, fit_table_plane, valid_points
+from .table_plane import TablePlane, check_xyz, fit_table_plane, objects_standing, table_plane_candidates, valid_points
 
 __all__ = ["TablePlane", "above_table", "check_xyz", "components_3d", "fit_table_plane", "filter_instances_off_table",
-           "filter_label_map_off_table", "min_pixels", "valid_points"]
+           "filter_label_map_off_table", "min_pixels", "objects_standing", "table_plane_candidates", "valid_points"]

@@ -11,14 +11,15 @@ standing on the table, also the pixels that the image shows above the table's fa
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import List, Optional
 
 import cv2
 import numpy as np
 
 from msm_plugin.utils.arrays import as_numpy
 
-__all__ = ["TablePlane", "check_xyz", "fit_table_plane", "valid_points"]
+__all__ = ["TablePlane", "check_xyz", "fit_table_plane", "objects_standing", "table_plane_candidates",
+           "valid_points"]
 
 
 def valid_points(xyz: np.ndarray) -> np.ndarray:
@@ -151,7 +152,66 @@ def _ransac_plane(points: np.ndarray, rng: np.random.Generator, *, distance_thre
     return normal, offset
 
 
-def fit_table_plane(
+def _table(xyz: np.ndarray, normal: np.ndarray, offset: float, inliers: np.ndarray, support: np.ndarray) -> TablePlane:
+    """The TablePlane of a plane and its table-top patch ``support`` (H, W) bool of ``xyz``."""
+    top = xyz[support].astype(np.float64)
+    centroid = top.mean(axis=0)
+    origin = centroid - (centroid @ normal + offset) * normal
+    # in-plane axes: any orthonormal pair; seeded from the camera axis least aligned with n
+    helper = np.eye(3)[int(np.argmin(np.abs(normal)))]
+    e1 = np.cross(normal, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(normal, e1)
+    axes = np.stack([e1, e2])
+    uv = (top - origin) @ axes.T
+    hull = cv2.convexHull(uv.astype(np.float32)).reshape(-1, 2).astype(np.float64)
+    if len(hull) >= 3:
+        signed_area = np.sum(hull[:, 0] * np.roll(hull[:, 1], -1) - np.roll(hull[:, 0], -1) * hull[:, 1])
+        if signed_area < 0:
+            hull = hull[::-1].copy()
+    rms = float(np.sqrt(np.mean((top @ normal + offset) ** 2)))
+    return TablePlane(normal=normal, offset=offset, inliers=inliers, support=support, origin=origin,
+                      axes=axes, hull=hull, rms=rms)
+
+
+def objects_standing(plane: TablePlane, xyz: np.ndarray, objects: np.ndarray, *, min_height: float = 0.01,
+                     min_support: float = 0.3, rest_height: float = 0.05) -> int:
+    """The number of instances of ``objects`` that stand on ``plane``: at least ``min_support``
+    of their valid points lie higher than ``min_height`` above it and over the table, and their
+    lowest points (the 5th percentile of their heights) within ``rest_height`` of it.
+
+    A table holds the objects a segmenter found; a book's top, a box face, a wall or the floor
+    under the table holds few of them: the objects lie beside or under it, or stand far above.
+
+    Args:
+        plane: a candidate plane.
+        xyz: (H, W, 3) points, metres.
+        objects: (H, W) int label map at xyz's size (0 background, ids > 0 instances).
+    """
+    xyz = check_xyz(xyz)
+    objects = np.asarray(objects)
+    if objects.shape != xyz.shape[:2]:
+        raise ValueError(f"objects: expected a label map of shape {xyz.shape[:2]} (that of xyz), got {objects.shape}")
+    valid = valid_points(xyz) & (objects > 0)
+    ids = objects[valid].astype(np.int64)
+    if ids.size == 0:
+        return 0
+    points = xyz[valid].astype(np.float64)
+    height = plane.height(points)
+    supported = (height > min_height) & plane.over_table(points)
+    order = np.argsort(ids, kind="stable")
+    ids, height, supported = ids[order], height[order], supported[order]
+    starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
+    counts = np.diff(np.r_[starts, len(ids)])
+    standing = 0
+    for start, n in zip(starts.tolist(), counts.tolist()):
+        if supported[start:start + n].sum() >= min_support * n and \
+                np.percentile(height[start:start + n], 5) <= rest_height:
+            standing += 1
+    return standing
+
+
+def table_plane_candidates(
     xyz: np.ndarray,
     valid: Optional[np.ndarray] = None,
     *,
@@ -163,30 +223,9 @@ def fit_table_plane(
     min_relative_support: float = 0.25,
     max_tilt_deg: float = 15.0,
     seed: int = 0,
-) -> TablePlane:
-    """Fit the table plane of an organised point cloud.
-
-    RANSAC (all hypotheses scored at once on a random subset of points, then least-squares
-    refits on the inliers) finds up to ``num_candidates`` planes one after another, each on the
-    points the previous ones left. A visible floor can hold more pixels than the table, so the
-    table is taken as the highest one (the nearest to the camera along its normal) of the
-    candidates that are parallel to the largest within ``max_tilt_deg`` and whose table-top
-    patch has at least ``min_relative_support`` of the largest one's pixels.
-
-    Args:
-        xyz: (H, W, 3) points in metres, camera frame; z <= 0 or non-finite means no reading.
-        valid: optional (H, W) bool of the points to use (and'ed with the valid readings).
-        distance_threshold: inlier distance to the plane, metres (1 cm: a few times the
-            RealSense noise on a table at about 1 m).
-        num_iterations: RANSAC hypotheses per plane (three random points each).
-        max_sample_points: hypotheses are scored on at most this many random points.
-        refine_steps: least-squares refits on the inliers of the current plane.
-        num_candidates, min_relative_support, max_tilt_deg: the choice among several planes
-            (``num_candidates=1``: the plane with the most inliers).
-        seed: seed of the random sampling (the fit is deterministic for a seed).
-    Returns a :class:`TablePlane`. Raises ValueError with fewer than 3 valid points or when no
-    hypothesis is a proper plane (all samples collinear).
-    """
+) -> List[TablePlane]:
+    """The candidate planes of :func:`fit_table_plane` (same arguments), the table first: the
+    rest follow in the rule's order (the eligible ones, then the others, each highest first)."""
     xyz = check_xyz(xyz)
     usable = valid_points(xyz)
     if valid is not None:
@@ -217,29 +256,58 @@ def fit_table_plane(
         close = np.abs(points @ normal + offset) < distance_threshold
         inliers = np.zeros(usable.shape, dtype=bool)
         inliers[usable] = close
-        candidates.append((normal, offset, inliers, _largest_component(inliers)))
+        support = _largest_component(inliers)
+        if support.any():
+            candidates.append((normal, offset, inliers, support))
         left &= ~close
+    if not candidates:
+        raise ValueError("fit_table_plane: no plane has points within distance_threshold of it")
     largest = max(candidates, key=lambda c: c[3].sum())
     cos_tilt = np.cos(np.deg2rad(max_tilt_deg))
-    eligible = [c for c in candidates if abs(float(c[0] @ largest[0])) >= cos_tilt
-                and c[3].sum() >= min_relative_support * largest[3].sum()]
-    normal, offset, inliers, support = min(eligible, key=lambda c: c[1])
+    eligible = [abs(float(c[0] @ largest[0])) >= cos_tilt and c[3].sum() >= min_relative_support * largest[3].sum()
+                for c in candidates]
+    order = sorted(range(len(candidates)), key=lambda k: (not eligible[k], candidates[k][1]))
+    return [_table(xyz, *candidates[k]) for k in order]
 
-    top = xyz[support].astype(np.float64)
-    centroid = top.mean(axis=0)
-    origin = centroid - (centroid @ normal + offset) * normal
-    # in-plane axes: any orthonormal pair; seeded from the camera axis least aligned with n
-    helper = np.eye(3)[int(np.argmin(np.abs(normal)))]
-    e1 = np.cross(normal, helper)
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(normal, e1)
-    axes = np.stack([e1, e2])
-    uv = (top - origin) @ axes.T
-    hull = cv2.convexHull(uv.astype(np.float32)).reshape(-1, 2).astype(np.float64)
-    if len(hull) >= 3:
-        signed_area = np.sum(hull[:, 0] * np.roll(hull[:, 1], -1) - np.roll(hull[:, 0], -1) * hull[:, 1])
-        if signed_area < 0:
-            hull = hull[::-1].copy()
-    rms = float(np.sqrt(np.mean((top @ normal + offset) ** 2)))
-    return TablePlane(normal=normal, offset=offset, inliers=inliers, support=support, origin=origin,
-                      axes=axes, hull=hull, rms=rms)
+
+def fit_table_plane(
+    xyz: np.ndarray,
+    valid: Optional[np.ndarray] = None,
+    *,
+    distance_threshold: float = 0.01,
+    num_iterations: int = 256,
+    max_sample_points: int = 20000,
+    refine_steps: int = 2,
+    num_candidates: int = 3,
+    min_relative_support: float = 0.25,
+    max_tilt_deg: float = 15.0,
+    seed: int = 0,
+) -> TablePlane:
+    """Fit the table plane of an organised point cloud.
+
+    RANSAC (all hypotheses scored at once on a random subset of points, then least-squares
+    refits on the inliers) finds up to ``num_candidates`` planes one after another, each on the
+    points the previous ones left. A visible floor can hold more pixels than the table, so the
+    table is taken as the highest one (the nearest to the camera along its normal) of the
+    candidates that are parallel to the largest within ``max_tilt_deg`` and whose table-top
+    patch has at least ``min_relative_support`` of the largest one's pixels
+    (:func:`table_plane_candidates` returns them all).
+
+    Args:
+        xyz: (H, W, 3) points in metres, camera frame; z <= 0 or non-finite means no reading.
+        valid: optional (H, W) bool of the points to use (and'ed with the valid readings).
+        distance_threshold: inlier distance to the plane, metres (1 cm: a few times the
+            RealSense noise on a table at about 1 m).
+        num_iterations: RANSAC hypotheses per plane (three random points each).
+        max_sample_points: hypotheses are scored on at most this many random points.
+        refine_steps: least-squares refits on the inliers of the current plane.
+        num_candidates, min_relative_support, max_tilt_deg: the choice among several planes
+            (``num_candidates=1``: the plane with the most inliers).
+        seed: seed of the random sampling (the fit is deterministic for a seed).
+    Returns a :class:`TablePlane`. Raises ValueError with fewer than 3 valid points or when no
+    hypothesis is a proper plane (all samples collinear).
+    """
+    return table_plane_candidates(xyz, valid, distance_threshold=distance_threshold, num_iterations=num_iterations,
+                                  max_sample_points=max_sample_points, refine_steps=refine_steps,
+                                  num_candidates=num_candidates, min_relative_support=min_relative_support,
+                                  max_tilt_deg=max_tilt_deg, seed=seed)[0]

@@ -8,7 +8,7 @@ from helpers.box_scene import make_scene
 from msm_plugin.baselines import PlaneComponents
 from msm_plugin.evaluation import match_objects
 from msm_plugin.geometry import (filter_instances_off_table, filter_label_map_off_table, fit_table_plane,
-                                 valid_points)
+                                 objects_standing, table_plane_candidates, valid_points)
 
 
 def _angle_deg(a, b):
@@ -70,6 +70,24 @@ def test_the_table_is_the_highest_large_plane_not_the_floor_with_more_pixels():
     # the plane with most inliers alone would be the floor
     floor = fit_table_plane(scene.xyz, seed=0, num_candidates=1)
     assert abs(floor.offset - (scene.offset + 0.7)) < 0.01
+
+
+def test_candidate_planes_come_in_the_rules_order_and_count_the_objects_standing_on_them():
+    scene = make_scene(floor_drop=0.7, noise=0.001)
+    candidates = table_plane_candidates(scene.xyz, seed=0, num_candidates=3)
+    assert len(candidates) >= 2
+    assert candidates[0].offset == fit_table_plane(scene.xyz, seed=0).offset  # the rule's table first
+    floor = min(candidates, key=lambda c: abs(c.offset - (scene.offset + 0.7)))
+    assert abs(floor.offset - (scene.offset + 0.7)) < 0.01
+    # both boxes stand on the table; over the floor they stand 0.7 m up, resting on nothing
+    assert objects_standing(candidates[0], scene.xyz, scene.label) == 2
+    assert objects_standing(floor, scene.xyz, scene.label) == 0
+    assert objects_standing(floor, scene.xyz, scene.label, rest_height=1.0) == 2
+    one = np.where(scene.label == 2, 0, scene.label)
+    assert objects_standing(candidates[0], scene.xyz, one) == 1
+    assert objects_standing(candidates[0], scene.xyz, np.zeros_like(scene.label)) == 0
+    with pytest.raises(ValueError, match="objects: expected a label map of shape"):
+        objects_standing(candidates[0], scene.xyz, scene.label[:-1])
 
 
 def test_over_table_is_the_projection_inside_the_table_hull():

@@ -102,7 +102,8 @@ def test_the_table_refiner_refines_the_model_map_with_the_one_plane(tiny, frame)
     expected, scores = p.table_refiner(pred.model_label_map, frame.xyz, model_scores, plane=pred.table_plane)
     np.testing.assert_array_equal(pred.label_map, expected)
     assert pred.scores == {i: s for i, s in scores.items() if (expected == i).any()}
-    plane = p.table_refiner.fit_plane(frame.xyz)  # seeded: the same plane as the one shared
+    # seeded: the same plane as the one shared, chosen with the map it refines
+    plane = p.table_refiner.fit_plane(frame.xyz, objects=pred.model_label_map)
     np.testing.assert_array_equal(plane.normal, pred.table_plane.normal)
 
 

@@ -8,8 +8,11 @@ training data (missing depth at the border, walls, the table's edge). The depth 
 frame, on the other hand, marks an object's extent sharply wherever it stands on the table.
 :class:`TableRefiner` combines the two:
 
-1. fit the table plane (RANSAC, :func:`fit_table_plane`); without a plane the label map is
-   returned as it is;
+1. fit the table plane (RANSAC, :func:`fit_table_plane`): of a few candidate planes, the one
+   the most of the model's instances stand on (:meth:`TableRefiner.fit_plane`; depth alone
+   takes a large book's top, a close-up's box face or a wall for the table, and every object
+   then lies beside, under or in front of it); without a plane the label map is returned as
+   it is;
 2. the *support* of the frame: valid points higher than ``min_height`` above the plane and
    over the table, split into 3-D connected components (msm_plugin.geometry, as the classical
    baseline msm_plugin.baselines.PlaneComponents does: an object's lowest ``min_height``
@@ -47,7 +50,8 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from msm_plugin.geometry import TablePlane, above_table, components_3d, fit_table_plane, min_pixels, valid_points
+from msm_plugin.geometry import (TablePlane, above_table, components_3d, fit_table_plane, min_pixels, objects_standing,
+                                table_plane_candidates, valid_points)
 
 __all__ = ["TableRefiner"]
 
@@ -143,6 +147,15 @@ class TableRefiner:
             the model's, so that every object written scores above the threshold given).
         min_height, neighbour_gap, min_area, plane_threshold, seed: the plane and component
             settings (as the baseline's; ``min_area`` in pixels of a 640 x 480 frame).
+        plane_from_objects: of ``num_planes`` candidate planes, take the one that the most of
+            the label map's instances stand on (:meth:`fit_plane`); False: the baseline's rule
+            alone, which a large book's top, a close-up's box face or the floor under a table
+            seen from low can fool.
+        num_planes: the candidate planes (RANSAC, one after another).
+        min_plane_share: a candidate replaces the rule's plane only when its table-top patch has
+            at least this share of the largest candidate's pixels (the rule's own minimum).
+        rest_height: metres; an instance stands on a plane when it has support there and its
+            lowest points lie within this height of it.
     """
 
     def __init__(self, *, min_support: float = 0.3, min_share: float = 0.2, split_share: float = 0.2,
@@ -150,7 +163,9 @@ class TableRefiner:
                  crease_angle: float = 30.0, max_crease_share: float = 0.5, normal_offset: int = 6,
                  add_missed: bool = True,
                  min_height: float = 0.01, neighbour_gap: float = 0.015, min_area: int = 300,
-                 plane_threshold: float = 0.01, seed: int = 0, score_threshold: Optional[float] = None):
+                 plane_threshold: float = 0.01, seed: int = 0, score_threshold: Optional[float] = None,
+                 plane_from_objects: bool = True, num_planes: int = 4, min_plane_share: float = 0.25,
+                 rest_height: float = 0.05):
         if not 0.0 <= min_support <= 1.0 or not 0.0 < min_share <= 1.0:
             raise ValueError(f"TableRefiner: need 0 <= min_support <= 1 and 0 < min_share <= 1, got "
                              f"{min_support}, {min_share}")
@@ -179,6 +194,13 @@ class TableRefiner:
         self.plane_threshold = float(plane_threshold)
         self.seed = int(seed)
         self.score_threshold = None if score_threshold is None else float(score_threshold)
+        if num_planes < 1 or rest_height < 0 or not 0.0 <= min_plane_share <= 1.0:
+            raise ValueError(f"TableRefiner: need num_planes >= 1, rest_height >= 0 and 0 <= min_plane_share <= 1, got "
+                             f"{num_planes}, {rest_height}, {min_plane_share}")
+        self.min_plane_share = float(min_plane_share)
+        self.plane_from_objects = bool(plane_from_objects)
+        self.num_planes = int(num_planes)
+        self.rest_height = float(rest_height)
 
     def _scored_out(self, score: float) -> bool:
         return self.score_threshold is not None and not score > self.score_threshold
@@ -233,13 +255,28 @@ class TableRefiner:
             out[np.isin(split, members)] = keep
         return out
 
-    def fit_plane(self, xyz: np.ndarray) -> Optional[TablePlane]:
+    def fit_plane(self, xyz: np.ndarray, objects: Optional[np.ndarray] = None) -> Optional[TablePlane]:
         """The table plane of (H, W, 3) ``xyz`` with this refiner's RANSAC settings, or None
-        when the frame has none (too few valid points)."""
+        when the frame has none (too few valid points). With ``objects``, the (H, W) label map
+        to refine, and ``plane_from_objects``: of ``num_planes`` candidate planes, the one the
+        most of its instances stand on (:func:`msm_plugin.geometry.objects_standing`), ties
+        going to the baseline's rule (the highest large plane)."""
         try:
-            return fit_table_plane(xyz, distance_threshold=self.plane_threshold, num_iterations=256, seed=self.seed)
+            if objects is None or not self.plane_from_objects:
+                return fit_table_plane(xyz, distance_threshold=self.plane_threshold, num_iterations=256,
+                                       seed=self.seed)
+            candidates = table_plane_candidates(xyz, distance_threshold=self.plane_threshold, num_iterations=256,
+                                                seed=self.seed, num_candidates=self.num_planes)
         except ValueError:
             return None
+        # a table is a large plane: a candidate with a small top (a box's face that one stray mask
+        # stands on) cannot replace the rule's
+        largest = max(int(c.support.sum()) for c in candidates)
+        standing = [objects_standing(c, xyz, objects, min_height=self.min_height, min_support=self.min_support,
+                                     rest_height=self.rest_height)
+                    if k == 0 or c.support.sum() >= self.min_plane_share * largest else -1
+                    for k, c in enumerate(candidates)]
+        return candidates[int(np.argmax(standing))]  # the first of the most: the rule's order breaks ties
 
     def __call__(self, label_map: np.ndarray, xyz: np.ndarray, scores: Optional[Dict[int, float]] = None, *,
                  plane: Optional[TablePlane] = None) -> Tuple[np.ndarray, Dict[int, float]]:
@@ -254,7 +291,7 @@ class TableRefiner:
             raise ValueError(f"TableRefiner: label map {label_map.shape} and xyz {xyz.shape[:2]} differ in size")
         scores = dict(scores or {})
         if plane is None:
-            plane = self.fit_plane(xyz)
+            plane = self.fit_plane(xyz, objects=label_map)
         if plane is None:  # no plane in the frame: nothing to refine with
             return label_map.astype(np.int64), scores
         h, w = label_map.shape

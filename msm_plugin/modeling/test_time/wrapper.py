@@ -143,7 +143,7 @@ class TestTimeWrapper(nn.Module):
             refined = stages["edges"] = self.edge_refiner(refined, bgr, xyz)
         plane = None
         if self.table_refiner is not None:
-            plane = self.table_refiner.fit_plane(xyz)
+            plane = self.table_refiner.fit_plane(xyz, objects=refined)
             if plane is not None:
                 refined, scores = self.table_refiner(refined, xyz, scores, plane=plane)
                 stages["table"] = refined

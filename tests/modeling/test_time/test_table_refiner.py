@@ -182,3 +182,44 @@ def test_a_score_threshold_leaves_out_the_objects_added_from_depth():
     out, scores = TableRefiner(score_threshold=0.95)(pred, s.xyz, {1: 0.9})  # box 1 scores below it too
     assert not out.any() and scores == {}
     assert TableRefiner(score_threshold=-1.0)(pred, s.xyz, {1: 0.9})[1] == {1: 0.9, 2: 0.0}  # below 0: all kept
+
+
+# a large flat box (a book) over most of the table, and two boxes standing beside it: the book's
+# top is the highest large plane, so the baseline's rule takes it for the table
+BOOK = ((0.0, -0.02, 0.2, 0.16, 0.02), (-0.29, 0.22, 0.035, 0.035, 0.08), (0.29, 0.22, 0.035, 0.035, 0.07))
+
+
+def test_the_plane_is_the_one_the_models_objects_stand_on_not_a_books_top():
+    s = make_scene(boxes=BOOK, height=160, width=200)
+    ref = _refiner()
+    rule = ref.fit_plane(s.xyz)  # no objects: the baseline's rule
+    assert abs(rule.offset - s.offset) > 0.015  # the book's top, 2 cm over the table
+    plane = ref.fit_plane(s.xyz, objects=s.label)
+    assert abs(plane.offset - s.offset) < 0.005 and abs(float(plane.normal @ s.normal)) > 0.999
+    assert ref.fit_plane(s.xyz, objects=np.zeros_like(s.label)).offset == pytest.approx(rule.offset)  # a tie
+    off = TableRefiner(plane_from_objects=False).fit_plane(s.xyz, objects=s.label)
+    assert off.offset == pytest.approx(rule.offset)
+    # refined with the book's top, the boxes beside it are dropped; with the chosen plane all three stay
+    out, _ = ref(s.label, s.xyz, {1: 0.9, 2: 0.8, 3: 0.7}, plane=rule)
+    assert out.max() < 3
+    out, _ = ref(s.label, s.xyz, {1: 0.9, 2: 0.8, 3: 0.7})
+    assert sorted(np.unique(out)) == [0, 1, 2, 3]
+    assert all(_iou(out == k, s.label == k) > 0.8 for k in (1, 2, 3))
+
+
+def test_the_plane_is_the_table_not_a_larger_wall_behind_it():
+    # a wall 1.3 m away behind the table (0.9 m): the largest plane, and the table is not
+    # parallel to it, so the rule takes the wall
+    s = make_scene(boxes=APART, table_half=(0.3, 0.22))
+    xyz = s.xyz.copy()
+    empty = xyz[..., 2] == 0
+    v, u = np.nonzero(empty)
+    xyz[empty] = 1.3 * np.stack([(u - CAMERA["cx"]) / CAMERA["fx"], (v - CAMERA["cy"]) / CAMERA["fy"],
+                                 np.ones(len(u))], -1)
+    ref = _refiner()
+    assert ref.fit_plane(xyz).offset == pytest.approx(1.3, abs=0.01)
+    plane = ref.fit_plane(xyz, objects=s.label)
+    assert abs(plane.offset - s.offset) < 0.005
+    # a candidate with a small top cannot replace the rule's: the table's top holds about a
+    # third of the wall's pixels, under a minimum share of a half
+    assert TableRefiner(min_plane_share=0.5).fit_plane(xyz, objects=s.label).offset == pytest.approx(1.3, abs=0.01)
