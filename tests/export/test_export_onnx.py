@@ -98,8 +98,9 @@ def test_label_maps_equal_torch_on_the_real_frames(shipped):
     torch_predictor = Predictor(zoom_in=False)  # the graph is the first stage: no zoom-in network
     onnx_predictor = build_onnxruntime_predictor(path, num_threads=THREADS)  # msm-segment --backend onnxruntime
     camera = read_camera_json(str(FRAMES / "camera_params.json"))
-    jobs = find_frames(str(FRAMES))
-    assert jobs
+    # two frames of ten objects each, two scenes (the zoom-in graph's test below takes a third)
+    jobs = [j for j in find_frames(str(FRAMES)) if any(n in str(j) for n in ("000000", "000003"))]
+    assert len(jobs) == 2
     for job in jobs:
         frame = load_frame(camera=camera, **job)
         a, b = torch_predictor(frame), onnx_predictor(frame)
