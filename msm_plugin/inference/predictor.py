@@ -178,11 +178,14 @@ def zoom_in_refiner(*, first_stage, second_stage, input_size: Optional[Sequence[
     ``input_size`` (h, w) when that is square (the zoom-in config's, e.g. 96 x 96), else the
     published 224; an object whose crop keeps no instance keeps its first-stage mask where no
     refined mask claims it (``keep_unrefined``: an empty or mis-segmented crop is no evidence
-    that the object is absent)."""
+    that the object is absent), and a crop instance that lies at least 30 % inside its
+    object's mask and mostly on it or on uncovered pixels is kept (``min_inside``: the rest
+    of an object the first stage joined, in part, to a neighbour's mask)."""
     from msm_plugin.modeling.zoom_in import ZoomInRefiner
 
     crop = int(input_size[0]) if input_size is not None and input_size[0] == input_size[1] else 224
-    return ZoomInRefiner(first_stage=first_stage, second_stage=second_stage, crop_size=crop, keep_unrefined=True)
+    return ZoomInRefiner(first_stage=first_stage, second_stage=second_stage, crop_size=crop, keep_unrefined=True,
+                         min_inside=0.3)
 
 
 class Predictor:
@@ -201,7 +204,9 @@ class Predictor:
         zoom_in_config_file, zoom_in_weights: the zoom-in network, run as a ZoomInRefiner's
             second stage on a crop of each object (both or neither); the crops are square at the
             zoom-in config's input size (e.g. 96 x 96), 224 x 224 where it has none; an object
-            whose crop keeps no instance keeps its first-stage mask (``keep_unrefined``).
+            whose crop keeps no instance keeps its first-stage mask (``keep_unrefined``), and
+            crop instances partly on the object and otherwise on uncovered pixels are kept
+            (``min_inside``; :func:`zoom_in_refiner`).
         zoom_in: None: the shipped zoom-in network with the shipped model, none with a config
             of your own (unless its files are given); False: none; True: the given one, else
             the shipped one (with any first stage).

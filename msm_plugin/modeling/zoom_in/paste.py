@@ -41,6 +41,31 @@ def filter_crop_labels(
     return torch.where(keep_pixel, labels, torch.zeros_like(labels))
 
 
+def filter_crop_labels_with_free(
+    crop_labels: Tensor, crop_masks: Tensor, crop_free: Tensor, *, threshold: float = 0.5, min_inside: float = 0.3
+) -> Tensor:
+    """The instances of a crop that lie, by at least ``min_inside``, in the crop's first-stage
+    mask and, by at least ``threshold``, in that mask or on pixels no first-stage object claims
+    (``crop_free``): the rest of an object the first stage cut short, or joined to part of a
+    neighbour it missed. Instances that lie mostly on other first-stage objects are left out
+    (those objects have their own crops).
+
+    Args:
+        crop_labels: (N, S, S) integer label maps predicted on the crops (0 background).
+        crop_masks: (N, S, S) bool first-stage mask of the object each crop was made for.
+        crop_free: (N, S, S) bool pixels of each crop that no first-stage object covers.
+        threshold, min_inside: the two fractions.
+
+    Returns:
+        (N, S, S) int64 label maps with the other instances set to 0.
+    """
+    if crop_free.shape != crop_masks.shape:
+        raise ValueError(f"crop_free {tuple(crop_free.shape)} and crop_masks {tuple(crop_masks.shape)} differ")
+    inside = filter_crop_labels(crop_labels, crop_masks, threshold=min_inside)
+    mine_or_free = filter_crop_labels(crop_labels, crop_masks | crop_free, threshold=threshold)
+    return torch.where((inside > 0) & (mine_or_free > 0), inside, torch.zeros_like(inside))
+
+
 def paste_order(
     crop_labels: Tensor, boxes: Tensor, crop_xyz: Optional[Tensor] = None
 ) -> Tensor:

@@ -16,7 +16,7 @@ from msm_plugin.structures import (
 )
 from msm_plugin.structures.crops import crop_rgbd, pad_boxes, tight_boxes
 
-from .paste import filter_crop_labels, paste_crop_labels, paste_order, paste_unrefined
+from .paste import filter_crop_labels, filter_crop_labels_with_free, paste_crop_labels, paste_order, paste_unrefined
 
 
 @META_ARCH_REGISTRY.register()
@@ -41,7 +41,11 @@ class ZoomInRefiner(nn.Module):
     With ``keep_unrefined``, an object of which no crop instance is kept keeps its
     first-stage pixels that no pasted instance claims, when they are at least
     ``overlap_threshold`` of it (``paste_unrefined``); without it (the published rule) it is
-    dropped.
+    dropped. With ``min_inside``, a crop instance is also kept when at least that fraction of
+    it lies inside the crop's mask and at least ``overlap_threshold`` inside the mask or on
+    pixels no first-stage object covers (``filter_crop_labels_with_free``): the zoom-in's whole
+    view of an object that the first stage joined, in part, to its neighbour's mask (a white
+    bowl beside a teal one, under one first-stage mask that covers a third of it).
 
     Each output dict is the first stage's, unchanged, plus ``"refined_label_map"`` (H, W)
     int64 and ``"refined_instances"`` ``{"masks": (N, H, W) bool, "scores": (N,) float}``
@@ -60,6 +64,9 @@ class ZoomInRefiner(nn.Module):
         max_crops_per_batch: crops per second-stage call, or None for all at once.
         keep_unrefined: keep the first-stage mask of an object whose crop keeps no instance
             (False: drop it, as the published pipeline does; msm-segment's Predictor: True).
+        min_inside: None (the published rule) or the least fraction inside the crop's mask of
+            an instance kept because the rest of it lies on uncovered pixels (msm-segment's
+            Predictor: 0.3). ``keep_unrefined`` counts only the instances the published rule keeps.
     """
 
     def __init__(
@@ -73,6 +80,7 @@ class ZoomInRefiner(nn.Module):
         depth_filter_threshold: Optional[float] = 0.5,
         max_crops_per_batch: Optional[int] = None,
         keep_unrefined: bool = False,
+        min_inside: Optional[float] = None,
     ):
         super().__init__()
         if crop_size < 1:
@@ -89,6 +97,9 @@ class ZoomInRefiner(nn.Module):
         self.depth_filter_threshold = depth_filter_threshold
         self.max_crops_per_batch = max_crops_per_batch
         self.keep_unrefined = keep_unrefined
+        if min_inside is not None and not 0.0 <= min_inside <= 1.0:
+            raise ValueError(f"min_inside must be None or in [0, 1], got {min_inside}")
+        self.min_inside = min_inside
 
     def forward(self, batched_inputs: List[Dict[str, Any]]) -> List[Dict[str, Any]]:
         if self.training:
@@ -136,6 +147,7 @@ class ZoomInRefiner(nn.Module):
             "rgb": rgb,
             "xyz": crop_xyz,
             "masks": crop_masks,
+            "free": crop_labels == 0,  # pixels no first-stage object covers
             "boxes": boxes,
             "label_map": label_map,
             "image_size": (height, width),
@@ -172,8 +184,13 @@ class ZoomInRefiner(nn.Module):
     def _paste(self, crop: Dict[str, Any], crop_labels: Tensor) -> Tensor:
         height, width = crop["image_size"]
         kept = filter_crop_labels(crop_labels, crop["masks"], threshold=self.overlap_threshold)
-        order = paste_order(kept, crop["boxes"], crop["xyz"])
-        refined = paste_crop_labels(kept, crop["boxes"], order, height=height, width=width)
+        pasted = kept
+        if self.min_inside is not None:
+            extra = filter_crop_labels_with_free(crop_labels, crop["masks"], crop["free"],
+                                                 threshold=self.overlap_threshold, min_inside=self.min_inside)
+            pasted = torch.where(kept > 0, kept, extra)
+        order = paste_order(pasted, crop["boxes"], crop["xyz"])
+        refined = paste_crop_labels(pasted, crop["boxes"], order, height=height, width=width)
         if self.keep_unrefined:
             refined = paste_unrefined(refined, crop["label_map"], kept, threshold=self.overlap_threshold)
         if crop["out_size"] != (height, width):

@@ -146,3 +146,59 @@ def test_paste_unrefined_leaves_claimed_pixels_to_the_refined_masks():
     assert torch.unique(out).tolist() == [0, 1, 2, 3]
     none = paste_unrefined(refined, first, kept, threshold=0.8)
     assert torch.equal(none, refined)  # 3/4 < 0.8: object 2 stays out too
+
+
+def test_min_inside_keeps_an_object_the_first_stage_joined_in_part_to_its_neighbour():
+    truth = torch.zeros(30, 40, dtype=torch.long)
+    truth[4:12, 4:12] = 1  # A
+    truth[4:12, 12:21] = 2  # B, beside A: the first stage joins its three left columns to A
+    truth[14:22, 4:12] = 3  # C, below A (inside A's padded box), found on its own
+    first = torch.zeros_like(truth)
+    first[truth == 1] = 1
+    first[4:12, 12:15] = 1  # of the eight columns of B in A's crop (padded by half), three
+    first[truth == 3] = 2
+    sample = {"image": paint(truth), "label": first, "xyz": torch.ones(3, 30, 40)}
+    b_free = (truth == 2) & (first == 0)
+
+    kw = dict(first_stage=GroundTruthStage(), second_stage=GreyLevelStage(), crop_size=16, padding=0.5)
+    published = ZoomInRefiner(**kw).eval()
+    (out,) = published([sample])
+    assert (out["refined_label_map"][b_free] == 0).all()  # B lies 3/8 inside A's mask: dropped
+
+    model = ZoomInRefiner(**kw, min_inside=0.3).eval()
+    (out,) = model([sample])
+    refined = out["refined_label_map"]
+    a_id = int(torch.mode(refined[truth == 1]).values)
+    b_ids = refined[truth == 2]
+    b_id = int(torch.mode(b_ids).values)
+    assert b_id not in (0, a_id) and (b_ids == b_id).float().mean() >= 0.6  # B, apart from A
+    assert (refined[truth == 1] == a_id).float().mean() >= 0.9
+    # C lies on another first-stage object's mask: pasted from its own crop only, once
+    c_ids = torch.unique(refined[truth == 3])
+    assert c_ids.numel() == 1 and int(c_ids) not in (0, a_id, b_id)
+    assert torch.unique(refined).numel() == 4
+    # 3/8 inside is under a min_inside of 0.5: B is dropped again
+    (out,) = ZoomInRefiner(**kw, min_inside=0.5).eval()([sample])
+    assert (out["refined_label_map"][b_free] == 0).all()
+    with pytest.raises(ValueError, match="min_inside"):
+        ZoomInRefiner(first_stage=GroundTruthStage(), second_stage=GreyLevelStage(), min_inside=1.5)
+
+
+def test_filter_crop_labels_with_free_keeps_instances_on_the_mask_or_uncovered_pixels():
+    from msm_plugin.modeling.zoom_in.paste import filter_crop_labels_with_free
+
+    labels = torch.zeros(1, 4, 10, dtype=torch.long)
+    labels[0, :, 0:4] = 1  # all on the mask
+    labels[0, :, 4:7] = 2  # a third on the mask, the rest uncovered
+    labels[0, :, 7:10] = 3  # a third on the mask, the rest on another object
+    mask = torch.zeros(1, 4, 10, dtype=torch.bool)
+    mask[0, :, 0:5] = True
+    mask[0, :, 7] = True
+    free = torch.zeros_like(mask)
+    free[0, :, 5:7] = True
+    out = filter_crop_labels_with_free(labels, mask, free, threshold=0.5, min_inside=0.3)
+    assert torch.unique(out).tolist() == [0, 1, 2]
+    assert torch.equal(out[labels != 3], labels[labels != 3])
+    assert torch.unique(filter_crop_labels_with_free(labels, mask, free, min_inside=0.4)).tolist() == [0, 1]
+    with pytest.raises(ValueError, match="crop_free"):
+        filter_crop_labels_with_free(labels, mask, free[:, :2])
