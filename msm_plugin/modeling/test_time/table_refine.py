@@ -26,7 +26,11 @@ frame, on the other hand, marks an object's extent sharply wherever it stands on
    at one depth meet without a depth step, so its absence is no evidence of one object. Two
    masks of a component are joined only on positive evidence that a print cut one surface:
    the smaller is largely enclosed by the larger (at least ``min_enclosure`` of its outline's
-   pixel pairs lie on their common border) and the surface runs on across the border, with
+   pixel pairs lie on their common border) or, given the frame's colours, the two share a
+   stretch of border (``min_shared_border`` of the smaller's outline) and the same colours
+   (the Bhattacharyya coefficient of their L*a*b* histograms at least
+   ``min_colour_similarity``: a large printed box that the model cut in two halves), and the
+   surface runs on across the border, with
    no depth step (fewer than ``min_edge_share`` of the pixel pairs across it lie more than
    ``edge_factor`` times the component's median neighbour spacing apart) and no crease (the
    surface normals ``normal_offset`` pixels into either side differ by more than
@@ -147,6 +151,11 @@ class TableRefiner:
             the model's, so that every object written scores above the threshold given).
         min_height, neighbour_gap, min_area, plane_threshold, seed: the plane and component
             settings (as the baseline's; ``min_area`` in pixels of a 640 x 480 frame).
+        min_colour_similarity, min_shared_border: with the frame's colours (``bgr``), two masks
+            that split a support component are also joined, on the same depth and crease tests,
+            when they share at least ``min_shared_border`` of the smaller one's outline and the
+            Bhattacharyya coefficient of their L*a*b* histograms (4 x 4 x 4 bins) is at least
+            ``min_colour_similarity`` (None: the enclosure test alone).
         plane_from_objects: of ``num_planes`` candidate planes, take the one that the most of
             the label map's instances stand on (:meth:`fit_plane`); False: the baseline's rule
             alone, which a large book's top, a close-up's box face or the floor under a table
@@ -165,7 +174,8 @@ class TableRefiner:
                  min_height: float = 0.01, neighbour_gap: float = 0.015, min_area: int = 300,
                  plane_threshold: float = 0.01, seed: int = 0, score_threshold: Optional[float] = None,
                  plane_from_objects: bool = True, num_planes: int = 4, min_plane_share: float = 0.25,
-                 rest_height: float = 0.05):
+                 rest_height: float = 0.05, min_colour_similarity: Optional[float] = 0.8,
+                 min_shared_border: float = 0.1):
         if not 0.0 <= min_support <= 1.0 or not 0.0 < min_share <= 1.0:
             raise ValueError(f"TableRefiner: need 0 <= min_support <= 1 and 0 < min_share <= 1, got "
                              f"{min_support}, {min_share}")
@@ -201,11 +211,17 @@ class TableRefiner:
         self.plane_from_objects = bool(plane_from_objects)
         self.num_planes = int(num_planes)
         self.rest_height = float(rest_height)
+        if min_colour_similarity is not None and not 0.0 <= min_colour_similarity <= 1.0:
+            raise ValueError(f"TableRefiner: need min_colour_similarity None or in [0, 1], got {min_colour_similarity}")
+        if not 0.0 <= min_shared_border <= 1.0:
+            raise ValueError(f"TableRefiner: need 0 <= min_shared_border <= 1, got {min_shared_border}")
+        self.min_colour_similarity = None if min_colour_similarity is None else float(min_colour_similarity)
+        self.min_shared_border = float(min_shared_border)
 
     def _scored_out(self, score: float) -> bool:
         return self.score_threshold is not None and not score > self.score_threshold
 
-    def _join_smooth(self, split: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    def _join_smooth(self, split: np.ndarray, xyz: np.ndarray, lab: Optional[np.ndarray] = None) -> np.ndarray:
         """(h, w) ids of one component split between masks: the masks that meet along one
         continuous surface joined (each group takes the id of its largest member)."""
         ids = [int(i) for i in np.unique(split) if i > 0]
@@ -232,14 +248,24 @@ class TableRefiner:
             differ = la != lb
             outline += np.bincount(la[differ], minlength=base) + np.bincount(lb[differ], minlength=base)
         sizes = {i: int((split == i).sum()) for i in ids}
-        # one object: the smaller mask is largely enclosed by the larger one, and the surface runs
-        # on across their border: (almost) no depth step, normals that agree on most of it
+        hists = {}  # id -> (64,) colour histogram: L*a*b* in 4 x 4 x 4 bins
+        if lab is not None and self.min_colour_similarity is not None:
+            q = (lab[..., 0] // 64).astype(np.int64) * 16 + (lab[..., 1] // 64) * 4 + lab[..., 2] // 64
+            for i in ids:
+                counts = np.bincount(q[split == i], minlength=64).astype(np.float64)
+                hists[i] = counts / max(counts.sum(), 1.0)
+        # one object: the smaller mask is largely enclosed by the larger one (or the two share a
+        # stretch of border and their colours), and the surface runs on across their border:
+        # (almost) no depth step, normals that agree on most of it
         joined = []
         for kval, (n, e) in steps.items():
             a, b = divmod(kval, base)
             small = min((a, b), key=lambda i: (sizes[i], i))
             m, c = creases.get(kval, (0, 0))
-            if (n >= self.min_enclosure * outline[small] and e < self.min_edge_share * n
+            # or the two share a stretch of border and the same colours (Bhattacharyya coefficient)
+            similar = (a in hists and b in hists and n >= self.min_shared_border * outline[small]
+                       and float(np.sum(np.sqrt(hists[a] * hists[b]))) >= self.min_colour_similarity)
+            if ((n >= self.min_enclosure * outline[small] or similar) and e < self.min_edge_share * n
                     and m > 0 and c <= self.max_crease_share * m):
                 joined.append((a, b))
         index = {i: k for k, i in enumerate(ids)}
@@ -279,10 +305,12 @@ class TableRefiner:
         return candidates[int(np.argmax(standing))]  # the first of the most: the rule's order breaks ties
 
     def __call__(self, label_map: np.ndarray, xyz: np.ndarray, scores: Optional[Dict[int, float]] = None, *,
-                 plane: Optional[TablePlane] = None) -> Tuple[np.ndarray, Dict[int, float]]:
+                 plane: Optional[TablePlane] = None, bgr: Optional[np.ndarray] = None
+                 ) -> Tuple[np.ndarray, Dict[int, float]]:
         """label_map: (H, W) int ids (0 background, 1..N by decreasing confidence); xyz: (H, W, 3)
         metres at the same size; scores: id -> score; plane: the frame's table plane, fitted
-        once and shared (:meth:`fit_plane`; None: fitted here). Returns the refined
+        once and shared (:meth:`fit_plane`; None: fitted here); bgr: (H, W, 3) uint8 colour
+        of the frame, for the colour evidence of a join (None: none). Returns the refined
         (H, W) int64 label map (kept instances first, in their order, then the added ones) and
         its id -> score (0.0 for an object added from depth alone; a split-off part keeps its
         instance's score). A frame without a plane comes back as it is."""
@@ -295,6 +323,9 @@ class TableRefiner:
         if plane is None:  # no plane in the frame: nothing to refine with
             return label_map.astype(np.int64), scores
         h, w = label_map.shape
+        lab = None  # L*a*b* colour (OpenCV's 8-bit scale) for the colour evidence of a join
+        if bgr is not None and self.min_colour_similarity is not None:
+            lab = cv2.cvtColor(np.ascontiguousarray(bgr, dtype=np.uint8), cv2.COLOR_BGR2LAB)
         smallest = min_pixels(self.min_area, h, w)
         comps = components_3d(xyz, above_table(xyz, plane, min_height=self.min_height),
                               neighbour_gap=self.neighbour_gap, min_size=smallest)
@@ -338,7 +369,7 @@ class TableRefiner:
             mine = comp & np.isin(own_box, takers)
             _, (iy, ix) = ndimage.distance_transform_edt(~mine, return_indices=True)
             split = np.where(comp, own_box[iy, ix], 0)
-            out[box][comp] = self._join_smooth(split, xyz[box])[comp]
+            out[box][comp] = self._join_smooth(split, xyz[box], None if lab is None else lab[box])[comp]
         for i in kept:  # one instance over components apart in 3-D: the objects it merged
             if len(taken[i]) < 2:
                 continue

@@ -137,7 +137,7 @@ class TestTimeWrapper(nn.Module):
         refined = as_numpy(label).astype(np.int64)
         stages = {"model": refined}  # each stage's label map, in order (score_frames scores them)
         bgr = None  # the full-resolution colour the edge refiners read, made once
-        if self.edge_refiner is not None or self.final_edge_refiner is not None:
+        if self.edge_refiner is not None or self.final_edge_refiner is not None or self.table_refiner is not None:
             bgr = np.clip(_hwc(x["image"]), 0, 255).astype(np.uint8)
         if self.edge_refiner is not None:
             refined = stages["edges"] = self.edge_refiner(refined, bgr, xyz)
@@ -145,7 +145,7 @@ class TestTimeWrapper(nn.Module):
         if self.table_refiner is not None:
             plane = self.table_refiner.fit_plane(xyz, objects=refined)
             if plane is not None:
-                refined, scores = self.table_refiner(refined, xyz, scores, plane=plane)
+                refined, scores = self.table_refiner(refined, xyz, scores, plane=plane, bgr=bgr)
                 stages["table"] = refined
         if self.final_edge_refiner is not None:
             refined = stages["final_edges"] = self.final_edge_refiner(refined, bgr, xyz)

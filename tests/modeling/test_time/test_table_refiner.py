@@ -223,3 +223,29 @@ def test_the_plane_is_the_table_not_a_larger_wall_behind_it():
     # a candidate with a small top cannot replace the rule's: the table's top holds about a
     # third of the wall's pixels, under a minimum share of a half
     assert TableRefiner(min_plane_share=0.5).fit_plane(xyz, objects=s.label).offset == pytest.approx(1.3, abs=0.01)
+
+
+def test_two_halves_of_one_printed_box_are_joined_on_their_colours():
+    # a flat box three times as long as it is wide, cut by the model across its middle: the
+    # cut is under a third of either half's outline (no enclosure), and the surface runs on
+    s = make_scene(boxes=((0.0, 0.0, 0.15, 0.05, 0.02),), height=160, width=200)
+    box = s.label == 1
+    ys, xs = np.nonzero(box)
+    cut = int(np.median(xs))
+    pred = np.where(box, np.where(np.arange(s.label.shape[1])[None, :] < cut, 1, 2), 0)
+    grey = np.full(s.label.shape + (3,), 120, np.uint8)
+    ref = _refiner()
+    out, _ = ref(pred, s.xyz, {1: 0.9, 2: 0.8}, bgr=grey)
+    assert sorted(np.unique(out).tolist()) == [0, 1] and _iou(out == 1, box) > 0.85
+    # without colours, or with two colours, the cut stays
+    out, _ = ref(pred, s.xyz, {1: 0.9, 2: 0.8})
+    assert sorted(np.unique(out).tolist()) == [0, 1, 2]
+    two = grey.copy()
+    two[pred == 1] = (200, 40, 40)
+    two[pred == 2] = (40, 40, 200)
+    out, _ = ref(pred, s.xyz, {1: 0.9, 2: 0.8}, bgr=two)
+    assert sorted(np.unique(out).tolist()) == [0, 1, 2]
+    out, _ = TableRefiner(min_colour_similarity=None)(pred, s.xyz, {1: 0.9, 2: 0.8}, bgr=grey)
+    assert sorted(np.unique(out).tolist()) == [0, 1, 2]
+    with pytest.raises(ValueError, match="min_colour_similarity"):
+        TableRefiner(min_colour_similarity=1.5)
