@@ -251,9 +251,8 @@ class TableRefiner:
         hists = {}  # id -> (64,) colour histogram: L*a*b* in 4 x 4 x 4 bins
         if lab is not None and self.min_colour_similarity is not None:
             q = (lab[..., 0] // 64).astype(np.int64) * 16 + (lab[..., 1] // 64) * 4 + lab[..., 2] // 64
-            for i in ids:
-                counts = np.bincount(q[split == i], minlength=64).astype(np.float64)
-                hists[i] = counts / max(counts.sum(), 1.0)
+            counts = np.bincount((split.astype(np.int64) * 64 + q).ravel(), minlength=base * 64).reshape(base, 64)
+            hists = {i: counts[i] / max(counts[i].sum(), 1) for i in ids}
         # one object: the smaller mask is largely enclosed by the larger one (or the two share a
         # stretch of border and their colours), and the surface runs on across their border:
         # (almost) no depth step, normals that agree on most of it

@@ -136,7 +136,7 @@ class TestTimeWrapper(nn.Module):
         scores = {j + 1: float(s) for j, s in enumerate(as_numpy(scores).tolist())}
         refined = as_numpy(label).astype(np.int64)
         stages = {"model": refined}  # each stage's label map, in order (score_frames scores them)
-        bgr = None  # the full-resolution colour the edge refiners read, made once
+        bgr = None  # the full-resolution colour the refiners read (edges; the table refiner's joins), made once
         if self.edge_refiner is not None or self.final_edge_refiner is not None or self.table_refiner is not None:
             bgr = np.clip(_hwc(x["image"]), 0, 255).astype(np.uint8)
         if self.edge_refiner is not None:
