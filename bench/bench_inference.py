@@ -5,6 +5,7 @@
     python bench/bench_inference.py --quick              # 240x320, 1 + 1, a minute or two
     python bench/bench_inference.py --models first_stage --impls sparse,sdpa,reference --json out.json
     python bench/bench_inference.py --models first_stage --weights zoo   # the shipped trained model
+    python bench/bench_inference.py --precision fp32,bf16 # bfloat16 against float32, side by side
 
 Models (batch 1, seeded random weights, the same for every implementation, unless
 --weights gives a checkpoint; --weights zoo = the shipped model with its own config):
@@ -25,6 +26,12 @@ decoder, post-processing) and in total; "cpu_s" is the process CPU time per imag
 check against other jobs sharing the machine. The straightforward implementation is
 ``attention_impl=reference`` (same weights); the table gives the speed-up and memory ratio
 against it and the largest absolute difference of pred_logits / pred_masks.
+
+``--precision fp32,bf16`` runs each model in both precisions (``model.precision``: bf16 is
+the backbone and pixel decoder under bfloat16 autocast and the decoder's pixel-sized
+products in bfloat16) and compares bf16 with fp32 of the same implementation instead; the
+header names the CPU and whether its bf16 is native, and the last lines check the bf16
+goals of docs/BENCHMARKS.md (first stage at 480 x 640 <= 2.0 s, zoom-in ROI <= 0.4 s).
 """
 import argparse
 import json
@@ -37,6 +44,8 @@ import tempfile
 import time
 from pathlib import Path
 from typing import Dict, List, Optional
+
+PRECISIONS = ("fp32", "bf16", "auto")
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = {
@@ -133,7 +142,12 @@ def run_child(spec: dict) -> dict:
     model = model.eval().to(device)
     inputs = _make_input(spec["model"], spec["size"], seed=1, kind=spec.get("input", "random"))
 
+    from msm_plugin.utils.precision import resolve_precision
+
+    resolved = resolve_precision(spec.get("precision", "fp32"), device, where="--precision")
     amp_dtype = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}[spec["amp"]]
+    if resolved.is_bf16:
+        amp_dtype = torch.bfloat16  # what MSMFormer(precision="bf16") runs
     memory_format = torch.channels_last if spec["channels_last"] else torch.contiguous_format
     if spec["channels_last"]:
         model.backbone.to(memory_format=memory_format)
@@ -207,6 +221,7 @@ def run_child(spec: dict) -> dict:
                 runs.append(times)
                 cpu.append(time.process_time() - c0)
     result = dict(spec)  # channels_last resolved
+    result["precision_ran"], result["precision_reason"] = resolved.name, resolved.reason
     result["median_s"] = {k: statistics.median(r[k] for r in runs) for k in COMPONENTS + ("total",)}
     result["all_total_s"] = [r["total"] for r in runs]
     result["cpu_s"] = statistics.median(cpu)
@@ -251,8 +266,34 @@ def _max_abs_diff(a_path: str, b_path: str) -> Dict[str, float]:
     return {k: float((a[k] - b[k]).abs().max()) for k in ("pred_logits", "pred_masks")}
 
 
+def _baseline_of(r: dict, group: List[dict], by_precision: bool) -> Optional[dict]:
+    """The row ``r`` is compared with: fp32 of the same implementation when precisions are
+    compared, else the reference implementation in the same precision."""
+    for b in group:
+        if "error" in b:
+            continue
+        if by_precision and b["impl"] == r["impl"] and b["precision"] == "fp32":
+            return b
+        if not by_precision and b["impl"] == "reference" and b["precision"] == r["precision"]:
+            return b
+    return None
+
+
+def _print_goals(results: List[dict]) -> None:
+    """The bf16 goals (docs/BENCHMARKS.md), checked on this run's rows."""
+    for model, size, goal in (("first_stage", [480, 640], 2.0), ("zoom_in", [224, 224], 0.4)):
+        for r in results:
+            if (r["model"] == model and r["precision"] == "bf16" and r["impl"] == "sparse" and "error" not in r
+                    and list(r["size"]) == size and r["device"] == "cpu"):
+                total = r["median_s"]["total"]
+                fp32 = r.get("speedup_vs_reference")
+                print(f"goal: {model} {'x'.join(map(str, size))} bf16 <= {goal:.1f} s: {total:.2f} s "
+                      f"({'met' if total <= goal else 'NOT met'}; "
+                      f"{'' if fp32 is None else f'{fp32:.2f}x fp32'}; {r['precision_reason']})")
+
+
 def _print_table(results: List[dict]) -> None:
-    head = (f"{'model':<12} {'device':<6} {'impl':<10} {'size':<8} {'thr':>3} {'total s':>8} {'cpu s':>7} "
+    head = (f"{'model':<12} {'device':<6} {'impl':<10} {'prec':<4} {'size':<8} {'thr':>3} {'total s':>8} {'cpu s':>7} "
             f"{'bbone':>6} {'pixdec':>6} {'decod':>6} {'post':>5} {'peak MB':>8} {'speedup':>7} {'cpu x':>6} "
             f"{'mem x':>6} {'scored':>6} {'|d logits|':>10} {'|d masks|':>9}")
     print(head)
@@ -260,7 +301,8 @@ def _print_table(results: List[dict]) -> None:
     for r in results:
         size = "x".join(str(v) for v in r["size"])
         if "error" in r:
-            print(f"{r['model']:<12} {r['device']:<6} {r['impl']:<10} {size:<8} ERROR: {r['error'].splitlines()[-1]}")
+            print(f"{r['model']:<12} {r['device']:<6} {r['impl']:<10} {r['precision']:<4} {size:<8} "
+                  f"ERROR: {r['error'].splitlines()[-1]}")
             continue
         m = r["median_s"]
         peak = r.get("cuda_max_allocated_mb", r["peak_rss_mb"])
@@ -269,7 +311,8 @@ def _print_table(results: List[dict]) -> None:
         mem = r.get("memory_ratio_vs_reference")
         scored = r.get("scored_fraction")
         diff = r.get("max_abs_diff_vs_reference", {})
-        print(f"{r['model']:<12} {r['device']:<6} {r['impl']:<10} {size:<8} {r['threads']:>3} {m['total']:>8.2f} "
+        print(f"{r['model']:<12} {r['device']:<6} {r['impl']:<10} {r['precision_ran']:<4} {size:<8} {r['threads']:>3} "
+              f"{m['total']:>8.2f} "
               f"{r['cpu_s']:>7.1f} {m['backbone']:>6.2f} {m['pixel_decoder']:>6.2f} {m['transformer_decoder']:>6.2f} "
               f"{m['postprocess']:>5.2f} {peak:>8.0f} {'' if ratio is None else f'{ratio:.2f}x':>7} "
               f"{'' if cpu_ratio is None else f'{cpu_ratio:.2f}x':>6} "
@@ -280,7 +323,8 @@ def _print_table(results: List[dict]) -> None:
             print(f"{r['model']} {r['impl']}: " + (f"compiled parts ran eagerly ({r['compile_error']})"
                                                     if r.get("compile_error") else "compiled (torch.compile)"))
     print("peak MB: peak RSS of the process on CPU (model and runtime included), max allocated on CUDA; "
-          "speedup / cpu x: reference's wall / CPU seconds over this row's, in this run; scored: fraction of "
+          "speedup / cpu x / |d ...|: against the reference implementation, or against fp32 of the same "
+          "implementation when precisions are compared, in this run; scored: fraction of "
           "(query, key) pairs the sparse attention scored")
     print(f"stored figure for the authors' implementation on this kind of machine (2 threads): "
           f"first stage 480x640 {AUTHORS_S['first_stage']}, zoom-in ROI {AUTHORS_S['zoom_in']}, "
@@ -290,7 +334,10 @@ def _print_table(results: List[dict]) -> None:
 def main(argv: Optional[List[str]] = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--models", default="first_stage,zoom_in,rgb", help="comma list of: " + ",".join(CONFIGS))
-    p.add_argument("--impls", default="sparse,reference", help="attention_impl values to compare")
+    p.add_argument("--impls", default=None,
+                   help="attention_impl values to compare (default sparse,reference; sparse with --precision A,B)")
+    p.add_argument("--precision", default="fp32",
+                   help="comma list of fp32, bf16, auto (model.precision); two or more: compared with fp32")
     p.add_argument("--weights", default=None,
                    help="checkpoint to load (all models given); 'zoo' = the shipped model with its config")
     p.add_argument("--config", default=None, help="model config file instead of the model's tabletop config")
@@ -302,7 +349,8 @@ def main(argv: Optional[List[str]] = None) -> None:
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--threads", type=int, default=2, help="CPU threads (torch.set_num_threads)")
     p.add_argument("--quick", action="store_true", help="240x320, 1 warm-up + 1 repeat")
-    p.add_argument("--amp", choices=("none", "bf16", "fp16"), default="none", help="autocast dtype (CUDA)")
+    p.add_argument("--amp", choices=("none", "bf16", "fp16"), default="none",
+                   help="autocast dtype around the whole forward (CUDA float16; on CPU use --precision)")
     p.add_argument("--channels-last", dest="channels_last", action="store_true", default=None,
                    help="channels_last backbone and pixel decoder (default: as the model's config says)")
     p.add_argument("--no-channels-last", dest="channels_last", action="store_false")
@@ -320,6 +368,8 @@ def main(argv: Optional[List[str]] = None) -> None:
     for m in models:
         if m not in CONFIGS:
             p.error(f"--models: unknown model {m!r}; known: {', '.join(CONFIGS)}")
+    if args.impls is None:
+        args.impls = "sparse" if "," in args.precision else "sparse,reference"
     impls = [i for i in args.impls.split(",") if i]
     if args.weights == "zoo":
         from msm_plugin.model_zoo import DEFAULT_CONFIG, DEFAULT_WEIGHTS
@@ -334,6 +384,10 @@ def main(argv: Optional[List[str]] = None) -> None:
     if args.amp != "none" and "cpu" in devices:
         print("note: --amp applies to CPU too (bfloat16 autocast on CPU is slow and not exact)", file=sys.stderr)
 
+    precisions = [x for x in args.precision.split(",") if x]
+    for x in precisions:
+        if x not in PRECISIONS:
+            p.error(f"--precision: unknown precision {x!r}; known: {', '.join(PRECISIONS)}")
     results = []
     with tempfile.TemporaryDirectory(prefix="bench_inference_") as tmp:
         for model in models:
@@ -341,25 +395,33 @@ def main(argv: Optional[List[str]] = None) -> None:
             for device in devices:
                 group = []
                 for impl in impls:
-                    spec = dict(model=model, device=device, impl=impl, size=list(size), threads=args.threads,
-                                warmup=args.warmup, repeats=args.repeats, amp=args.amp,
-                                channels_last=args.channels_last, compile=args.compile, input=args.input,
-                                weights=args.weights, config=args.config,
-                                save=os.path.join(tmp, f"{model}_{device}_{impl}.pt"))
-                    print(f"running {model} on {device} with attention_impl={impl} at {size} ...", file=sys.stderr, flush=True)
-                    r = _run_config(spec)
-                    group.append(r)
-                ref = next((r for r in group if r["impl"] == "reference" and "error" not in r), None)
+                    for precision in precisions:
+                        spec = dict(model=model, device=device, impl=impl, size=list(size), threads=args.threads,
+                                    warmup=args.warmup, repeats=args.repeats, amp=args.amp, precision=precision,
+                                    channels_last=args.channels_last, compile=args.compile, input=args.input,
+                                    weights=args.weights, config=args.config,
+                                    save=os.path.join(tmp, f"{model}_{device}_{impl}_{precision}.pt"))
+                        print(f"running {model} on {device} with attention_impl={impl}, precision={precision} "
+                              f"at {size} ...", file=sys.stderr, flush=True)
+                        group.append(_run_config(spec))
                 for r in group:
+                    ref = _baseline_of(r, group, by_precision=len(precisions) > 1)
                     if ref is not None and "error" not in r:
+                        r["baseline"] = f"{ref['impl']} {ref['precision']}"
                         r["speedup_vs_reference"] = ref["median_s"]["total"] / r["median_s"]["total"]
                         r["cpu_speedup_vs_reference"] = ref["cpu_s"] / r["cpu_s"]
                         peak_key = "cuda_max_allocated_mb" if device == "cuda" else "peak_rss_mb"
                         r["memory_ratio_vs_reference"] = ref[peak_key] / r[peak_key]
                         r["max_abs_diff_vs_reference"] = _max_abs_diff(r["save"], ref["save"])
+                for r in group:
                     r.pop("save", None)
                 results.extend(group)
+    from msm_plugin.utils.precision import describe_cpu
+
+    print(describe_cpu())
     _print_table(results)
+    if "bf16" in precisions:
+        _print_goals(results)
     if args.json:
         import platform
 

@@ -263,7 +263,7 @@ def run(args: argparse.Namespace) -> dict:
                               score_threshold=args.score_threshold, input_size=args.input_size,
                               table_refine=False if args.no_table_refine else None,
                               zoom_in_config_file=args.zoom_in_config_file, zoom_in_weights=args.zoom_in_weights,
-                              zoom_in=False if args.no_zoom_in else None)
+                              zoom_in=False if args.no_zoom_in else None, precision=args.precision)
         refiner = predictor.table_refiner
         wrapper = predictor.model
         zoomed, edged = _test_time_stages(wrapper)
@@ -352,6 +352,8 @@ def argument_parser() -> argparse.ArgumentParser:
                    help="resize frames to this size for the model (default: the config's input size)")
     g.add_argument("--score-threshold", type=float, help="keep instances scoring above it (config default)")
     g.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    g.add_argument("--precision", choices=("fp32", "bf16", "auto"),
+                   help="the networks' arithmetic (as msm-segment --precision; default: the config's, fp32)")
     g.add_argument("--zoom-in-config-file", help="a zoom-in network's config (default: the shipped model's own)")
     g.add_argument("--zoom-in-weights", help="the zoom-in network's checkpoint (.pth)")
     g.add_argument("--no-zoom-in", action="store_true", help="leave out the shipped model's zoom-in network")

@@ -9,8 +9,9 @@ train = dict(
     init_strict=True,
     # About one epoch of the Tabletop Object Dataset (40k scenes x 7 views) at batch 4.
     max_iter=71000,
-    # Mixed precision: float16 with a GradScaler on CUDA, bfloat16 autocast on CPU.
-    amp=dict(enabled=torch.cuda.is_available()),
+    # Mixed precision of the forward: "fp32", "bf16", "fp16" (CUDA, with a GradScaler) or "auto"
+    # (bf16 where the device computes it natively, else fp32); losses and optimizer stay fp32.
+    amp="fp16" if torch.cuda.is_available() else "fp32",
     # Full-model gradient-norm clipping (Mask2Former's "full_model" clip).
     clip_grad=dict(enabled=True, max_norm=0.01),
     ddp=dict(find_unused_parameters=False),

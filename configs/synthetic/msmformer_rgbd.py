@@ -77,7 +77,7 @@ train.output_dir = "./output/synthetic_msmformer_rgbd"
 train.max_iter = ITERS
 train.pretrain.max_iter = PRETRAIN_ITERS  # stage 1, at stage 2's optimiser and batch
 train.pretrain.overrides = []
-train.amp = dict(enabled=False)
+train.amp = "fp32"
 train.clip_grad = dict(enabled=True, max_norm=1.0)
 train.checkpointer = dict(period=100, max_to_keep=1)
 

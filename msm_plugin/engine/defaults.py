@@ -13,6 +13,7 @@ from ..utils.env import collect_env_info, seed_all_rng
 from ..utils.events import CommonMetricPrinter, EventWriter, JSONWriter, TensorboardXWriter, tensorboard_available
 from ..utils.file_io import OutputWriteError, write_text
 from ..utils.logger import setup_logger
+from ..utils.precision import resolve_train_amp
 
 __all__ = ["default_argument_parser", "default_setup", "default_writers", "create_ddp_model"]
 
@@ -93,6 +94,9 @@ def default_setup(cfg: Any, args: argparse.Namespace) -> None:
     logger = setup_logger(output_dir, distributed_rank=rank, name="msm_plugin")
 
     env_info = collect_env_info()
+    if not getattr(args, "eval_only", False) and "train" in cfg:
+        amp = resolve_train_amp(cfg.train.get("amp", "fp32"), cfg.train.get("device", "cpu"))
+        env_info += f"\ntraining precision  {amp.name}: {amp.reason} (train.amp={cfg.train.get('amp', 'fp32')})"
     logger.info(f"Rank of current process: {rank}. World size: {comm.get_world_size()}")
     logger.info("Environment info:\n" + env_info)
     logger.info("Command line arguments: " + str(args))

@@ -11,6 +11,7 @@ from ..checkpoint import CheckpointMismatchError, Checkpointer, list_checkpoints
 from ..config import instantiate
 from ..utils import comm
 from ..utils.events import JSONWriter
+from ..utils.precision import resolve_train_amp
 from .defaults import create_ddp_model, default_writers
 from .hooks import EvalHook, IterationTimer, LRScheduler, PeriodicCheckpointer, PeriodicWriter
 from .train_loop import SimpleTrainer
@@ -76,11 +77,14 @@ def do_train(cfg: Any, model: nn.Module, resume: bool = False, *, init_backbone_
     model = create_ddp_model(model, **cfg.train.get("ddp", {}))
     clip = cfg.train.get("clip_grad", {})
     seed = cfg.train.get("seed", -1)
+    amp = resolve_train_amp(cfg.train.get("amp", "fp32"), next(unwrap_model(model).parameters()).device)
+    logger.info(f"Training precision: {amp.name} ({amp.reason})")
     trainer = SimpleTrainer(
         model,
         train_loader,
         optimizer,
-        amp=bool(cfg.train.get("amp", {}).get("enabled", False)),
+        amp=amp.name != "fp32",
+        amp_dtype=amp.dtype if amp.name != "fp32" else None,
         clip_grad_norm=clip.get("max_norm") if clip.get("enabled", False) else None,
         seed=seed if seed is not None and seed >= 0 else None,
     )

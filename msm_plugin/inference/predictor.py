@@ -134,13 +134,14 @@ def _legacy_table_refiner(spec: Any, config_file: str):
 
 
 def build_model(config_file: str, weights: str, *, score_threshold: Optional[float] = None,
-                compile_backbone: bool = False) -> nn.Module:
+                compile_backbone: bool = False, precision: Optional[str] = None) -> nn.Module:
     """The config's model with ``weights`` loaded, in eval mode on the CPU, always wrapped in a
     TestTimeWrapper (its input size and table refiner from the config: the model's own
     wrapper, or an older export's ``demo`` entry, or none).
 
     ``score_threshold`` (when given) replaces the segmenter's; ``compile_backbone`` compiles
-    MSMFormer's backbone for inference."""
+    MSMFormer's backbone for inference; ``precision`` (when given: "fp32", "bf16", "auto")
+    replaces every MSMFormer's ``precision``."""
     import msm_plugin.modeling  # noqa: F401 - registers the model components (a YAML config names them)
     from msm_plugin.checkpoint import Checkpointer
     from msm_plugin.config import LazyConfig, instantiate
@@ -169,7 +170,20 @@ def build_model(config_file: str, weights: str, *, score_threshold: Optional[flo
         for m in trained_model(model).modules():
             if hasattr(m, "score_threshold"):
                 m.score_threshold = float(score_threshold)
+    if precision is not None:
+        set_precision(trained_model(model), precision)
     return model.eval()
+
+
+def set_precision(model: nn.Module, precision: str) -> None:
+    """Set the inference ``precision`` ("fp32", "bf16", "auto") of every MSMFormer in ``model``."""
+    from msm_plugin.modeling import MSMFormer
+    from msm_plugin.utils.precision import resolve_precision
+
+    resolve_precision(precision, "cpu", where="precision", warn=False)  # checks the value
+    for m in model.modules():
+        if isinstance(m, MSMFormer):
+            m.precision = precision
 
 
 def zoom_in_refiner(*, first_stage, second_stage, input_size: Optional[Sequence[int]] = None):
@@ -211,13 +225,15 @@ class Predictor:
             of your own (unless its files are given); False: none; True: the given one, else
             the shipped one (with any first stage).
         compile_backbone: torch.compile MSMFormer's backbone (eager where compiling fails).
+        precision: the networks' inference precision, "fp32", "bf16" or "auto" (bf16 where
+            the device's bf16 is native; ``MSMFormer``'s ``precision``); None: the configs'.
     """
 
     def __init__(self, config_file: Optional[str] = None, weights: Optional[str] = None, *, device: str = "cpu",
                  score_threshold: Optional[float] = None, input_size: Optional[Sequence[int]] = None,
                  table_refine: Optional[bool] = None, zoom_in_config_file: Optional[str] = None,
                  zoom_in_weights: Optional[str] = None, zoom_in: Optional[bool] = None,
-                 compile_backbone: bool = False):
+                 compile_backbone: bool = False, precision: Optional[str] = None):
         from msm_plugin.model_zoo import DEFAULT_CONFIG, DEFAULT_WEIGHTS, DEFAULT_ZOOM_IN_CONFIG, DEFAULT_ZOOM_IN_WEIGHTS
 
         shipped_model = config_file is None
@@ -245,10 +261,10 @@ class Predictor:
         input_size = check_input_size(input_size)
         score_threshold = check_score_threshold(score_threshold)
         wrapper = build_model(config_file, weights, score_threshold=score_threshold,
-                              compile_backbone=compile_backbone)
+                              compile_backbone=compile_backbone, precision=precision)
         if zoom_in_config_file is not None:
             second = build_model(zoom_in_config_file, zoom_in_weights, score_threshold=score_threshold,
-                                 compile_backbone=compile_backbone)
+                                 compile_backbone=compile_backbone, precision=precision)
             wrapper.model = zoom_in_refiner(first_stage=wrapper.model, second_stage=second.model,
                                             input_size=second.input_size)
         if table_refine is True and wrapper.table_refiner is None:

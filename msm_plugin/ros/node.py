@@ -71,6 +71,7 @@ PARAMETERS = {
     "config_file": "",  # "": the shipped model (as msm-segment)
     "weights": "",
     "device": "cpu",
+    "precision": "",  # "": the config's (fp32); fp32, bf16 or auto (bf16 where the CPU / GPU has it natively)
     "backend": "torch",  # or "onnxruntime": the graph in ``onnx`` (tools/export_onnx.py), on the CPU
     "onnx": "",
     "zoom_in_onnx": "",  # with backend onnxruntime: the zoom-in network's graph (tools/export_onnx.py --zoom-in)
@@ -132,7 +133,7 @@ def build_predictor(params: dict):
                      table_refine=None if params["table_refine"] else False,
                      zoom_in_config_file=params["zoom_in_config_file"] or None,
                      zoom_in_weights=params["zoom_in_weights"] or None,
-                     zoom_in=None if params["zoom_in"] else False)
+                     zoom_in=None if params["zoom_in"] else False, precision=params["precision"] or None)
 
 
 def check_backend(params: dict) -> None:
@@ -148,8 +149,8 @@ def check_backend(params: dict) -> None:
     if not params["onnx"]:
         raise UserInputError("parameter backend is 'onnxruntime' but onnx is empty: give onnx:=model.onnx "
                              "(a graph from tools/export_onnx.py)")
-    for name in ("config_file", "weights", "zoom_in_config_file", "zoom_in_weights"):
-        if params[name]:
+    for name in ("config_file", "weights", "zoom_in_config_file", "zoom_in_weights", "precision"):
+        if params.get(name):
             raise UserInputError(f"parameter {name} does not apply to backend onnxruntime (the graph is the model)")
     if params["device"] != "cpu":
         raise UserInputError(f"parameter device is {params['device']!r} but backend onnxruntime runs on the CPU: "
@@ -223,6 +224,8 @@ class SegmentationNode(Node):
             raise UserInputError(f"parameter input_size is {list(size)}; expected [H, W] of positive integers")
         if params["device"] not in ("cpu", "cuda"):
             raise UserInputError(f"parameter device is {params['device']!r}; expected cpu or cuda")
+        if params["precision"] not in ("", "fp32", "bf16", "auto"):
+            raise UserInputError(f"parameter precision is {params['precision']!r}; expected fp32, bf16 or auto")
         check_backend(params)
         return params
 

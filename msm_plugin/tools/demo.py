@@ -178,6 +178,9 @@ def argument_parser() -> argparse.ArgumentParser:
                                           "(tools/export_onnx.py --zoom-in), run on a crop of each object")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the backbone (first frame compiles; eager where compiling fails)")
+    p.add_argument("--precision", choices=("fp32", "bf16", "auto"),
+                   help="the networks' arithmetic: fp32, bf16 (bfloat16 where it pays; emulated and slow on a "
+                        "CPU without native bf16) or auto (bf16 where native); default: the config's (fp32)")
     p.add_argument("--score-threshold", type=float,
                    help="keep instances scoring above it (config default); also leaves out the objects the table "
                         "refiner adds from depth alone (score 0.0)")
@@ -228,7 +231,8 @@ def _onnx_predictor(args: argparse.Namespace) -> Predictor:
     if not args.onnx:
         raise UserInputError("--backend onnxruntime needs --onnx (a graph from tools/export_onnx.py)")
     for flag, given in (("--config-file", args.config_file), ("--weights", args.weights), ("--refine", args.refine),
-                        ("--no-zoom-in", args.no_zoom_in), ("--compile", args.compile)):
+                        ("--no-zoom-in", args.no_zoom_in), ("--compile", args.compile),
+                        ("--precision", args.precision)):
         if given:
             raise UserInputError(f"{flag} does not apply to --backend onnxruntime (the graph is the model)")
     if args.device != "cpu":
@@ -254,7 +258,8 @@ def _predictor(args: argparse.Namespace) -> Predictor:
                      input_size=args.input_size, table_refine=False if args.no_table_refine else None,
                      zoom_in_config_file=args.refine_config_file if args.refine else None,
                      zoom_in_weights=args.refine_weights if args.refine else None,
-                     zoom_in=False if args.no_zoom_in else None, compile_backbone=args.compile)
+                     zoom_in=False if args.no_zoom_in else None, compile_backbone=args.compile,
+                     precision=args.precision)
 
 
 def _check_options(args: argparse.Namespace) -> None:

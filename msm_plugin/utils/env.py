@@ -40,6 +40,13 @@ def _version(module: str) -> str:
     return str(getattr(mod, "__version__", "unknown"))
 
 
+def _cpu_bf16_line() -> str:
+    from .precision import bf16_support
+
+    support = bf16_support("cpu")
+    return f"{'native' if support.native else 'not native (emulated)'}: {support.detail}"
+
+
 def collect_env_info() -> str:
     """A human-readable table of versions and devices, for the log and output folder."""
     rows = [
@@ -56,6 +63,7 @@ def collect_env_info() -> str:
         ("pycocotools", _version("pycocotools")),
         ("scipy", _version("scipy")),
         ("CPU threads", str(torch.get_num_threads())),
+        ("CPU bf16", _cpu_bf16_line()),
         ("CUDA available", str(torch.cuda.is_available())),
     ]
     if torch.cuda.is_available():

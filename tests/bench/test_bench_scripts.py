@@ -58,16 +58,54 @@ def test_bench_rejects_bad_arguments():
         _bench().main(["--models", "nope"])
 
 
-def test_bench_train_compares_override_variants(tmp_path, capsys):
+def test_bench_inference_compares_bf16_with_fp32_and_names_the_cpu(tmp_path, capsys):
+    out = tmp_path / "prec.json"
+    _bench().main(["--models", "zoom_in", "--crop", "64", "--warmup", "0", "--repeats", "1", "--threads", "1",
+                   "--devices", "cpu", "--precision", "fp32,bf16", "--json", str(out)])
+    results = json.loads(out.read_text())["results"]
+    assert [(r["impl"], r["precision"], r["precision_ran"]) for r in results] == [
+        ("sparse", "fp32", "fp32"), ("sparse", "bf16", "bf16")]
+    fp32, bf16 = results
+    assert fp32["max_abs_diff_vs_reference"] == {"pred_logits": 0.0, "pred_masks": 0.0}  # fp32 is the baseline
+    assert 0 < bf16["max_abs_diff_vs_reference"]["pred_masks"] < 1.0 and bf16["baseline"] == "sparse fp32"
+    printed = capsys.readouterr().out
+    assert printed.startswith("CPU: ") and "bf16" in printed.splitlines()[0]
+
+
+def _bench_train():
     spec = importlib.util.spec_from_file_location("bench_train", ROOT / "bench" / "bench_train.py")
     bench_train = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench_train)
+    return bench_train
+
+
+TINY_TRAIN = ["model.backbone.width=4", "model.backbone.embedding_dim=8", "model.pixel_decoder.in_channels=8",
+              "model.pixel_decoder.mask_dim=16", "model.transformer_decoder.in_channels=8",
+              "model.transformer_decoder.hidden_dim=16", "model.transformer_decoder.mask_dim=16",
+              "model.transformer_decoder.nheads=2", "model.transformer_decoder.dim_feedforward=16",
+              "model.criterion.num_points=64", "model.criterion.matcher.num_points=64"]
+
+
+def test_bench_train_profiles_both_precisions(tmp_path, capsys):
+    out = tmp_path / "prof.json"
+    _bench_train().main(["--impls", "sdpa", "--warmup", "0", "--iters", "1", "--threads", "1", "--batch", "1",
+                         "--size", "32x48", "--json", str(out), "--precision", "fp32,bf16", "--profile", *TINY_TRAIN])
+    results = json.loads(out.read_text())["results"]
+    assert [r["precision_ran"] for r in results] == ["fp32", "bf16"]
+    for r in results:
+        assert "error" not in r, r.get("error")
+        prof = r["profile_cpu_s"]
+        assert prof["backbone"] > 0 and prof["decoder"] > 0 and prof["criterion"] >= prof["matcher"] > 0
+        assert prof["backward"] > 0 and prof["total"] >= prof["backward"]
+    assert results[0]["speedup_vs_baseline"] == 1.0
+    printed = capsys.readouterr().out
+    assert "ratios vs the fp32" in printed and "CPU s per step" in printed and "goal: training bf16" in printed
+
+
+def test_bench_train_compares_override_variants(tmp_path, capsys):
+    bench_train = _bench_train()
     out = tmp_path / "train.json"
-    tiny = ["model.backbone.width=4", "model.backbone.embedding_dim=8", "model.pixel_decoder.in_channels=8",
-            "model.pixel_decoder.mask_dim=16", "model.transformer_decoder.in_channels=8",
-            "model.transformer_decoder.hidden_dim=16", "model.transformer_decoder.mask_dim=16",
-            "model.transformer_decoder.nheads=2", "model.transformer_decoder.dim_feedforward=16",
-            "model.criterion.num_points=64", "model.criterion.matcher.num_points=64"]
+    tiny = TINY_TRAIN
     bench_train.main(["--impls", "sdpa", "--warmup", "0", "--iters", "1", "--threads", "1", "--batch", "1",
                       "--size", "32x48", "--json", str(out), "--variants", ";model.pixel_decoder.memory_stride=2",
                       *tiny])

@@ -99,3 +99,23 @@ def test_do_test_without_test_set_returns_empty(tmp_path):
 def test_bad_override_names_the_key(tmp_path):
     with pytest.raises(KeyError, match="train.max_itr"):
         _cfg(TINY, tmp_path, "train.max_itr=3")
+
+
+def test_bf16_training_says_which_precision_ran_and_why(tmp_path):
+    """train.amp=bf16 on a CPU without native bf16 (simulated): it trains, warns once, and
+    log.txt and env.txt name the precision and the reason."""
+    out_dir = tmp_path / "bf16"
+    cmd = [sys.executable, str(TRAIN_NET), "--config-file", str(TINY), f"train.output_dir={out_dir}",
+           "train.max_iter=2", "train.amp=bf16"]
+    run = subprocess.run(cmd, capture_output=True, text=True, env=cli_env(MSM_BF16_NATIVE="0"), timeout=120,
+                         cwd=tmp_path)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    log = (out_dir / "log.txt").read_text()
+    assert "Training precision: bf16 (bf16 as requested, emulated (MSM_BF16_NATIVE=0))" in log
+    assert log.count("has no native bf16") == 1 and "slower than fp32" in log
+    env = (out_dir / "env.txt").read_text()
+    assert "training precision  bf16: bf16 as requested, emulated" in env and "train.amp=bf16" in env
+    bad = subprocess.run(cmd[:4] + [f"train.output_dir={tmp_path / 'bad'}", "train.max_iter=2", "train.amp=half"],
+                         capture_output=True, text=True, env=cli_env(), timeout=120, cwd=tmp_path)
+    assert bad.returncode != 0 and "train.amp='half': expected one of fp32, bf16, fp16, auto" in bad.stderr
+    assert "Traceback" not in bad.stderr

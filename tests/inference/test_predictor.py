@@ -191,3 +191,21 @@ def test_the_shipped_model_runs_its_shipped_zoom_in_network_unless_told_not_to(t
     assert isinstance(asked, ZoomInRefiner) and asked.crop_size == 96
     with pytest.raises(UserInputError, match="zoom-in turned off"):
         Predictor(tiny[0], tiny[2], zoom_in=False, zoom_in_config_file=tiny[0], zoom_in_weights=tiny[2])
+
+
+def test_precision_bf16_runs_the_whole_pipeline_and_agrees_with_fp32(tiny, frame, monkeypatch):
+    from msm_plugin.modeling import MSMFormer
+    from msm_plugin.utils import precision
+
+    monkeypatch.setattr(precision, "_warned", set())
+    fp32 = Predictor(tiny[0], tiny[2])(frame)
+    p = Predictor(tiny[0], tiny[2], precision="bf16")
+    assert [m.precision for m in p.model.modules() if isinstance(m, MSMFormer)] == ["bf16"]
+    bf16 = p(frame)
+    assert bf16.label_map.shape == fp32.label_map.shape and bf16.confidence.dtype == np.float32
+    # bf16 moves a few boundary pixels at most on this frame
+    assert (bf16.model_label_map == fp32.model_label_map).mean() >= 0.95
+    monkeypatch.setenv("MSM_BF16_NATIVE", "0")
+    _same(Predictor(tiny[0], tiny[2], precision="auto")(frame), fp32)  # auto is fp32 there: bit for bit
+    with pytest.raises(UserInputError, match="precision='half'"):
+        Predictor(tiny[0], tiny[2], precision="half")

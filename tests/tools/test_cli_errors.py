@@ -177,7 +177,7 @@ def test_a_wrong_typed_override_is_named(cli):
 @pytest.mark.parametrize("override, expected", [
     ("optimizer.lr=abc", "expected a number"),
     ("dataloader.train.total_batch_size=two", "expected an integer"),
-    ("train.amp.enabled=yes please", "expected a bool"),
+    ("train.clip_grad.enabled=yes please", "expected a bool"),
 ])
 def test_wrong_typed_overrides_of_the_main_job(override, expected):
     cfg = LazyConfig.load(str(ROOT / "configs" / "synthetic" / "msmformer_rgbd.py"))

@@ -386,3 +386,13 @@ def test_find_frames_warns_about_unmatched_files(synthetic_pair, tmp_path):
     text = " | ".join(str(w.message) for w in record)
     assert "skipped 1 colour/depth file(s) without a partner of the same name: 000009-depth.png" in text
     assert "ignoring its 1 .pcd files" in text
+
+
+def test_demo_precision_bf16_writes_the_same_outputs_shape(tiny_model, synthetic_pair, tmp_path):
+    cfg, w = tiny_model
+    args = ["--config-file", cfg, "--weights", w, "--color", str(synthetic_pair / "000001-color.png"),
+            "--depth", str(synthetic_pair / "000001-depth.png")]
+    assert demo.main(args + ["--output", str(tmp_path / "bf16"), "--precision", "bf16"]) == 0
+    _check_outputs(tmp_path / "bf16", "000001", (60, 80))
+    with pytest.raises(SystemExit):  # argparse refuses an unknown precision
+        demo.argument_parser().parse_args(args + ["--output", str(tmp_path), "--precision", "fp16"])

@@ -8,11 +8,20 @@ from torch import nn
 from msm_plugin.registry import META_ARCH_REGISTRY
 from msm_plugin.structures import ImageBatch, batch_inputs, pad_to
 from msm_plugin.utils.compile import CompiledForward
+from msm_plugin.utils.precision import ResolvedPrecision, precision_autocast, resolve_precision
 
 from .instance_inference import batch_instance_inference, instance_inference
 from .mask_head import MaskFormerHead
 
 INPUT_FORMATS = ("rgbd", "rgb")
+
+
+def float_outputs(outputs: Dict[str, object]) -> Dict[str, object]:
+    """The decoder's outputs with every logit tensor (aux outputs too) in float32."""
+    out = {k: v.float() if isinstance(v, torch.Tensor) and v.is_floating_point() else v for k, v in outputs.items()}
+    if "aux_outputs" in outputs:
+        out["aux_outputs"] = [float_outputs(aux) for aux in outputs["aux_outputs"]]
+    return out
 
 
 @META_ARCH_REGISTRY.register()
@@ -67,6 +76,12 @@ class MSMFormer(nn.Module):
             ``torch.compile`` (``msm_plugin.utils.compile.CompiledForward``: eager mode,
             silently, where compiling fails, e.g. without a C compiler). The first call of
             each input size compiles (about 30 s on a 2-core CPU); docs/BENCHMARKS.md.
+        precision: of inference (eval mode): "fp32" (exact, the default), "bf16" (the
+            backbone and pixel decoder under bfloat16 autocast, the decoder's pixel-sized
+            products in bfloat16 and its query-sized math in float32; outputs float32) or
+            "auto" (bf16 where the device computes bf16 natively, ``msm_plugin.utils.
+            precision``). "bf16" on a CPU without native bf16 runs emulated, slowly, with a
+            warning. Training follows the trainer's autocast (``train.amp``) instead.
     """
 
     def __init__(
@@ -87,8 +102,10 @@ class MSMFormer(nn.Module):
         channels_last: Optional[bool] = None,
         freeze_backbone: bool = False,
         compile_backbone: bool = False,
+        precision: str = "fp32",
     ):
         super().__init__()
+        resolve_precision(precision, "cpu", where="MSMFormer: precision", warn=False)  # checks the value
         if input_format not in INPUT_FORMATS:
             raise ValueError(f"MSMFormer: input_format must be one of {INPUT_FORMATS}, got {input_format!r}")
         if len(pixel_mean) != 3 or len(pixel_std) != 3:
@@ -112,6 +129,7 @@ class MSMFormer(nn.Module):
         self.topk = topk
         self.channels_last = channels_last
         self.freeze_backbone = freeze_backbone
+        self.precision = precision
         if freeze_backbone:
             self.backbone.requires_grad_(False)
         # a plain attribute, not a submodule: state-dict keys stay the backbone's
@@ -158,7 +176,17 @@ class MSMFormer(nn.Module):
         images, xyz, _ = self.preprocess(batched_inputs)
         return self._decode(images, xyz)
 
+    def resolved_precision(self) -> ResolvedPrecision:
+        """What ``precision`` is on this model's device (fp32 or bf16, and why)."""
+        return resolve_precision(self.precision, self.device, where="MSMFormer: precision")
+
     def _decode(self, images: torch.Tensor, xyz: Optional[torch.Tensor]) -> Dict[str, object]:
+        if self.training or self.precision == "fp32":
+            return self._decode_as_is(images, xyz)
+        with precision_autocast(self.resolved_precision(), self.device.type):
+            return self._decode_as_is(images, xyz)
+
+    def _decode_as_is(self, images: torch.Tensor, xyz: Optional[torch.Tensor]) -> Dict[str, object]:
         channels_last = (not self.training) if self.channels_last is None else self.channels_last
         if channels_last:
             images = images.contiguous(memory_format=torch.channels_last)
@@ -176,7 +204,9 @@ class MSMFormer(nn.Module):
         outputs = self._decode(images, xyz)
         if self.training:
             targets = self._prepare_targets(batched_inputs, tuple(images.shape[-2:]))
-            return self.criterion(outputs, targets)
+            # the losses and the matcher in float32, whatever autocast ran the forward in
+            with torch.autocast(device_type=self.device.type, enabled=False):
+                return self.criterion(float_outputs(outputs), targets)
         return batch_instance_inference(
             outputs["pred_logits"], outputs["pred_masks"], batched_inputs, padded=tuple(images.shape[-2:]),
             image_sizes=sizes, score_threshold=self.score_threshold, topk=self.topk,

@@ -234,15 +234,17 @@ class MeanShiftAttention(nn.Module):
 
     def attend(
         self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, attn_mask: Optional[torch.Tensor] = None,
-        unit_keys: bool = False,
+        unit_keys: bool = False, out_dtype: Optional[torch.dtype] = None,
     ) -> torch.Tensor:
         """Attention of already projected per-head q (B, heads, Q, d), k, v (B, heads, K, d),
         then the output projection. attn_mask: bool (B, Q, K) or (B, heads, Q, K), True =
-        masked; unit_keys: k is already L2-normalised per head. Returns (B, Q, E)."""
+        masked; unit_keys: k is already L2-normalised per head; out_dtype: the dtype the
+        attention's output is cast to before the output projection (None: as it comes).
+        Returns (B, Q, E)."""
         if attn_mask is not None and attn_mask.dim() == 3:
             attn_mask = attn_mask[:, None]
-        return self.merge_heads(hypersphere_attention(q, k, v, self.kappa, attn_mask, impl=self.impl,
-                                                      unit_keys=unit_keys))
+        out = hypersphere_attention(q, k, v, self.kappa, attn_mask, impl=self.impl, unit_keys=unit_keys)
+        return self.merge_heads(out if out_dtype is None else out.to(out_dtype))
 
     def merge_heads(self, out: torch.Tensor) -> torch.Tensor:
         """Per-head outputs (B, heads, Q, d) -> output projection of their concatenation (B, Q, E)."""

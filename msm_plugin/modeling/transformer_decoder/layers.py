@@ -104,17 +104,21 @@ class CrossAttentionLayer(nn.Module):
         memory: PixelMemory,
         mask_logits: Optional[torch.Tensor] = None,
         query_pos: Optional[torch.Tensor] = None,
+        compute_dtype: Optional[torch.dtype] = None,
     ) -> torch.Tensor:
         """tgt, query_pos: (B, Q, C); memory: the level's features (B, C_in, H, W) and how
         they become the memory; mask_logits: (B, Q, H, W), the previous prediction at this
         level, or None (no mask): a key is hidden from a query where its logit is negative
-        (sigmoid < 0.5), and a query that would see no key sees them all (Mask2Former).
-        Returns (B, Q, C)."""
+        (sigmoid < 0.5), and a query that would see no key sees them all (Mask2Former);
+        compute_dtype: the dtype of the pixel-sized work (key and value projections, scores,
+        weighted sums), e.g. bfloat16; None: the inputs' dtype. The query-sized math (query
+        projection, output projection, LayerNorm) stays in the inputs' dtype, and so does
+        the result. The straightforward path ignores it. Returns (B, Q, C)."""
         query = _with_pos(tgt, query_pos)
         path = self.projection_for(memory)
         if path == "tiled":
             attn = self.meanshift_attn
-            out = self._tiled(attn.project_query(query), memory, mask_logits)
+            out = self._tiled(attn.project_query(query), memory, mask_logits, compute_dtype)
             return self.norm(tgt + attn.merge_heads(out))
         hidden = None if mask_logits is None else hidden_from_logits(mask_logits, path == "straightforward")
         if path == "straightforward":
@@ -124,17 +128,18 @@ class CrossAttentionLayer(nn.Module):
             return self.norm(tgt + out)
         attn = self.meanshift_attn
         q = attn.project_query(query)
-        key, value = memory.folded_key_value(attn.in_proj_weight, attn.in_proj_bias)
+        key, value = memory.folded_key_value(attn.in_proj_weight, attn.in_proj_bias, compute_dtype)
         k = attn.split_heads(key)
         unit_keys = not (torch.is_grad_enabled() and k.requires_grad)
         if unit_keys:
             # inference: normalise the (large) keys in place instead of in a copy
             k.div_(torch.linalg.vector_norm(k, dim=-1, keepdim=True).clamp_min_(1e-12))
         mask = None if hidden is None else hidden.flatten(2)
-        out = attn.attend(q, k, attn.split_heads(value), mask, unit_keys=unit_keys)
+        out = attn.attend(q.to(k.dtype), k, attn.split_heads(value), mask, unit_keys=unit_keys, out_dtype=q.dtype)
         return self.norm(tgt + out)
 
-    def _tiled(self, q: torch.Tensor, memory: PixelMemory, mask_logits: Optional[torch.Tensor]) -> torch.Tensor:
+    def _tiled(self, q: torch.Tensor, memory: PixelMemory, mask_logits: Optional[torch.Tensor],
+               compute_dtype: Optional[torch.dtype] = None) -> torch.Tensor:
         attn = self.meanshift_attn
         feats = memory.feats
         b, c_in, h, w = feats.shape
@@ -146,9 +151,9 @@ class CrossAttentionLayer(nn.Module):
         pos_y, pos_x = memory.position_tables()
         pos_y_term, pos_x_term = position_terms(pos_y, pos_x, attn.in_proj_weight, feats.dtype)
         return sparse_cross_attention(
-            qs=F.normalize(q, p=2.0, dim=-1) * attn.kappa, tiles=memory.tiles(tile), size=(h, w),
+            qs=F.normalize(q, p=2.0, dim=-1) * attn.kappa, tiles=memory.tiles(tile, compute_dtype), size=(h, w),
             mask_logits=mask_logits, kappa=attn.kappa, w_k=w_k, pos_y_term=pos_y_term + bias_k,
-            pos_x_term=pos_x_term, w_v=w_v, bias_v=bias_v, tile=tile,
+            pos_x_term=pos_x_term, w_v=w_v, bias_v=bias_v, tile=tile, compute_dtype=compute_dtype,
         )
 
 

@@ -13,7 +13,7 @@ B (W, C): (H + W) x C/2 x C multiply-adds instead of M x C x C. Both terms are r
 from the current weights on every call, so there is no weight-dependent cache to go stale.
 """
 from dataclasses import dataclass, field
-from typing import Dict, Tuple
+from typing import Dict, Optional, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -90,6 +90,7 @@ def folded_key_value(
     pos_x: torch.Tensor,
     in_proj_weight: torch.Tensor,
     in_proj_bias: torch.Tensor,
+    compute_dtype: Optional[torch.dtype] = None,
 ) -> Tuple[torch.Tensor, torch.Tensor]:
     """Keys and values of a cross-attention over one feature level.
 
@@ -104,6 +105,7 @@ def folded_key_value(
         pos_y, pos_x: (H, C/2), (W, C/2) from ``separable_position_tables``.
         in_proj_weight: (3C, C) packed q/k/v projection (nn.MultiheadAttention layout).
         in_proj_bias: (3C,).
+        compute_dtype: the dtype of the projections and of k, v (None: the features').
 
     Returns:
         k, v: (B, H*W, C) each.
@@ -121,6 +123,9 @@ def folded_key_value(
         in_proj_bias=in_proj_bias,
     )
     flat = feats.flatten(2).transpose(1, 2)  # (B, M, C_in), a view
+    if compute_dtype is not None and compute_dtype != flat.dtype:
+        flat, w_k_in, bias_k = flat.to(compute_dtype), w_k_in.to(compute_dtype), bias_k.to(compute_dtype)
+        w_v_in, bias_v = w_v_in.to(compute_dtype), bias_v.to(compute_dtype)
     k = F.linear(flat, w_k_in, bias_k)
     v = F.linear(flat, w_v_in, bias_v)
     pos_y_term, pos_x_term = position_terms(pos_y, pos_x, in_proj_weight, k.dtype)
@@ -174,14 +179,19 @@ class PixelMemory:
         """pos_y (H, C/2), pos_x (W, C/2) (see ``separable_position_tables``)."""
         return self._cached("tables", lambda: separable_position_tables(self.pe_layer, self.size, self.feats.device))
 
-    def folded_key_value(self, in_proj_weight: torch.Tensor, in_proj_bias: torch.Tensor):
-        """(B, H*W, C) keys and values by ``folded_key_value`` (not cached: per layer)."""
+    def folded_key_value(self, in_proj_weight: torch.Tensor, in_proj_bias: torch.Tensor,
+                         compute_dtype: Optional[torch.dtype] = None):
+        """(B, H*W, C) keys and values by ``folded_key_value`` (not cached: per layer), in
+        ``compute_dtype`` (None: the features' dtype)."""
         pos_y, pos_x = self.position_tables()
         return folded_key_value(
             feats=self.feats, input_proj=self.input_proj, level_embed=self.level_embed, pos_y=pos_y, pos_x=pos_x,
-            in_proj_weight=in_proj_weight, in_proj_bias=in_proj_bias,
+            in_proj_weight=in_proj_weight, in_proj_bias=in_proj_bias, compute_dtype=compute_dtype,
         )
 
-    def tiles(self, tile: Tuple[int, int]) -> torch.Tensor:
-        """The features cut into tiles (see ``sparse_attention.tiled_features``)."""
-        return self._cached(("tiles", tile), lambda: tiled_features(self.feats, tile))
+    def tiles(self, tile: Tuple[int, int], dtype: Optional[torch.dtype] = None) -> torch.Tensor:
+        """The features cut into tiles (see ``sparse_attention.tiled_features``), in
+        ``dtype`` (None: the features' dtype); each dtype is made once per forward pass."""
+        if dtype is None or dtype == self.feats.dtype:
+            return self._cached(("tiles", tile), lambda: tiled_features(self.feats, tile))
+        return self._cached(("tiles", tile, dtype), lambda: self.tiles(tile).to(dtype))

@@ -14,9 +14,23 @@ from torch import nn
 from msm_plugin.registry import TRANSFORMER_DECODER_REGISTRY
 
 from ..position_encoding import PositionEmbeddingSine
+from msm_plugin.utils.precision import autocast_dtype
+
 from .hypersphere_attention import DEFAULT_IMPL, get_attention_impl
 from .layers import MLP, CrossAttentionLayer, FFNLayer, SelfAttentionLayer
 from .memory_projection import PixelMemory
+
+
+def mask_product(mask_embed: torch.Tensor, mask_features: torch.Tensor) -> torch.Tensor:
+    """``einsum("bqc,bchw->bqhw")`` as one batched matrix product over a view of the mask
+    features in either memory format (einsum copies a channels_last map first, which in
+    bfloat16 costs 5x the product itself). mask_embed (B, Q, C), mask_features (B, C, H, W)."""
+    b, c, h, w = mask_features.shape
+    if mask_features.is_contiguous() or not mask_features.is_contiguous(memory_format=torch.channels_last):
+        flat = mask_features.reshape(b, c, h * w)
+    else:  # channels_last: (B, H*W, C) is a view
+        flat = mask_features.permute(0, 2, 3, 1).reshape(b, h * w, c).transpose(1, 2)
+    return torch.bmm(mask_embed, flat).view(b, -1, h, w)
 
 
 @TRANSFORMER_DECODER_REGISTRY.register()
@@ -139,8 +153,24 @@ class MSDecoder(nn.Module):
             {"pred_logits": (B, Q, num_classes + 1), "pred_masks": (B, Q, H', W'),
              "aux_outputs": [{"pred_logits", "pred_masks"}, ...]} with the aux list
             holding M0 and every layer but the last.
+
+        Under ``torch.autocast`` (bfloat16 or float16), the pixel-sized work runs in the
+        autocast dtype: the mask products with the mask features and the cross-attention's
+        key / value projections, scores and weighted sums. The query-sized math (query
+        projections, self-attention, FFN, LayerNorm, the heads' MLPs) stays in float32,
+        and so do pred_logits and pred_masks; the aux masks keep the autocast dtype.
         """
         del mask
+        compute_dtype = autocast_dtype(mask_features.device.type)
+        if compute_dtype is None:
+            return self._forward(x, mask_features, None)
+        with torch.autocast(device_type=mask_features.device.type, enabled=False):
+            out = self._forward([feat.float() for feat in x], mask_features.to(compute_dtype), compute_dtype)
+        out["pred_masks"] = out["pred_masks"].float()
+        return out
+
+    def _forward(self, x: List[torch.Tensor], mask_features: torch.Tensor,
+                 compute_dtype: Optional[torch.dtype]) -> Dict[str, object]:
         if len(x) != self.num_feature_levels:
             raise ValueError(
                 f"{type(self).__name__}: expected {self.num_feature_levels} feature level(s), got {len(x)}"
@@ -163,7 +193,7 @@ class MSDecoder(nn.Module):
         for i in range(self.num_layers):
             memory = memories[i % self.num_feature_levels]
             output = self.transformer_cross_attention_layers[i](
-                output, memory, mask_logits=attn_logits, query_pos=query_pos
+                output, memory, mask_logits=attn_logits, query_pos=query_pos, compute_dtype=compute_dtype
             )
             output = self.transformer_self_attention_layers[i](output, query_pos=query_pos)
             output = self.transformer_ffn_layers[i](output)
@@ -185,10 +215,15 @@ class MSDecoder(nn.Module):
         self, output: torch.Tensor, mask_features: torch.Tensor, attn_size: Optional[Tuple[int, int]]
     ) -> Tuple[torch.Tensor, torch.Tensor, Optional[torch.Tensor]]:
         """Class logits (B, Q, K+1), mask logits (B, Q, H', W') and the mask logits resized
-        to ``attn_size`` for the next cross-attention mask (None when not needed)."""
+        to ``attn_size`` for the next cross-attention mask (None when not needed). The mask
+        product runs in ``mask_features``' dtype."""
         decoded = self.decoder_norm(output)
         logits = self.class_embed(decoded)
-        mask_logits = torch.einsum("bqc,bchw->bqhw", self.mask_embed(decoded), mask_features)
+        mask_embed = self.mask_embed(decoded).to(mask_features.dtype)
+        if mask_features.dtype == torch.float32:
+            mask_logits = torch.einsum("bqc,bchw->bqhw", mask_embed, mask_features)
+        else:
+            mask_logits = mask_product(mask_embed, mask_features)
         attn_logits = None
         if self.use_attention_mask and attn_size is not None:
             attn_logits = mask_logits

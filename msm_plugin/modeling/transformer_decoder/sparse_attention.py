@@ -35,8 +35,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-# largest 2 * kappa for which exp(-2 kappa) is a normal number of the dtype (with margin)
-FIXED_SHIFT_LIMIT = {torch.float32: 80.0, torch.float64: 700.0}
+# largest 2 * kappa for which exp(-2 kappa) is a normal number of the dtype (with margin);
+# bfloat16 has float32's exponent range
+FIXED_SHIFT_LIMIT = {torch.float32: 80.0, torch.float64: 700.0, torch.bfloat16: 80.0}
 TILE_SHAPE = (16, 32)  # pixels per cross-attention tile (rows, columns)
 GROUP_KEYS = 8192  # at most this many keys (whole tiles) per group
 GROUP_SLACK = 0.1  # a group may score this fraction more pairs than its tiles alone
@@ -251,6 +252,7 @@ def sparse_cross_attention(
     w_v: torch.Tensor,
     bias_v: torch.Tensor,
     tile: Tuple[int, int] = TILE_SHAPE,
+    compute_dtype: Optional[torch.dtype] = None,
 ) -> torch.Tensor:
     """Masked hypersphere cross-attention from the pixel features, group of tiles by group.
 
@@ -270,12 +272,23 @@ def sparse_cross_attention(
             pos_x_term (W, E) holds B.
         w_v: (E, C_in), bias_v (E,): folded value projection.
         tile: the tile shape ``tiles`` was made with.
+        compute_dtype: the dtype of the per-group products (keys, scores, weights, weighted
+            sums); None: ``qs``'s. bfloat16 runs them on the CPU's bf16 units; each
+            group's sum is added into float32 accumulators, and the output is ``qs``'s dtype.
 
     Returns:
         (B, heads, Q, d), unit L2 norm per head.
     """
     b, heads, nq, d = qs.shape
     c_in = w_k.shape[1]
+    out_dtype = qs.dtype
+    cdt = out_dtype if compute_dtype is None else compute_dtype
+    acc_dtype = torch.promote_types(out_dtype, torch.float32)  # never accumulate in bf16
+    # the per-group operands in the compute dtype; w_v and bias_v also stay as given for
+    # the final projection of the accumulated features
+    tiles, w_k = tiles.to(cdt), w_k.to(cdt)
+    pos_y_term, pos_x_term = pos_y_term.to(cdt), pos_x_term.to(cdt)
+    w_v_c, bias_v_c = w_v.to(cdt), bias_v.to(cdt)
     embed = heads * d
     th, tw = tile
     h, w = size
@@ -290,9 +303,9 @@ def sparse_cross_attention(
     pos_x[:, :w] = pos_x_term.t()
     pos_y, pos_x = pos_y.view(embed, nty, th, 1), pos_x.view(embed, ntx, 1, tw)
     w_v_heads = w_v.view(heads, d, c_in)
-    bias_v_col = bias_v[:, None]
+    bias_v_col = bias_v_c[:, None]
     # the -kappa shift rides in the score product: [qs, -kappa] . [k, 1]
-    qs_ext = torch.cat([qs, qs.new_full(qs.shape[:-1] + (1,), -float(kappa))], dim=-1)
+    qs_ext = torch.cat([qs, qs.new_full(qs.shape[:-1] + (1,), -float(kappa))], dim=-1).to(cdt)
     out = qs.new_empty((b, heads, nq, d))
     for i in range(b):
         if mask_logits is None:
@@ -314,8 +327,8 @@ def sparse_cross_attention(
             groups = plan_groups(seen, tkeys)
         with _single_threaded_kernels() as workers:
             workers = max(1, min(workers, len(groups)))
-            acc_f = qs.new_zeros((workers, heads, nq, c_in + 1))  # weighted features + sums
-            acc_v = qs.new_zeros((workers, heads, nq, d + 1))  # weighted values + sums
+            acc_f = qs.new_zeros((workers, heads, nq, c_in + 1), dtype=acc_dtype)  # weighted features + sums
+            acc_v = qs.new_zeros((workers, heads, nq, d + 1), dtype=acc_dtype)  # weighted values + sums
             counts = [0] * workers  # scored pairs on real keys, per worker
             padded = [0] * workers  # scored pairs on the padding
 
@@ -328,7 +341,7 @@ def sparse_cross_attention(
                 pos = (pos_y[:, tid // ntx] + pos_x[:, tid % ntx]).view(embed, keys_n)
                 keys = torch.addmm(pos, w_k, ft[:, :c_in].t()).view(heads, d, keys_n)
                 norm = keys.square().sum(1, keepdim=True).sqrt_().clamp_min_(1e-12)
-                unit = qs.new_empty((heads, d + 1, keys_n))
+                unit = ft.new_empty((heads, d + 1, keys_n))
                 torch.div(keys, norm, out=unit[:, :d])
                 unit[:, d] = 1.0
                 del keys, norm
@@ -344,7 +357,7 @@ def sparse_cross_attention(
                         lg_g = logit_tiles.index_select(1, tid)
                         if rows is not None:
                             lg_g = lg_g.index_select(0, rows)
-                        keep = (~(lg_g.view(n, keys_n) < 0)).to(qs.dtype)
+                        keep = (~(lg_g.view(n, keys_n) < 0)).to(cdt)
                 wts = torch.bmm(q_g, unit).exp_()  # (heads, n, keys)
                 if keep is not None:
                     wts.mul_(keep)  # exactly 0 where hidden
@@ -354,10 +367,11 @@ def sparse_cross_attention(
                     part = torch.mm(wts.view(heads * n, keys_n), ft).view(heads, n, c_in + 1)
                     target = acc_f[wid]
                 else:
-                    values = torch.addmm(bias_v_col, w_v, ft[:, :c_in].t()).view(heads, d, keys_n)
+                    values = torch.addmm(bias_v_col, w_v_c, ft[:, :c_in].t()).view(heads, d, keys_n)
                     unit[:, :d] = values  # reuse the buffer: [V^T; 1] per head
                     part = torch.bmm(wts, unit.transpose(1, 2))
                     target = acc_v[wid]
+                part = part.to(acc_dtype)
                 if rows is None:
                     target.add_(part)
                 else:
@@ -371,8 +385,8 @@ def sparse_cross_attention(
         projected = sum(real_keys[t] for tile_ids, _ in groups for t in tile_ids)
         ScoreCounter.add(sum(counts), heads * nq * h * w, projected, h * w, sum(padded))
         # sum_k w_k V_k = W_v (sum_k w_k F_k) + bias_v sum_k w_k, per head
-        num = torch.bmm(acc_f[..., :c_in], w_v_heads.transpose(1, 2))
-        num = num + acc_f[..., c_in:] * bias_v.view(heads, 1, d) + acc_v[..., :d]
+        num = torch.bmm(acc_f[..., :c_in], w_v_heads.transpose(1, 2).to(acc_dtype))
+        num = num + acc_f[..., c_in:] * bias_v.view(heads, 1, d).to(acc_dtype) + acc_v[..., :d]
         den = acc_f[..., c_in:] + acc_v[..., d:]
         out[i] = F.normalize(num / den, p=2.0, dim=-1)
     return out

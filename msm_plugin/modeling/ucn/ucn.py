@@ -103,7 +103,9 @@ class UCN(nn.Module):
         embeddings = self._embed(images, xyz)
         if self.training:
             labels = self._training_labels(batched_inputs, embeddings.shape[-2:])
-            return self.criterion(embeddings, labels)
+            # the metric-learning loss in float32, whatever autocast ran the backbone in
+            with torch.autocast(device_type=embeddings.device.type, enabled=False):
+                return self.criterion(embeddings.float(), labels)
         return [
             self._inference_single(emb[:, :h, :w], item)
             for emb, item, (h, w) in zip(embeddings.detach(), batched_inputs, sizes)
