@@ -5,7 +5,9 @@
 Two stages in one command, as the paper trains it: stage 1 pre-trains the RGB-D embedding
 backbone with UCN's metric-learning loss (configs/synthetic/ucn_rgbd.py, 800 iterations,
 into <output_dir>/pretrain); stage 2 trains the whole MSMFormer (backbone fine-tuned at the
-full learning rate, MS decoder from random weights) from it for 1,000 iterations. The training
+full learning rate, MS decoder from random weights) from it for 1,000 iterations. Where the
+CPU computes bfloat16 natively (AMX-BF16, AVX512-BF16) both stages run under bf16 autocast
+and twice as long, 1,600 + 1,200 iterations, in less time (BF16 below). The training
 and the held-out test sets are generated on first use and cached under
 $MSM_DATASETS/synthetic_tabletop/ (msm_plugin.scenegen.cache). Training ends
 with the UOIS evaluation on the test set; the output folder gets model_final.pth,
@@ -16,7 +18,7 @@ CPU-sized model and budget (in brackets: the published model, configs/tabletop/m
   networks summed, "add"), width 16 (64) at output stride 4 (8), embedding 32 (64), decoder hidden 64 (256), 4 heads (8), FFN 128 (2048), 20 queries
   (100), 3 layers (6), cross-attention memory pooled 2x (full resolution), mask features 64
   (256), 1024 sampled points (12544), batch 4 (4), 800 UCN + 1,000 MSMFormer iterations
-  (UCN: 200,000 at batch 16; MSMFormer: 71,000), AdamW lr 1e-3 (1e-4) with a cosine decay in
+  (1,600 + 1,200 in bf16 where it is native; UCN: 200,000 at batch 16; MSMFormer: 71,000), AdamW lr 1e-3 (1e-4) with a cosine decay in
   both stages, no 0.1x backbone lr, gradient clipping at 1.0 (0.01), no augmentation, score
   threshold 0.5 (0.7), overlap threshold 0.5 (none); 400 training scenes x 5 views, 20 test
   scenes x 5 views (another seed); the camera's focal length x2 (a centre crop of a 192 x 256
@@ -24,16 +26,24 @@ CPU-sized model and budget (in brackets: the published model, configs/tabletop/m
 The same job with the published model on a GPU: configs/synthetic/msmformer_rgbd_full.py,
 which this config inherits and makes smaller (each setting below is a change to it).
 """
+from msm_plugin.utils.precision import resolve_precision
+
 from .msmformer_rgbd_full import dataloader, demo, lr_multiplier, model, optimizer, train
 
 HEIGHT, WIDTH = 96, 128
 TRAIN_SCENES = 400  # x 5 views each; the test set: 20 x 5 (msmformer_rgbd_full.py)
 FOCAL_SCALE = 2.0  # the Tabletop focal length x2: a centre crop of a 192 x 256 view
 WIDTH_BACKBONE, EMBED, HIDDEN, QUERIES, LAYERS, POINTS = 16, 32, 64, 20, 3, 1024
-# stage 1 (UCN embedding), stage 2 (the whole MSMFormer): 10 min on the 2-core CPU of
-# docs/RESULTS.md, so under 30 min on one 2.7x slower; 1,600 + 1,200 (14 min): 77.7 / 59.2 / 64.2
-# against 68.0 / 44.3 / 49.6
-PRETRAIN_ITERS, ITERS = 800, 1000
+# Precision: "auto" is bf16 autocast where the training device computes bf16 natively (a CPU
+# with AMX-BF16 or AVX512-BF16, msm_plugin.utils.precision), fp32 elsewhere. Iterations of
+# stage 1 (UCN embedding) and stage 2 (the whole MSMFormer): in fp32 800 + 1,000, 10 min on the
+# 2-core Intel Xeon of docs/RESULTS.md, so under 30 min on one 2.7x slower (overlap / boundary F
+# / %75 68.0-70.6 / 44.3-51.1 / 49.6-57.4); where bf16 is native, the time it saves buys twice
+# the iterations, 1,600 + 1,200: 6 min 42-48 s on a 2-core AMD Zen 5, 79.3-80.0 / 61.7-62.9 /
+# 65.3-67.0 (fp32 at 1,600 + 1,200: 77.7 / 59.2 / 64.2 in 14 min on the Xeon). Overriding
+# train.amp does not change the iteration counts (train.pretrain.max_iter, train.max_iter do).
+BF16 = resolve_precision("auto", train.device, warn=False).is_bf16
+PRETRAIN_ITERS, ITERS = (1600, 1200) if BF16 else (800, 1000)
 
 model.backbone.width = WIDTH_BACKBONE
 model.backbone.embedding_dim = EMBED
@@ -77,7 +87,7 @@ train.output_dir = "./output/synthetic_msmformer_rgbd"
 train.max_iter = ITERS
 train.pretrain.max_iter = PRETRAIN_ITERS  # stage 1, at stage 2's optimiser and batch
 train.pretrain.overrides = []
-train.amp = "fp32"
+train.amp = "auto"
 train.clip_grad = dict(enabled=True, max_norm=1.0)
 train.checkpointer = dict(period=100, max_to_keep=1)
 

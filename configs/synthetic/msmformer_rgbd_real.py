@@ -47,6 +47,9 @@ train.output_dir = "./output/synthetic_msmformer_rgbd_real"
 train.pretrain = None
 train.init_checkpoint = MAIN_JOB_WEIGHTS
 train.max_iter = ITERS
+# fp32, not the main job's "auto": train.amp=auto makes a step 1.8x cheaper on a CPU with
+# native bf16 (bench/bench_train.py), but its cost in accuracy on this config is not measured
+train.amp = "fp32"
 train.checkpointer = dict(period=100, max_to_keep=2)
 optimizer.lr = 3e-4  # fine-tuning: 1e-3 is the main job's rate from random weights
 

@@ -40,8 +40,9 @@ def do_pretrain(cfg: Any, resume: bool = False) -> Optional[str]:
     pre-training), "max_iter": its iterations (default: its own train.max_iter),
     "overrides": [KEY=VALUE, ...] for it, "output_dir": where it trains (default
     ``<train.output_dir>/pretrain``)}. Stage 1 gets stage 2's ``model.backbone``,
-    ``dataloader.train`` and ``train.device`` (so command-line overrides of the backbone
-    or the training data apply to both stages, and the weights always fit); ``max_iter``
+    ``dataloader.train``, ``train.device``, ``train.amp`` and ``train.seed`` (so command-line
+    overrides of the backbone, the training data, the precision or the seed apply to both
+    stages, and the weights always fit); ``max_iter``
     and then ``overrides`` are applied after that (e.g. a batch size of its own). It trains
     unless its ``model_final.pth`` exists (``resume`` resumes an interrupted stage 1; without
     it, an interrupted stage 1 is refused rather than overwritten) and is not evaluated.
@@ -58,6 +59,9 @@ def do_pretrain(cfg: Any, resume: bool = False) -> Optional[str]:
     pre_cfg.dataloader.train = cfg.dataloader.train
     pre_cfg.dataloader.test = {}  # not evaluated: `--eval-only` on its config does that
     pre_cfg.train.device = cfg.train.device
+    for key in ("amp", "seed"):  # one precision and one seed for the whole run
+        if key in cfg.train:
+            pre_cfg.train[key] = cfg.train[key]
     pre_cfg.train.output_dir = pre.get("output_dir", None) or os.path.join(cfg.train.output_dir, "pretrain")
     if pre.get("max_iter", None) is not None:
         pre_cfg.train.max_iter = int(pre.max_iter)

@@ -116,7 +116,11 @@ class SetCriterion(nn.Module):
 
     def _loss_masks(self, outputs, targets, indices, num_masks: float) -> Dict[str, torch.Tensor]:
         pred_masks = outputs["pred_masks"]
-        src_masks = torch.cat([pred_masks[b, src.to(pred_masks.device)] for b, (src, _) in enumerate(indices)])
+        # one gather for the whole batch: a gather per image would cost its backward a
+        # zero-filled (B, Q, H, W) gradient per image, summed
+        src = [src.to(pred_masks.device, torch.int64) for src, _ in indices]
+        batch_idx = torch.cat([torch.full_like(s, b) for b, s in enumerate(src)])
+        src_masks = pred_masks[batch_idx, torch.cat(src)]
         if src_masks.shape[0] == 0:
             zero = pred_masks.sum() * 0.0  # keeps the graph: safe to backpropagate
             return {"loss_mask": zero, "loss_dice": zero.clone()}

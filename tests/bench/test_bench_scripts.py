@@ -116,3 +116,15 @@ def test_bench_train_compares_override_variants(tmp_path, capsys):
         assert r["median_iter_s"] > 0 and r["speedup_vs_baseline"] > 0
     assert results[0]["speedup_vs_baseline"] == 1.0
     assert "ratios vs the 1st variant" in capsys.readouterr().out
+
+
+def test_bench_bf16_ops_prints_every_form_against_fp32(capsys):
+    spec = importlib.util.spec_from_file_location("bench_bf16_ops", ROOT / "bench" / "bench_bf16_ops.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    module.main(["--quick", "--threads", "1", "--repeats", "1"])
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[0].startswith("CPU: ") and "bf16" in printed[0]
+    body = [ln for ln in printed if ln.startswith(("matmul", "conv", "mask product", "sdpa"))]
+    assert len(body) == 16 and all(ln.rstrip().endswith(("x", "GFLOP/s")) for ln in body)
+    assert any("oneDNN off" in ln for ln in body) and any("mask_product" in ln for ln in body)

@@ -12,10 +12,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from msm_plugin.registry import TRANSFORMER_DECODER_REGISTRY
-
-from ..position_encoding import PositionEmbeddingSine
 from msm_plugin.utils.precision import autocast_dtype
 
+from ..position_encoding import PositionEmbeddingSine
 from .hypersphere_attention import DEFAULT_IMPL, get_attention_impl
 from .layers import MLP, CrossAttentionLayer, FFNLayer, SelfAttentionLayer
 from .memory_projection import PixelMemory

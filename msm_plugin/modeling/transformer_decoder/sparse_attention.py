@@ -307,23 +307,34 @@ def sparse_cross_attention(
     # the -kappa shift rides in the score product: [qs, -kappa] . [k, 1]
     qs_ext = torch.cat([qs, qs.new_full(qs.shape[:-1] + (1,), -float(kappa))], dim=-1).to(cdt)
     out = qs.new_empty((b, heads, nq, d))
+    # the real (not padding) keys of each tile, in tile order
+    real_tiles = to_tiles(torch.ones((1, h, w), dtype=torch.bool), tile, False)[0]  # (n_tiles, T)
+    whole_tiles = torch.tensor([r == tkeys for r in real_keys])
     for i in range(b):
         if mask_logits is None:
-            logit_tiles = None
+            grid = None
             groups = plan_groups(torch.ones((nq, n_tiles), dtype=torch.bool), tkeys)
         else:
-            # (Q, n_tiles, T) logits, -inf at the padding; a query that hides every key
-            # (max logit < 0) sees them all: its logits become 0 (the padding stays -inf)
+            # the logits as (Q, tile row, th, tile column, tw), -inf at the padding: a view
+            # of the map where the tiles cover it exactly; each group gathers its own tiles
+            # of the hidden map below (a tiled copy of all the logits cost 30-45 ms a layer
+            # at 480 x 640, more than the groups' gathers together)
             lg = mask_logits[i].detach()
-            free = (lg.flatten(1).amax(-1) < 0).nonzero()[:, 0]
-            logit_tiles = to_tiles(lg, tile, float("-inf"))
-            if free.numel():
-                valid = to_tiles(lg.new_zeros((1, h, w)), tile, float("-inf"))
-                logit_tiles[free] = valid
+            grid = _pad_to(lg, nty * th, ntx * tw, float("-inf")).view(nq, nty, th, ntx, tw)
             # per (query, tile): sees some key / sees every key (NaN counts as seen, as
             # ``logit < 0`` is the hidden rule)
-            seen = ~(logit_tiles.amax(-1) < 0)
-            full = ~(logit_tiles.amin(-1) < 0)
+            # (rows of a tile first: reducing the 32 contiguous columns first is a slow
+            # path in bfloat16, 5x the time)
+            seen = ~(grid.amax(dim=2).amax(dim=-1).view(nq, n_tiles) < 0)
+            full = ~(grid.amin(dim=2).amin(dim=-1).view(nq, n_tiles) < 0)
+            # a query that hides every key (max logit < 0) sees them all, the padding excepted
+            free = (lg.flatten(1).amax(-1) < 0).nonzero()[:, 0]
+            is_free = torch.zeros(nq, dtype=torch.bool)
+            if free.numel():
+                is_free[free] = True
+                seen[free] = True
+                full[free] = whole_tiles
+            hidden = grid < 0  # (Q, tile row, th, tile column, tw); NaN is seen
             groups = plan_groups(seen, tkeys)
         with _single_threaded_kernels() as workers:
             workers = max(1, min(workers, len(groups)))
@@ -347,17 +358,22 @@ def sparse_cross_attention(
                 del keys, norm
                 rows, keep = None, None
                 q_g = qs_ext[i]
-                if logit_tiles is not None:
+                if grid is not None:
                     if n < nq:
                         rows = seen[:, tid].any(-1).nonzero()[:, 0]
                         q_g = q_g.index_select(1, rows)
                     # no mask needed where each query of the group sees every key of it
                     if not (full[:, tid] if rows is None else full.index_select(0, rows)[:, tid]).all():
-                        # the group's tiles first: selecting rows first would copy every tile
-                        lg_g = logit_tiles.index_select(1, tid)
+                        # the group's tiles, (tiles, Q, th, tw), then its queries, in the
+                        # order of ``tiles``: tile by tile, row-major inside a tile
+                        hidden_g = hidden[:, tid // ntx, :, tid % ntx, :]
                         if rows is not None:
-                            lg_g = lg_g.index_select(0, rows)
-                        keep = (~(lg_g.view(n, keys_n) < 0)).to(cdt)
+                            hidden_g = hidden_g.index_select(1, rows)
+                        seen_g = ~hidden_g
+                        free_g = is_free if rows is None else is_free.index_select(0, rows)
+                        if free_g.any():
+                            seen_g[:, free_g] = real_tiles.index_select(0, tid).view(-1, 1, th, tw)
+                        keep = seen_g.permute(1, 0, 2, 3).reshape(n, keys_n).to(cdt)
                 wts = torch.bmm(q_g, unit).exp_()  # (heads, n, keys)
                 if keep is not None:
                     wts.mul_(keep)  # exactly 0 where hidden
