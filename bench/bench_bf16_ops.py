@@ -19,6 +19,7 @@ then say how slow).
 """
 import argparse
 import time
+import warnings
 from typing import Callable, List, Optional
 
 
@@ -72,8 +73,10 @@ def rows(repeats: int, quick: bool = False) -> List[tuple]:
 
     def no_onednn(module, inp):
         def run():
-            with torch.backends.mkldnn.flags(enabled=False):
-                return module(inp)
+            with warnings.catch_warnings():  # torch's note on Intel GPUs when the flags change
+                warnings.simplefilter("ignore", UserWarning)
+                with torch.backends.mkldnn.flags(enabled=False):
+                    return module(inp)
         return run
 
     with torch.no_grad():

@@ -280,11 +280,13 @@ def _baseline_of(r: dict, group: List[dict], by_precision: bool) -> Optional[dic
 
 
 def _print_goals(results: List[dict]) -> None:
-    """The bf16 goals (docs/BENCHMARKS.md), checked on this run's rows."""
+    """The bf16 goals (docs/BENCHMARKS.md: the published models' configs, seeded weights),
+    checked on this run's rows."""
     for model, size, goal in (("first_stage", [480, 640], 2.0), ("zoom_in", [224, 224], 0.4)):
         for r in results:
             if (r["model"] == model and r["precision"] == "bf16" and r["impl"] == "sparse" and "error" not in r
-                    and list(r["size"]) == size and r["device"] == "cpu"):
+                    and list(r["size"]) == size and r["device"] == "cpu" and not r.get("weights")
+                    and not r.get("config")):
                 total = r["median_s"]["total"]
                 fp32 = r.get("speedup_vs_reference")
                 print(f"goal: {model} {'x'.join(map(str, size))} bf16 <= {goal:.1f} s: {total:.2f} s "

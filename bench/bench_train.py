@@ -193,7 +193,7 @@ def _parse_size(text: str):
 def main(argv: Optional[List[str]] = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", default=None, help=f"default {DEFAULT_CONFIG} ({FALLBACK_CONFIG} if absent)")
-    p.add_argument("--impls", default="sdpa,reference")
+    p.add_argument("--impls", default=None, help="attention_impl values (default sdpa,reference; sdpa with --precision A,B)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--warmup", type=int, default=2)
@@ -214,6 +214,8 @@ def main(argv: Optional[List[str]] = None) -> None:
         print("RESULT " + json.dumps(run_child(json.loads(args.child))), flush=True)
         return
 
+    if args.impls is None:
+        args.impls = "sdpa" if "," in args.precision else "sdpa,reference"
     config, overrides = args.config, list(args.overrides)
     if config is None:
         config = DEFAULT_CONFIG if (ROOT / DEFAULT_CONFIG).is_file() else FALLBACK_CONFIG
