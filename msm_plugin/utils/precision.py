@@ -13,7 +13,7 @@ import contextlib
 import logging
 import os
 from dataclasses import dataclass
-from typing import Dict, Optional, Tuple, Union
+from typing import Dict, Optional, Union
 
 import torch
 
@@ -81,9 +81,7 @@ def _cpuinfo_flags() -> Optional[set]:
 
 
 def _cpu_bf16() -> Bf16Support:
-    forced = os.environ.get("MSM_BF16_NATIVE", "").strip()
-    if forced in ("0", "1"):
-        return Bf16Support(forced == "1", f"MSM_BF16_NATIVE={forced}")
+    """This CPU's bf16 flags, as torch reports them (the kernel's where torch cannot)."""
     caps = None
     get_caps = getattr(getattr(torch, "cpu", None), "get_capabilities", None)
     if callable(get_caps):
@@ -107,27 +105,28 @@ def _cpu_bf16() -> Bf16Support:
     return Bf16Support(False, f"{name} has neither amx_bf16 nor avx512_bf16 ({source})")
 
 
-_CACHE: Dict[Tuple[str, str], Bf16Support] = {}
+_CACHE: Dict[str, Bf16Support] = {}
 
 
 def bf16_support(device: Union[str, torch.device] = "cpu") -> Bf16Support:
-    """Whether ``device`` computes bfloat16 natively (cached per device; the environment
+    """Whether ``device`` computes bfloat16 natively (detected once per device; the CPU
     override ``MSM_BF16_NATIVE`` is read on every call)."""
     device = torch.device(device)
-    if device.type == "cuda":
-        key = ("cuda", str(device))
-        if key not in _CACHE:
-            ok = bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
-            name = torch.cuda.get_device_name(device) if torch.cuda.is_available() else "no CUDA device"
-            _CACHE[key] = Bf16Support(ok, f"{name}: torch.cuda.is_bf16_supported() = {ok}")
-        return _CACHE[key]
-    if device.type != "cpu":
+    if device.type == "cpu":
+        forced = os.environ.get("MSM_BF16_NATIVE", "").strip()
+        if forced in ("0", "1"):
+            return Bf16Support(forced == "1", f"MSM_BF16_NATIVE={forced}")
+        if "cpu" not in _CACHE:
+            _CACHE["cpu"] = _cpu_bf16()
+        return _CACHE["cpu"]
+    if device.type != "cuda":
         return Bf16Support(False, f"bf16 support of a {device.type!r} device is not detected")
-    if os.environ.get("MSM_BF16_NATIVE", "").strip() in ("0", "1"):
-        return _cpu_bf16()
-    if ("cpu", "cpu") not in _CACHE:
-        _CACHE[("cpu", "cpu")] = _cpu_bf16()
-    return _CACHE[("cpu", "cpu")]
+    key = str(device)
+    if key not in _CACHE:
+        ok = bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
+        name = torch.cuda.get_device_name(device) if torch.cuda.is_available() else "no CUDA device"
+        _CACHE[key] = Bf16Support(ok, f"{name}: torch.cuda.is_bf16_supported() = {ok}")
+    return _CACHE[key]
 
 
 def resolve_precision(
