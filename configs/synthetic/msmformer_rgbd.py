@@ -39,8 +39,8 @@ WIDTH_BACKBONE, EMBED, HIDDEN, QUERIES, LAYERS, POINTS = 16, 32, 64, 20, 3, 1024
 # stage 1 (UCN embedding) and stage 2 (the whole MSMFormer): in fp32 800 + 1,000, 10 min on the
 # 2-core Intel Xeon of docs/RESULTS.md, so under 30 min on one 2.7x slower (overlap / boundary F
 # / %75 68.0-70.6 / 44.3-51.1 / 49.6-57.4); where bf16 is native, the time it saves buys twice
-# the iterations, 1,600 + 1,200: 6 min 42-48 s on a 2-core AMD Zen 5, 79.3-80.0 / 61.7-62.9 /
-# 65.3-67.0 (fp32 at 1,600 + 1,200: 77.7 / 59.2 / 64.2 in 14 min on the Xeon). Overriding
+# the iterations, 1,600 + 1,200: 6 min 40-53 s on a 2-core AMD Zen 5, 72.0-80.0 / 51.7-62.9 /
+# 59.0-67.0 over four runs (fp32 at 1,600 + 1,200: 77.7 / 59.2 / 64.2 in 14 min on the Xeon). Overriding
 # train.amp does not change the iteration counts (train.pretrain.max_iter, train.max_iter do).
 BF16 = resolve_precision("auto", train.device, warn=False).is_bf16
 PRETRAIN_ITERS, ITERS = (1600, 1200) if BF16 else (800, 1000)

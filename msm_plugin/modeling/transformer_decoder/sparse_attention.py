@@ -307,9 +307,7 @@ def sparse_cross_attention(
     # the -kappa shift rides in the score product: [qs, -kappa] . [k, 1]
     qs_ext = torch.cat([qs, qs.new_full(qs.shape[:-1] + (1,), -float(kappa))], dim=-1).to(cdt)
     out = qs.new_empty((b, heads, nq, d))
-    # the real (not padding) keys of each tile, in tile order
-    real_tiles = to_tiles(torch.ones((1, h, w), dtype=torch.bool), tile, False)[0]  # (n_tiles, T)
-    whole_tiles = torch.tensor([r == tkeys for r in real_keys])
+    real_tiles = None  # (n_tiles, T): the real (not padding) keys of each tile, where needed
     for i in range(b):
         if mask_logits is None:
             grid = None
@@ -331,9 +329,11 @@ def sparse_cross_attention(
             free = (lg.flatten(1).amax(-1) < 0).nonzero()[:, 0]
             is_free = torch.zeros(nq, dtype=torch.bool)
             if free.numel():
+                if real_tiles is None:
+                    real_tiles = to_tiles(torch.ones((1, h, w), dtype=torch.bool), tile, False)[0]
                 is_free[free] = True
                 seen[free] = True
-                full[free] = whole_tiles
+                full[free] = torch.tensor([r == tkeys for r in real_keys])  # tiles without padding
             hidden = grid < 0  # (Q, tile row, th, tile column, tw); NaN is seen
             groups = plan_groups(seen, tkeys)
         with _single_threaded_kernels() as workers:
