@@ -52,6 +52,7 @@ from msm_plugin.modeling.zoom_in import ZoomInRefiner
 from msm_plugin.structures import contiguous_labels
 from msm_plugin.utils.errors import UserInputError, report_user_errors, sigterm_as_interrupt
 from msm_plugin.utils.file_io import atomic_write, check_writable_dir
+from msm_plugin.utils.precision import PRECISIONS
 from msm_plugin.utils.visualize import overlay, side_by_side
 
 METHODS = ("baseline", "model")
@@ -352,7 +353,7 @@ def argument_parser() -> argparse.ArgumentParser:
                    help="resize frames to this size for the model (default: the config's input size)")
     g.add_argument("--score-threshold", type=float, help="keep instances scoring above it (config default)")
     g.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
-    g.add_argument("--precision", choices=("fp32", "bf16", "auto"),
+    g.add_argument("--precision", choices=PRECISIONS,
                    help="the networks' arithmetic (as msm-segment --precision; default: the config's, fp32)")
     g.add_argument("--zoom-in-config-file", help="a zoom-in network's config (default: the shipped model's own)")
     g.add_argument("--zoom-in-weights", help="the zoom-in network's checkpoint (.pth)")

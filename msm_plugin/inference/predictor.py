@@ -178,9 +178,9 @@ def build_model(config_file: str, weights: str, *, score_threshold: Optional[flo
 def set_precision(model: nn.Module, precision: str) -> None:
     """Set the inference ``precision`` ("fp32", "bf16", "auto") of every MSMFormer in ``model``."""
     from msm_plugin.modeling import MSMFormer
-    from msm_plugin.utils.precision import resolve_precision
+    from msm_plugin.utils.precision import check_precision
 
-    resolve_precision(precision, "cpu", where="precision", warn=False)  # checks the value
+    check_precision(precision)
     for m in model.modules():
         if isinstance(m, MSMFormer):
             m.precision = precision

@@ -50,6 +50,7 @@ from msm_plugin.data.camera import check_intrinsics
 from msm_plugin.data.io import DataFileError
 from msm_plugin.data.transforms import depth_to_xyz
 from msm_plugin.utils.errors import UserInputError, report_user_errors
+from msm_plugin.utils.precision import PRECISIONS
 from msm_plugin.utils.visualize import id_colors, overlay
 
 from .images import BadInput, array_to_image, camera_info_intrinsics, color_to_bgr, depth_to_m
@@ -224,8 +225,8 @@ class SegmentationNode(Node):
             raise UserInputError(f"parameter input_size is {list(size)}; expected [H, W] of positive integers")
         if params["device"] not in ("cpu", "cuda"):
             raise UserInputError(f"parameter device is {params['device']!r}; expected cpu or cuda")
-        if params["precision"] not in ("", "fp32", "bf16", "auto"):
-            raise UserInputError(f"parameter precision is {params['precision']!r}; expected fp32, bf16 or auto")
+        if params["precision"] not in ("",) + PRECISIONS:
+            raise UserInputError(f"parameter precision is {params['precision']!r}; expected {', '.join(PRECISIONS)}")
         check_backend(params)
         return params
 

@@ -36,6 +36,7 @@ from msm_plugin.data.frame import MIN_VALID_DEPTH_FRACTION, Frame, find_frames, 
 from msm_plugin.inference import Prediction, Predictor, check_input_size, check_score_threshold
 from msm_plugin.utils.errors import UserInputError, report_user_errors, sigterm_as_interrupt
 from msm_plugin.utils.file_io import OutputWriteError, atomic_write_group, check_writable_dir, finish_group_write
+from msm_plugin.utils.precision import PRECISIONS
 
 __all__ = ["finish_interrupted_writes", "instances_json", "main", "output_paths", "write_outputs"]
 
@@ -178,7 +179,7 @@ def argument_parser() -> argparse.ArgumentParser:
                                           "(tools/export_onnx.py --zoom-in), run on a crop of each object")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the backbone (first frame compiles; eager where compiling fails)")
-    p.add_argument("--precision", choices=("fp32", "bf16", "auto"),
+    p.add_argument("--precision", choices=PRECISIONS,
                    help="the networks' arithmetic: fp32, bf16 (bfloat16 where it pays; emulated and slow on a "
                         "CPU without native bf16) or auto (bf16 where native); default: the config's (fp32)")
     p.add_argument("--score-threshold", type=float,

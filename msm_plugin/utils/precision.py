@@ -25,6 +25,7 @@ __all__ = [
     "ResolvedPrecision",
     "autocast_dtype",
     "bf16_support",
+    "check_precision",
     "describe_cpu",
     "precision_autocast",
     "resolve_precision",
@@ -129,6 +130,13 @@ def bf16_support(device: Union[str, torch.device] = "cpu") -> Bf16Support:
     return _CACHE[key]
 
 
+def check_precision(precision: str, where: str = "precision") -> str:
+    """``precision`` if it is one of ``PRECISIONS``, else a UserInputError naming ``where``."""
+    if precision not in PRECISIONS:
+        raise UserInputError(f"{where}={precision!r}: expected one of {', '.join(PRECISIONS)}")
+    return precision
+
+
 def resolve_precision(
     precision: str, device: Union[str, torch.device] = "cpu", *, where: str = "precision", warn: bool = True
 ) -> ResolvedPrecision:
@@ -138,8 +146,7 @@ def resolve_precision(
     without native support runs (emulated, correct) and logs a one-line warning, once per
     device. ``where`` names the setting in the error for a bad value.
     """
-    if precision not in PRECISIONS:
-        raise UserInputError(f"{where}={precision!r}: expected one of {', '.join(PRECISIONS)}")
+    check_precision(precision, where)
     device = torch.device(device)
     support = bf16_support(device)
     if precision == "fp32":

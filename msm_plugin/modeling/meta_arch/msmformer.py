@@ -8,7 +8,7 @@ from torch import nn
 from msm_plugin.registry import META_ARCH_REGISTRY
 from msm_plugin.structures import ImageBatch, batch_inputs, pad_to
 from msm_plugin.utils.compile import CompiledForward
-from msm_plugin.utils.precision import ResolvedPrecision, precision_autocast, resolve_precision
+from msm_plugin.utils.precision import ResolvedPrecision, check_precision, precision_autocast, resolve_precision
 
 from .instance_inference import batch_instance_inference, instance_inference
 from .mask_head import MaskFormerHead
@@ -105,7 +105,7 @@ class MSMFormer(nn.Module):
         precision: str = "fp32",
     ):
         super().__init__()
-        resolve_precision(precision, "cpu", where="MSMFormer: precision", warn=False)  # checks the value
+        check_precision(precision, where="MSMFormer: precision")
         if input_format not in INPUT_FORMATS:
             raise ValueError(f"MSMFormer: input_format must be one of {INPUT_FORMATS}, got {input_format!r}")
         if len(pixel_mean) != 3 or len(pixel_std) != 3:
