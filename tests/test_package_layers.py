@@ -92,13 +92,11 @@ def test_no_private_name_crosses_a_subpackage():
 def test_no_tool_imports_another():
     tools = {p.stem for p in (ROOT / "tools").glob("*.py")}
     offenders = []
-    for path in list((ROOT / "tools").glob("*.py")) + [PACKAGE / "tools" / "demo.py"]:
+    for path in list((ROOT / "tools").glob("*.py")) + list((PACKAGE / "cli").glob("*.py")):
         for target, names in _imports(path):
             last = target.split(".")[-1]
-            if (target.startswith("tools") or last in tools - {"demo"}) and last != path.stem:
+            if (target.startswith("tools") or last in tools) and last != path.stem:
                 offenders.append(f"{path.relative_to(ROOT)} imports {target}")
-            if path.parent.name == "tools" and path.stem != "demo" and target == "msm_plugin.tools.demo":
-                offenders.append(f"{path.relative_to(ROOT)} imports msm-segment")
-    # tools/demo.py is msm-segment itself (`python tools/demo.py`): it may run msm_plugin.tools.demo
-    offenders = [o for o in offenders if not o.startswith("tools/demo.py")]
+            if path.parent.name == "tools" and target.startswith("msm_plugin.cli"):
+                offenders.append(f"{path.relative_to(ROOT)} imports a console script ({target})")
     assert not offenders, offenders

@@ -205,7 +205,7 @@ class LazyConfig:
 # What a YAML config may call unless MSM_TRUST_CONFIG=1: the name (and the module of what it
 # names, so that "msm_plugin.modeling.x.os.system" is refused) must start with one of these:
 # the package's model, data, evaluation and solver parts, torch's layers and optimisers,
-# fvcore's schedules. Not msm_plugin.utils, .config, .engine or .tools (file writers, the
+# fvcore's schedules. Not msm_plugin.utils, .config, .engine or .cli (file writers, the
 # config loader, the training loop, the CLIs).
 YAML_TARGETS = (
     "msm_plugin.baselines.",

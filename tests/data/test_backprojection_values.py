@@ -15,7 +15,7 @@ from msm_plugin.scenegen.raycast import render_view, sample_scene
 from msm_plugin.scenegen.shading import normals_from_depth
 from msm_plugin.scenegen.writers import COCO_JSON
 from msm_plugin.data.transforms import depth_to_xyz
-from msm_plugin.tools import demo
+from msm_plugin.cli import segment as segment_cli
 from helpers.tolerance import assert_close_scaled
 
 H, W = 6, 9
@@ -118,7 +118,7 @@ def test_demo_frame_xyz_on_hand_values(tmp_path):
                                "y_offset": CAMERA["cy"]}))
     camera = read_camera_json(str(cam))
     assert camera == CAMERA
-    frame = demo.load_frame(color=str(color), depth=str(depth), camera=camera)
+    frame = segment_cli.load_frame(color=str(color), depth=str(depth), camera=camera)
     assert_close_scaled(frame.xyz, _hand_xyz(depth_mm / 1000.0, CAMERA), RTOL)
 
 

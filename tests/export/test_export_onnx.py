@@ -268,7 +268,7 @@ def test_runner_errors_name_the_file(tmp_path):
 def test_export_cli_and_msm_segment_onnxruntime_give_the_torch_outputs(tiny, tmp_path):
     import cv2
 
-    from msm_plugin.tools import demo
+    from msm_plugin.cli import segment as segment_cli
 
     cfg, weights, _, _, _ = tiny
     export_cli = load_file_module(ROOT / "tools" / "export_onnx.py", "export_onnx_cli")
@@ -288,15 +288,15 @@ def test_export_cli_and_msm_segment_onnxruntime_give_the_torch_outputs(tiny, tmp
     (tmp_path / "camera_params.json").write_text(json.dumps(camera))
     args = ["--color", str(tmp_path / "000001-color.png"), "--depth", str(tmp_path / "000001-depth.png"),
             "--camera", str(tmp_path / "camera_params.json")]
-    assert demo.main(args + ["--config-file", cfg, "--weights", weights, "--output", str(tmp_path / "torch")]) == 0
-    assert demo.main(args + ["--backend", "onnxruntime", "--onnx", str(onnx_file), "--output",
+    assert segment_cli.main(args + ["--config-file", cfg, "--weights", weights, "--output", str(tmp_path / "torch")]) == 0
+    assert segment_cli.main(args + ["--backend", "onnxruntime", "--onnx", str(onnx_file), "--output",
                              str(tmp_path / "onnx")]) == 0
     for name in ("000001-label.png", "000001-instances.json"):
         a = (tmp_path / "torch" / name).read_bytes()
         assert a == (tmp_path / "onnx" / name).read_bytes(), name
-    assert demo.main(args + ["--backend", "onnxruntime", "--output", str(tmp_path / "x")]) == 2  # no --onnx
-    assert demo.main(args + ["--onnx", str(onnx_file), "--output", str(tmp_path / "x")]) == 2  # no --backend
-    assert demo.main(args + ["--zoom-in-onnx", str(onnx_file), "--output", str(tmp_path / "x")]) == 2
+    assert segment_cli.main(args + ["--backend", "onnxruntime", "--output", str(tmp_path / "x")]) == 2  # no --onnx
+    assert segment_cli.main(args + ["--onnx", str(onnx_file), "--output", str(tmp_path / "x")]) == 2  # no --backend
+    assert segment_cli.main(args + ["--zoom-in-onnx", str(onnx_file), "--output", str(tmp_path / "x")]) == 2
 
 
 # ---------------------------------------------------------------- the benchmark

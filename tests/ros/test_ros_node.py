@@ -72,7 +72,7 @@ def test_label_is_the_predictors_and_headers_are_carried(predictor, frame):
 def test_label_is_msm_segments_for_the_same_frame(predictor, frame, tmp_path):
     import cv2
 
-    from msm_plugin.tools.demo import main as msm_segment
+    from msm_plugin.cli.segment import main as msm_segment
 
     bgr, depth_mm, camera = frame
     cv2.imwrite(str(tmp_path / "000000-color.png"), bgr)

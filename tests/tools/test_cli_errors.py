@@ -130,7 +130,7 @@ def test_init_strict_false_starts_from_what_fits(finished_run, tmp_path, caplog)
 
 def test_msm_segment_refuses_weights_of_another_config(tmp_path, capsys):
     from msm_plugin.model_zoo import DEFAULT_CONFIG, DEFAULT_WEIGHTS
-    from msm_plugin.tools import demo
+    from msm_plugin.cli import segment as segment_cli
 
     state = torch.load(DEFAULT_WEIGHTS, weights_only=True)
     key = next(k for k, v in state["model"].items() if v.ndim == 4)
@@ -138,7 +138,7 @@ def test_msm_segment_refuses_weights_of_another_config(tmp_path, capsys):
     torch.save(state, tmp_path / "other.pth")
     cv2.imwrite(str(tmp_path / "c.png"), np.zeros((24, 32, 3), np.uint8))
     cv2.imwrite(str(tmp_path / "d.png"), np.full((24, 32), 800, np.uint16))
-    code = demo.main(["--config-file", DEFAULT_CONFIG, "--weights", str(tmp_path / "other.pth"),
+    code = segment_cli.main(["--config-file", DEFAULT_CONFIG, "--weights", str(tmp_path / "other.pth"),
                       "--color", str(tmp_path / "c.png"), "--depth", str(tmp_path / "d.png"),
                       "--fx", "30", "--fy", "30", "--cx", "16", "--cy", "12", "--output", str(tmp_path / "out")])
     assert code == 2

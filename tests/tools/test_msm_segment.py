@@ -14,7 +14,7 @@ from msm_plugin.config import LazyConfig
 from msm_plugin.data.frame import find_frames, load_frame
 from msm_plugin.data.io import DepthUnitWarning, check_depth_units
 from msm_plugin.model_zoo import DEFAULT_CONFIG, DEFAULT_WEIGHTS
-from msm_plugin.tools import demo
+from msm_plugin.cli import segment as segment_cli
 from msm_plugin.utils.visualize import confidence_heatmap, id_colors, overlay
 
 
@@ -85,7 +85,7 @@ def _check_outputs(out_dir: Path, stem: str, size):
 
 def test_demo_on_a_synthetic_pair_writes_well_formed_outputs(tiny_model, synthetic_pair, tmp_path):
     cfg, w = tiny_model
-    rc = demo.main(["--config-file", cfg, "--weights", w, "--color", str(synthetic_pair / "000001-color.png"),
+    rc = segment_cli.main(["--config-file", cfg, "--weights", w, "--color", str(synthetic_pair / "000001-color.png"),
                     "--depth", str(synthetic_pair / "000001-depth.png"), "--output", str(tmp_path)])
     assert rc == 0
     label, instances = _check_outputs(tmp_path, "000001", (60, 80))
@@ -102,7 +102,7 @@ def test_demo_on_a_folder_and_on_rgb_depth_subfolders(tiny_model, synthetic_pair
     shutil.copy(synthetic_pair / "camera_params.json", sub)
     for src, stem in ((synthetic_pair, "000001"), (sub, "a")):
         out = tmp_path / f"out_{stem}"
-        assert demo.main(["--config-file", cfg, "--weights", w, "--input-dir", str(src), "--output", str(out)]) == 0
+        assert segment_cli.main(["--config-file", cfg, "--weights", w, "--input-dir", str(src), "--output", str(out)]) == 0
         _check_outputs(out, stem, (60, 80))
 
 
@@ -115,7 +115,7 @@ def test_demo_reads_a_pcd(tiny_model, synthetic_pair, tmp_path):
     write_pcd(str(tmp_path / "cloud.pcd"), depth_to_pcd_xyz(depth, tabletop_camera(height=60, width=80)),
               np.ascontiguousarray(rgb))
     cfg, w = tiny_model
-    assert demo.main(["--config-file", cfg, "--weights", w, "--pcd", str(tmp_path / "cloud.pcd"),
+    assert segment_cli.main(["--config-file", cfg, "--weights", w, "--pcd", str(tmp_path / "cloud.pcd"),
                       "--output", str(tmp_path / "out")]) == 0
     _check_outputs(tmp_path / "out", "cloud", (60, 80))
 
@@ -123,7 +123,7 @@ def test_demo_reads_a_pcd(tiny_model, synthetic_pair, tmp_path):
 @pytest.mark.skipif(not REAL.is_dir(), reason="../shared/real_frames is absent")
 def test_demo_on_a_real_realsense_frame(tiny_model, tmp_path):
     cfg, w = tiny_model
-    rc = demo.main(["--config-file", cfg, "--weights", w, "--color", str(REAL / "000000-color.png"),
+    rc = segment_cli.main(["--config-file", cfg, "--weights", w, "--color", str(REAL / "000000-color.png"),
                     "--depth", str(REAL / "000000-depth.png"), "--camera", str(REAL / "camera_params.json"),
                     "--output", str(tmp_path)])
     assert rc == 0
@@ -134,7 +134,7 @@ def test_missing_file_and_size_mismatch_are_clear_errors(synthetic_pair, tmp_pat
     with pytest.raises(FileNotFoundError, match="nope-depth.png"):
         load_frame(color=str(synthetic_pair / "000001-color.png"), depth=str(tmp_path / "nope-depth.png"),
                         camera={"fx": 1, "fy": 1, "cx": 0, "cy": 0})
-    assert demo.main(["--color", str(tmp_path / "x.png"), "--depth", str(tmp_path / "y.png"), "--fx", "1", "--fy",
+    assert segment_cli.main(["--color", str(tmp_path / "x.png"), "--depth", str(tmp_path / "y.png"), "--fx", "1", "--fy",
                       "1", "--cx", "0", "--cy", "0", "--output", str(tmp_path / "o")]) == 2
     assert "x.png" in capsys.readouterr().err
     small = tmp_path / "small-depth.png"
@@ -178,7 +178,7 @@ def test_overlay_colours_ids_and_draws_contours():
 
 @pytest.mark.skipif(not os.path.isfile(DEFAULT_WEIGHTS), reason="no shipped model in msm_plugin/model_zoo")
 def test_the_shipped_model_runs_without_a_config(synthetic_pair, tmp_path):
-    rc = demo.main(["--input-dir", str(synthetic_pair), "--output", str(tmp_path)])
+    rc = segment_cli.main(["--input-dir", str(synthetic_pair), "--output", str(tmp_path)])
     assert rc == 0
     _check_outputs(tmp_path, "000001", (60, 80))
     cfg = LazyConfig.load(DEFAULT_CONFIG)  # a TestTimeWrapper: 240 x 320, refined with the table plane
@@ -186,22 +186,22 @@ def test_the_shipped_model_runs_without_a_config(synthetic_pair, tmp_path):
 
 
 def test_missing_inputs_are_reported_before_the_model_is_built(tmp_path, capsys):
-    assert demo.main(["--config-file", str(CONFIG), "--color", "a.png", "--depth", "b.png", "--fx", "1", "--fy", "1",
+    assert segment_cli.main(["--config-file", str(CONFIG), "--color", "a.png", "--depth", "b.png", "--fx", "1", "--fy", "1",
                       "--cx", "0", "--cy", "0", "--output", str(tmp_path)]) == 2
     assert "a.png" in capsys.readouterr().err  # missing inputs are reported before the model is built
 
 
 def test_demo_refine_runs_the_zoom_in_second_stage(tiny_model, synthetic_pair, tmp_path):
     cfg, w = tiny_model
-    rc = demo.main(["--config-file", cfg, "--weights", w, "--refine", "--refine-config-file", cfg,
+    rc = segment_cli.main(["--config-file", cfg, "--weights", w, "--refine", "--refine-config-file", cfg,
                     "--refine-weights", w, "--input-dir", str(synthetic_pair), "--output", str(tmp_path)])
     assert rc == 0
     _, instances = _check_outputs(tmp_path, "000001", (60, 80))
     assert all(inst["score"] == 1.0 for inst in instances)  # refined label maps carry no scores
-    assert demo.main(["--config-file", cfg, "--weights", w, "--refine", "--input-dir", str(synthetic_pair),
+    assert segment_cli.main(["--config-file", cfg, "--weights", w, "--refine", "--input-dir", str(synthetic_pair),
                       "--output", str(tmp_path)]) == 2
     # a zoom-in network given and turned off: refused, naming both
-    assert demo.main(["--config-file", cfg, "--weights", w, "--refine", "--refine-config-file", cfg,
+    assert segment_cli.main(["--config-file", cfg, "--weights", w, "--refine", "--refine-config-file", cfg,
                       "--refine-weights", w, "--no-zoom-in", "--input-dir", str(synthetic_pair),
                       "--output", str(tmp_path)]) == 2
 
@@ -213,7 +213,7 @@ def _segment(*args, preexec_fn=None):
     import sys
 
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "PYTHONDONTWRITEBYTECODE": "1"}
-    return subprocess.run([sys.executable, "-m", "msm_plugin.tools.demo", *map(str, args)], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "msm_plugin.cli.segment", *map(str, args)], capture_output=True,
                           text=True, env=env, timeout=300, preexec_fn=preexec_fn)
 
 
@@ -275,7 +275,7 @@ def error_runs(tmp_path_factory, synthetic_pair):
     (work / "unmatched").mkdir()
     shutil.copy(pair / "000001-depth.png", work / "unmatched" / "000002-depth.png")
     shutil.copy(pair / "000001-color.png", work / "unmatched" / "000003-color.png")
-    tool = ROOT / "tools" / "demo.py"
+    tool = ROOT / "msm_plugin" / "cli" / "segment.py"
     cases = {
         "unwritable": [tool, "--config-file", CONFIG, "--weights", work / "never-read.pth", *args,
                        "--output", work / "taken" / "out"],
@@ -392,7 +392,7 @@ def test_demo_precision_bf16_writes_the_same_outputs_shape(tiny_model, synthetic
     cfg, w = tiny_model
     args = ["--config-file", cfg, "--weights", w, "--color", str(synthetic_pair / "000001-color.png"),
             "--depth", str(synthetic_pair / "000001-depth.png")]
-    assert demo.main(args + ["--output", str(tmp_path / "bf16"), "--precision", "bf16"]) == 0
+    assert segment_cli.main(args + ["--output", str(tmp_path / "bf16"), "--precision", "bf16"]) == 0
     _check_outputs(tmp_path / "bf16", "000001", (60, 80))
     with pytest.raises(SystemExit):  # argparse refuses an unknown precision
-        demo.argument_parser().parse_args(args + ["--output", str(tmp_path), "--precision", "fp16"])
+        segment_cli.argument_parser().parse_args(args + ["--output", str(tmp_path), "--precision", "fp16"])

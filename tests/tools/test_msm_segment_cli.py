@@ -20,7 +20,7 @@ from helpers.tiny_model import save_tiny_model
 from msm_plugin.data import write_pcd
 
 ROOT = Path(__file__).resolve().parents[2]
-SEGMENT, SCORE = ROOT / "tools" / "demo.py", ROOT / "tools" / "score_frames.py"
+SEGMENT, SCORE = ROOT / "msm_plugin" / "cli" / "segment.py", ROOT / "tools" / "score_frames.py"
 H, W = 48, 64
 CAM = {"fx": 60.0, "fy": 60.0, "x_offset": W / 2, "y_offset": H / 2}
 
@@ -160,7 +160,7 @@ import contextlib, io, json, os, shutil, signal, sys
 import torch
 import msm_plugin.utils.file_io as file_io
 from msm_plugin.inference import Predictor
-from msm_plugin.tools import demo
+from msm_plugin.cli import segment as segment_cli
 
 frames, work = sys.argv[1], sys.argv[2]
 
@@ -178,10 +178,10 @@ def fake_model(value):
 
 
 def segment(out, value):
-    demo._predictor = lambda args: Predictor.from_model(fake_model(value))
+    segment_cli._predictor = lambda args: Predictor.from_model(fake_model(value))
     err = io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-        rc = demo.main(["--input-dir", frames, "--output", out])
+        rc = segment_cli.main(["--input-dir", frames, "--output", out])
     return rc, err.getvalue().strip().splitlines()[-1] if err.getvalue().strip() else ""
 
 
@@ -263,7 +263,7 @@ def test_a_frame_left_half_renamed_by_a_hard_kill_is_completed_at_the_next_start
 
     from msm_plugin.data.frame import Frame
     from msm_plugin.inference import Prediction
-    from msm_plugin.tools import demo
+    from msm_plugin.cli import segment as segment_cli
 
     frame = Frame("000001", _color(), np.zeros((H, W, 3), np.float32))
 
@@ -273,7 +273,7 @@ def test_a_frame_left_half_renamed_by_a_hard_kill_is_completed_at_the_next_start
         return Prediction(label_map=label, scores={1: value}, confidence=np.full((H, W), value, np.float32),
                           masks=label[None] == 1, model_label_map=label)
 
-    demo.write_outputs(str(tmp_path), frame, prediction(0.2))
+    segment_cli.write_outputs(str(tmp_path), frame, prediction(0.2))
     real_replace, calls = os.replace, []
 
     def die_after_two(src, dst):
@@ -284,12 +284,12 @@ def test_a_frame_left_half_renamed_by_a_hard_kill_is_completed_at_the_next_start
 
     monkeypatch.setattr(os, "replace", die_after_two)
     with pytest.raises(SystemExit):
-        demo.write_outputs(str(tmp_path), frame, prediction(0.9))
+        segment_cli.write_outputs(str(tmp_path), frame, prediction(0.9))
     monkeypatch.undo()
     (tmp_path / ".000002-overlay.png.abcd1234.tmp").write_bytes(b"cut short")  # a kill while staging
-    with caplog.at_level("WARNING", logger="msm_plugin.demo"):
-        assert demo.finish_interrupted_writes(str(tmp_path)) == ["000001"]
+    with caplog.at_level("WARNING", logger="msm_plugin.segment"):
+        assert segment_cli.finish_interrupted_writes(str(tmp_path)) == ["000001"]
     assert "completed the outputs of 1 frame(s)" in caplog.text and "000001" in caplog.text
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(os.path.basename(p) for p in
-                                                                demo.output_paths(str(tmp_path), "000001").values())
+                                                                segment_cli.output_paths(str(tmp_path), "000001").values())
     assert json.loads((tmp_path / "000001-instances.json").read_text())[0]["score"] == pytest.approx(0.9)

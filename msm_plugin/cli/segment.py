@@ -40,7 +40,7 @@ from msm_plugin.utils.precision import PRECISIONS
 
 __all__ = ["finish_interrupted_writes", "instances_json", "main", "output_paths", "write_outputs"]
 
-logger = logging.getLogger("msm_plugin.demo")
+logger = logging.getLogger("msm_plugin.segment")
 
 
 # ------------------------------------------------------------------ inputs

@@ -1,0 +1,1 @@
+"""The package's command-line programs installed as console scripts (msm-segment)."""

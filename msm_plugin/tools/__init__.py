@@ -1,1 +1,0 @@
-"""Command-line applications installed with the package (``msm-segment``)."""
