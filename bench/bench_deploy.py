@@ -79,10 +79,9 @@ def _torch_model(name: str):
 
     if name == "shipped":
         from msm_plugin.inference.predictor import build_model
-        from msm_plugin.model_zoo import DEFAULT_CONFIG, DEFAULT_WEIGHTS
-        from msm_plugin.modeling.test_time import trained_model
+        from msm_plugin.model_zoo import DEFAULT_CONFIG
 
-        return trained_model(build_model(DEFAULT_CONFIG, DEFAULT_WEIGHTS))
+        return build_model(DEFAULT_CONFIG).model.first_stage  # the network the graph exports
     torch.manual_seed(0)
     return instantiate(LazyConfig.load(str(PUBLISHED_CONFIG)).model).eval()
 

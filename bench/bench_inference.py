@@ -341,7 +341,8 @@ def main(argv: Optional[List[str]] = None) -> None:
     p.add_argument("--precision", default="fp32",
                    help="comma list of fp32, bf16, auto (model.precision); two or more: compared with fp32")
     p.add_argument("--weights", default=None,
-                   help="checkpoint to load (all models given); 'zoo' = the shipped model with its config")
+                   help="checkpoint to load (all models given); 'zoo' = the shipped pipeline's first stage with "
+                        "its config")
     p.add_argument("--config", default=None, help="model config file instead of the model's tabletop config")
     p.add_argument("--input", choices=("scene", "random"), default="scene", help="synthetic scene or noise")
     p.add_argument("--devices", default=None, help="comma list; default cpu, plus cuda when available")
@@ -373,10 +374,11 @@ def main(argv: Optional[List[str]] = None) -> None:
     if args.impls is None:
         args.impls = "sparse" if "," in args.precision else "sparse,reference"
     impls = [i for i in args.impls.split(",") if i]
-    if args.weights == "zoo":
-        from msm_plugin.model_zoo import DEFAULT_CONFIG, DEFAULT_WEIGHTS
+    if args.weights == "zoo":  # the shipped pipeline's first stage (its own config's network)
+        from msm_plugin.model_zoo import FIRST_STAGE_WEIGHTS
 
-        args.weights, args.config = DEFAULT_WEIGHTS, args.config or DEFAULT_CONFIG
+        args.weights = FIRST_STAGE_WEIGHTS
+        args.config = args.config or str(ROOT / "configs" / "synthetic" / "msmformer_rgbd_real.py")
     if args.devices is None:
         import torch
 

@@ -5,7 +5,9 @@ from .checkpointer import (
     CheckpointReadError,
     UnsafeCheckpointError,
     list_checkpoints,
+    MODEL_ZOO_PREFIX,
     load_checkpoint_file,
+    resolve_model_zoo_path,
 )
 from .convert import (
     CheckpointMismatchError,
@@ -27,6 +29,8 @@ __all__ = [
     "atomic_write",
     "list_checkpoints",
     "load_checkpoint_file",
+    "MODEL_ZOO_PREFIX",
+    "resolve_model_zoo_path",
     "remove_stale_temporaries",
     "CheckpointMismatchError",
     "Conversion",

@@ -24,6 +24,8 @@ __all__ = [
     "UnsafeCheckpointError",
     "list_checkpoints",
     "load_checkpoint_file",
+    "MODEL_ZOO_PREFIX",
+    "resolve_model_zoo_path",
 ]
 
 # what PeriodicCheckpointer writes: <prefix>_<iteration:07d>.pth and <prefix>_final.pth
@@ -71,6 +73,23 @@ def _refused_pickle(filename: str, e: pickle.UnpicklingError) -> CheckpointReadE
     )
 
 
+# a shipped checkpoint named in a config, wherever the package is installed:
+# "model_zoo://NAME.pth" is msm_plugin/model_zoo/NAME.pth
+MODEL_ZOO_PREFIX = "model_zoo://"
+
+
+def resolve_model_zoo_path(path: str) -> str:
+    """The file a ``model_zoo://NAME`` path names (msm_plugin/model_zoo/NAME); other paths as given."""
+    if not path.startswith(MODEL_ZOO_PREFIX):
+        return path
+    from msm_plugin.model_zoo import MODEL_ZOO_DIR
+
+    name = path[len(MODEL_ZOO_PREFIX):]
+    if not name or os.path.isabs(name) or ".." in name.replace("\\", "/").split("/"):
+        raise UserFacingError(f"{path}: name a file of msm_plugin/model_zoo, e.g. model_zoo://real_msmformer_rgbd.pth")
+    return os.path.join(MODEL_ZOO_DIR, name)
+
+
 def load_checkpoint_file(filename: str, *, weights_only: bool = True) -> Dict[str, Any]:
     """Read a checkpoint file; a plain state_dict comes back as ``{"model": state_dict}``.
 
@@ -83,6 +102,7 @@ def load_checkpoint_file(filename: str, *, weights_only: bool = True) -> Dict[st
         CheckpointReadError: the file is truncated, corrupted or not a checkpoint;
             ``UnsafeCheckpointError`` when ``weights_only`` refuses a pickled object.
     """
+    filename = resolve_model_zoo_path(filename)
     if "://" not in filename and not os.path.exists(filename):
         raise FileNotFoundError(f"Checkpoint {filename} not found")
     if filename.endswith(".pkl"):
@@ -204,6 +224,7 @@ class Checkpointer(_FvcoreCheckpointer):
         if not path:
             self.logger.info("No checkpoint given: the model keeps its initialisation")
             return {}
+        path = resolve_model_zoo_path(path)
         if "://" not in path and not os.path.isfile(path):
             raise FileNotFoundError(f"Checkpoint {path} not found")
         self.logger.info(f"[Checkpointer] Loading from {path} ...")

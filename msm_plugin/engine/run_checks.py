@@ -9,6 +9,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from ..checkpoint import list_checkpoints
+from ..checkpoint.pretrained import own_weights
 from ..config import LazyConfig
 from ..utils.errors import UserInputError
 from ..utils.file_io import check_writable_dir
@@ -91,28 +92,13 @@ def check_output_dir(output_dir: str, *, resume: bool) -> None:
     )
 
 
-def _own_weights(node: Any, prefix: str) -> Dict[str, str]:
-    """``weights`` of every ``with_weights`` call in a (plain) model config: key -> path."""
-    found: Dict[str, str] = {}
-    if isinstance(node, dict):
-        target = node.get("_target_", "")
-        if isinstance(target, str) and target.rsplit(".", 1)[-1] == "with_weights":
-            found[f"{prefix}.weights"] = node.get("weights") or ""
-        for k, v in node.items():
-            found.update(_own_weights(v, f"{prefix}.{k}"))
-    elif isinstance(node, list):
-        for i, v in enumerate(node):
-            found.update(_own_weights(v, f"{prefix}.{i}"))
-    return found
-
-
 def check_eval_weights(cfg: Any) -> None:
     """Refuse ``--eval-only`` without trained weights: ``train.init_checkpoint`` (``--weights``)
     must be set, unless the model loads its own (``with_weights`` calls, e.g. both stages of
     the zoom-in config), and then each of those must name a file."""
     if cfg.train.get("init_checkpoint", None):
         return
-    own = _own_weights(LazyConfig.to_container(cfg.model), "model")
+    own = own_weights(LazyConfig.to_container(cfg.model), "model")
     empty = [k for k, v in own.items() if not v]
     if own and not empty:
         return

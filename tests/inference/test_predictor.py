@@ -7,7 +7,7 @@ import torch
 
 from helpers.tiny_model import box_frame, save_tiny_model, tiny_config
 
-from msm_plugin.inference import Prediction, Predictor
+from msm_plugin.inference import Prediction, Predictor, zoom_in_rule
 from msm_plugin.utils.errors import UserInputError
 
 
@@ -90,9 +90,12 @@ def test_zoom_in_crops_come_at_the_zoom_in_configs_input_size(tiny, frame, tmp_p
     # the table refiner starts from the zoom-in's map (the two stages alone), not the first stage's
     alone = Predictor.from_model(zoom, input_size=p.input_size)(frame)
     np.testing.assert_array_equal(pred.stage_label_maps["model"], alone.label_map)
-    # a zoom-in config without a square input size: the published 224 x 224 crops
+    # a zoom-in config without a square input size: the crop size of the shipped pipeline's
+    # zoom-in settings (its config's ZoomInRefiner), the settings that config gives the crops
     q = Predictor(tiny[0], tiny[2], zoom_in_config_file=tiny[0], zoom_in_weights=tiny[2])
-    assert q.model.model.crop_size == 224
+    rule = zoom_in_rule()
+    if rule is not None:
+        assert q.model.model.crop_size == rule["crop_size"] and q.model.model.min_inside == rule["min_inside"]
 
 
 def test_the_table_refiner_refines_the_model_map_with_the_one_plane(tiny, frame):
@@ -177,20 +180,61 @@ def test_wrapper_state_dict_and_parameters_are_the_models():
 def test_the_shipped_model_runs_its_shipped_zoom_in_network_unless_told_not_to(tiny):
     import os
 
-    from msm_plugin.model_zoo import DEFAULT_WEIGHTS, DEFAULT_ZOOM_IN_WEIGHTS
+    from msm_plugin.model_zoo import DEFAULT_CONFIG, FIRST_STAGE_WEIGHTS, ZOOM_IN_WEIGHTS
     from msm_plugin.modeling.zoom_in import ZoomInRefiner
 
-    if not (os.path.isfile(DEFAULT_WEIGHTS) and os.path.isfile(DEFAULT_ZOOM_IN_WEIGHTS)):
+    if not all(os.path.isfile(f) for f in (DEFAULT_CONFIG, FIRST_STAGE_WEIGHTS, ZOOM_IN_WEIGHTS)):
         pytest.skip("no shipped model and zoom-in network in msm_plugin/model_zoo")
-    shipped = Predictor().model.model
+    shipped = Predictor().model.model  # the config's pipeline, its zoom-in settings from the config
     assert isinstance(shipped, ZoomInRefiner) and shipped.crop_size == 96
-    assert not isinstance(Predictor(zoom_in=False).model.model, ZoomInRefiner)
-    # a config of your own runs no zoom-in unless asked: then the shipped one, with its crop size
+    assert shipped.keep_unrefined and shipped.min_inside == 0.3
+    assert zoom_in_rule(DEFAULT_CONFIG) == zoom_in_rule() and zoom_in_rule()["crop_size"] == 96
+    first = Predictor(zoom_in=False).model.model
+    assert not isinstance(first, ZoomInRefiner)
+    torch.testing.assert_close(first.state_dict(), shipped.first_stage.state_dict())
+    # a config of your own runs no zoom-in unless asked: then the shipped one, with its settings
     assert not isinstance(Predictor(tiny[0], tiny[2]).model.model, ZoomInRefiner)
     asked = Predictor(tiny[0], tiny[2], zoom_in=True).model.model
-    assert isinstance(asked, ZoomInRefiner) and asked.crop_size == 96
+    assert isinstance(asked, ZoomInRefiner) and asked.crop_size == 96 and asked.min_inside == 0.3
+    torch.testing.assert_close(asked.second_stage.state_dict(), shipped.second_stage.state_dict())
     with pytest.raises(UserInputError, match="zoom-in turned off"):
         Predictor(tiny[0], tiny[2], zoom_in=False, zoom_in_config_file=tiny[0], zoom_in_weights=tiny[2])
+
+
+def test_a_pipeline_config_names_its_networks_weights(tiny, frame, tmp_path):
+    """A config whose networks load their own weights (``with_weights``) needs no weights file;
+    one whose network names none is refused, naming the empty key."""
+    from omegaconf import OmegaConf
+
+    from msm_plugin.config import LazyConfig
+    from msm_plugin.modeling.zoom_in import ZoomInRefiner
+
+    cfg = LazyConfig.load(tiny[0])
+    net = cfg.model.model
+    cfg.model.model = OmegaConf.create({
+        "_target_": "msm_plugin.modeling.zoom_in.ZoomInRefiner",
+        "first_stage": {"_target_": "msm_plugin.checkpoint.pretrained.with_weights", "model": net, "weights": tiny[2]},
+        "second_stage": {"_target_": "msm_plugin.checkpoint.pretrained.with_weights", "model": net, "weights": ""},
+        "crop_size": 32, "keep_unrefined": True, "min_inside": 0.25})
+    LazyConfig.save(cfg, str(tmp_path / "unset.yaml"))
+    with pytest.raises(UserInputError, match="model.model.second_stage.weights is empty"):
+        Predictor(str(tmp_path / "unset.yaml"))
+    cfg.model.model.second_stage.weights = tiny[2]
+    LazyConfig.save(cfg, str(tmp_path / "pipeline.yaml"))
+    p = Predictor(str(tmp_path / "pipeline.yaml"))
+    zoom = p.model.model
+    assert isinstance(zoom, ZoomInRefiner) and (zoom.crop_size, zoom.min_inside) == (32, 0.25)
+    assert zoom_in_rule(str(tmp_path / "pipeline.yaml")) == {"crop_size": 32, "keep_unrefined": True,
+                                                             "min_inside": 0.25}
+    # the same pipeline as the first stage's config with that network as its zoom-in
+    composed = Predictor(tiny[0], tiny[2], zoom_in_config_file=tiny[0], zoom_in_weights=tiny[2])
+    composed.model.model.crop_size, composed.model.model.min_inside = 32, 0.25
+    np.testing.assert_array_equal(p(frame).label_map, composed(frame).label_map)
+    # --no-zoom-in: the pipeline's first stage alone, as its own config runs it
+    np.testing.assert_array_equal(Predictor(str(tmp_path / "pipeline.yaml"), zoom_in=False)(frame).label_map,
+                                  Predictor(tiny[0], tiny[2])(frame).label_map)
+    with pytest.raises(UserInputError, match="needs its weights"):
+        Predictor(tiny[0])  # a config of one network, no weights
 
 
 def test_precision_bf16_runs_the_whole_pipeline_and_agrees_with_fp32(tiny, frame, monkeypatch):

@@ -129,10 +129,12 @@ def test_init_strict_false_starts_from_what_fits(finished_run, tmp_path, caplog)
 
 
 def test_msm_segment_refuses_weights_of_another_config(tmp_path, capsys):
-    from msm_plugin.model_zoo import DEFAULT_CONFIG, DEFAULT_WEIGHTS
     from msm_plugin.cli import segment as segment_cli
+    from msm_plugin.model_zoo import DEFAULT_CONFIG, FIRST_STAGE_WEIGHTS
 
-    state = torch.load(DEFAULT_WEIGHTS, weights_only=True)
+    # a checkpoint of the whole shipped pipeline (its two networks), one tensor of another shape
+    first = torch.load(FIRST_STAGE_WEIGHTS, weights_only=True)["model"]
+    state = {"model": {f"{stage}.{k}": v for stage in ("first_stage", "second_stage") for k, v in first.items()}}
     key = next(k for k, v in state["model"].items() if v.ndim == 4)
     state["model"][key] = torch.zeros(1, 1, 1, 1)
     torch.save(state, tmp_path / "other.pth")

@@ -13,7 +13,7 @@ import torch
 from msm_plugin.config import LazyConfig
 from msm_plugin.data.frame import find_frames, load_frame
 from msm_plugin.data.io import DepthUnitWarning, check_depth_units
-from msm_plugin.model_zoo import DEFAULT_CONFIG, DEFAULT_WEIGHTS
+from msm_plugin.model_zoo import DEFAULT_CONFIG, FIRST_STAGE_WEIGHTS, ZOOM_IN_WEIGHTS
 from msm_plugin.cli import segment as segment_cli
 from msm_plugin.utils.visualize import confidence_heatmap, id_colors, overlay
 
@@ -68,7 +68,10 @@ def _check_outputs(out_dir: Path, stem: str, size):
         assert img.shape == size + (3,) and img.dtype == np.uint8
     from pycocotools import mask as mask_utils
 
-    instances = json.loads((out_dir / f"{stem}-instances.json").read_text())
+    record = json.loads((out_dir / f"{stem}-instances.json").read_text())
+    assert sorted(record) == ["frame", "instances", "notes"] and record["frame"] == stem
+    assert all(sorted(note) == ["message", "reason", "stage"] for note in record["notes"])
+    instances = record["instances"]
     ids = sorted(int(i) for i in np.unique(label) if i > 0)
     assert [inst["id"] for inst in instances] == ids
     for inst in instances:
@@ -176,13 +179,15 @@ def test_overlay_colours_ids_and_draws_contours():
     assert heat.shape == (20, 20, 3) and heat.dtype == np.uint8 and not (heat[0, 0] == heat[-1, -1]).all()
 
 
-@pytest.mark.skipif(not os.path.isfile(DEFAULT_WEIGHTS), reason="no shipped model in msm_plugin/model_zoo")
+@pytest.mark.skipif(not all(os.path.isfile(f) for f in (DEFAULT_CONFIG, FIRST_STAGE_WEIGHTS, ZOOM_IN_WEIGHTS)),
+                    reason="no shipped model in msm_plugin/model_zoo")
 def test_the_shipped_model_runs_without_a_config(synthetic_pair, tmp_path):
     rc = segment_cli.main(["--input-dir", str(synthetic_pair), "--output", str(tmp_path)])
     assert rc == 0
     _check_outputs(tmp_path, "000001", (60, 80))
-    cfg = LazyConfig.load(DEFAULT_CONFIG)  # a TestTimeWrapper: 240 x 320, refined with the table plane
+    cfg = LazyConfig.load(DEFAULT_CONFIG)  # the whole pipeline: 240 x 320, zoom-in, refined with the table plane
     assert list(cfg.model.input_size) == [240, 320] and cfg.model.table_refiner is not None
+    assert cfg.model.model._target_.endswith("ZoomInRefiner") and cfg.model.model.crop_size == 96
 
 
 def test_missing_inputs_are_reported_before_the_model_is_built(tmp_path, capsys):

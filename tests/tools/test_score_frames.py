@@ -151,9 +151,9 @@ def test_cli_baseline_only(folder, tmp_path):
 
 
 def test_cli_with_the_default_model_at_a_tiny_size(folder, tmp_path):
-    from msm_plugin.model_zoo import DEFAULT_WEIGHTS
+    from msm_plugin.model_zoo import DEFAULT_CONFIG, FIRST_STAGE_WEIGHTS, ZOOM_IN_WEIGHTS
 
-    if not os.path.isfile(DEFAULT_WEIGHTS):
+    if not all(os.path.isfile(f) for f in (DEFAULT_CONFIG, FIRST_STAGE_WEIGHTS, ZOOM_IN_WEIGHTS)):
         pytest.skip("no shipped model in msm_plugin/model_zoo")
     out = tmp_path / "out"
     proc = _cli("--input-dir", str(folder), "--output", str(out), "--table-filter", "--input-size", "32", "32")
