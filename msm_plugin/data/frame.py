@@ -12,14 +12,13 @@ import numpy as np
 
 from ..structures import Camera
 from ..utils.errors import UserInputError
-from .io import DataFileError, check_depth_units, read_depth_m, read_image_bgr
+from .frame_check import MIN_VALID_DEPTH_FRACTION, check_frame, valid_depth_mask
+from .io import DataFileError, depth_to_metres, read_depth_image, read_image_bgr
 from .pcd import read_pcd_xyz
 
+__all__ = ["COLOR_EXTS", "DEPTH_EXTS", "Frame", "MIN_CLOUD_SIDE", "MIN_VALID_DEPTH_FRACTION", "find_frames",
+           "frame_name", "load_frame", "n_pixels", "read_rgbd_frame", "valid_depth_fraction"]
 
-# A frame whose depth is valid at fewer than this fraction of its pixels is refused like one
-# without any (a real RGB-D frame has 80-98 %; a handful of valid points is a broken or
-# misregistered depth image, and an RGB-D model would see next to nothing)
-MIN_VALID_DEPTH_FRACTION = 0.01
 # An organised cloud is an image: both sides at least this many points (WIDTH 1 x HEIGHT N
 # is a list of points written as a column)
 MIN_CLOUD_SIDE = 8
@@ -36,12 +35,16 @@ def read_rgbd_frame(*, color: Optional[str] = None, depth: Optional[str] = None,
                     allow_missing_depth: bool = False) -> Tuple[np.ndarray, np.ndarray]:
     """(bgr (H, W, 3) uint8, xyz (H, W, 3) float32 metres, 0 where depth is missing).
 
-    Depth images: uint16 millimetres or floating-point metres (io.read_depth_m), turned into
-    XYZ with ``camera`` (a Camera, or its dict {"fx", "fy", "cx", "cy"[, "width", "height"]}). A .pcd is read as
-    metres; it must be organised (both sides at least ``MIN_CLOUD_SIDE``). A frame with valid
-    depth at fewer than ``MIN_VALID_DEPTH_FRACTION`` (1 %) of its pixels, or at none, raises
-    DataFileError unless ``allow_missing_depth`` (an RGB-D model then segments from colour,
-    and what depth there is).
+    Depth images: uint16 millimetres or floating-point metres (io.read_depth_image), turned
+    into XYZ with ``camera`` (a Camera, or its dict {"fx", "fy", "cx", "cy"[, "width", "height"]}). A .pcd is read as
+    metres; it must be organised (both sides at least ``MIN_CLOUD_SIDE``). The frame is then
+    checked as every front end checks one (data.frame_check.check_frame, its errors naming
+    the depth file or cloud, DataFileError): depth that is not metres (a median over 20 m:
+    millimetres read as metres), inf or sentinel values, or depth valid at fewer than
+    ``MIN_VALID_DEPTH_FRACTION`` (1 %) of its pixels or at none (unless
+    ``allow_missing_depth``: an RGB-D model then segments from colour, and what depth there
+    is). check_frame's warnings (e.g. 0.1 mm units?) are the front end's to show, once
+    (msm-segment per frame, Predictor.predict once per cause); they are not raised here.
     """
     if pcd is not None:
         if not os.path.isfile(pcd):
@@ -61,15 +64,13 @@ def read_rgbd_frame(*, color: Optional[str] = None, depth: Optional[str] = None,
             raise DataFileError(f"size mismatch: colour {bgr.shape[1]}x{bgr.shape[0]} vs point cloud "
                                 f"{xyz.shape[1]}x{xyz.shape[0]} ({pcd!r}); the cloud must be organised")
         source = pcd
-        if (xyz[..., 2] > 0).any():
-            check_depth_units(xyz[..., 2], pcd, unit="m")
     else:
         if color is None or depth is None:
             raise ValueError("give a colour and a depth image (or a .pcd)")
         bgr = _read_color(color)
         if not os.path.isfile(depth):
             raise FileNotFoundError(f"depth image not found: {depth!r}")
-        depth_m = read_depth_m(depth)
+        depth_m = depth_to_metres(read_depth_image(depth)[0])  # its units: check_frame, below
         if bgr.shape[:2] != depth_m.shape:
             raise DataFileError(f"size mismatch: colour {color!r} is {bgr.shape[1]}x{bgr.shape[0]}, depth {depth!r} "
                                 f"is {depth_m.shape[1]}x{depth_m.shape[0]}")
@@ -80,17 +81,7 @@ def read_rgbd_frame(*, color: Optional[str] = None, depth: Optional[str] = None,
         cam.check_image(depth_m.shape[0], depth_m.shape[1], depth)
         xyz = cam.backproject(depth_m)
         source = depth
-    if not allow_missing_depth:
-        n_valid = int((xyz[..., 2] > 0).sum())
-        if n_valid == 0:
-            raise DataFileError(f"{source!r} has no valid depth (every pixel 0 or NaN): an RGB-D model has nothing to "
-                                "go on; fix the depth, or allow it (msm-segment --allow-missing-depth) to segment "
-                                "from colour alone")
-        if n_valid < MIN_VALID_DEPTH_FRACTION * n_pixels(xyz):
-            raise DataFileError(f"{source!r} has valid depth at only {n_valid} of {n_pixels(xyz)} pixels "
-                                f"({100 * n_valid / n_pixels(xyz):.2g} %, under {100 * MIN_VALID_DEPTH_FRACTION:g} %): "
-                                "an RGB-D model would see next to nothing; fix the depth, or allow it "
-                                "(msm-segment --allow-missing-depth) to segment mostly from colour")
+    check_frame(bgr, xyz, where=repr(source), allow_missing_depth=allow_missing_depth)
     return bgr, xyz
 
 
@@ -100,8 +91,8 @@ def n_pixels(image: np.ndarray) -> int:
 
 
 def valid_depth_fraction(xyz: np.ndarray) -> float:
-    """The fraction of the pixels of (H, W, 3) ``xyz`` with depth (z > 0)."""
-    return float((xyz[..., 2] > 0).sum()) / max(n_pixels(xyz), 1)
+    """The fraction of the pixels of (H, W, 3) ``xyz`` with valid depth (finite, z > 0)."""
+    return float(valid_depth_mask(xyz).sum()) / max(n_pixels(xyz), 1)
 
 
 # ------------------------------------------------------------------ frames of a folder

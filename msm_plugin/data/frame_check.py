@@ -16,17 +16,20 @@ import numpy as np
 from ..utils.errors import UserInputError
 from .io import DataFileError, MAX_PIXELS_ENV, max_image_pixels
 
-__all__ = ["FAR_DEPTH_M", "FrameError", "MAX_COORDINATE_M", "MAX_DEPTH_M", "MIN_VALID_DEPTH_FRACTION", "check_frame", "new_warnings",
-           "valid_depth_mask"]
+__all__ = ["FAR_DEPTH_M", "FrameError", "FrameWarning", "MAX_COORDINATE_M", "MAX_DEPTH_M", "MIN_VALID_DEPTH_FRACTION", "NEAR_DEPTH_M",
+           "check_frame", "new_warnings", "valid_depth_mask"]
 
 # the median depth of a tabletop frame lies within 0.2-2 m; a median over MAX_DEPTH_M is no
 # distance in metres (millimetres or finer units read as metres), one over FAR_DEPTH_M is
 # suspicious (0.1 mm units read as millimetres give 5-20 m for a table 0.5-2 m away)
 MAX_DEPTH_M = 20.0
 FAR_DEPTH_M = 5.0
-# no depth sensor measures beyond this (long-range lidars reach a few hundred metres): larger
-# values are a float sentinel or garbage, never a point
-MAX_COORDINATE_M = 1000.0
+# a median under this is nearer than a depth camera measures (metres written as uint16
+# millimetres give a few millimetres)
+NEAR_DEPTH_M = 0.02
+# no coordinate is this large, not even millimetres or 0.1 mm of a room read as metres: a float
+# sentinel (1e30, FLT_MAX) or garbage, never a point
+MAX_COORDINATE_M = 1e6
 # A frame whose depth is valid at fewer than this fraction of its pixels is refused like one
 # without any (a real RGB-D frame has 80-98 %; a handful of valid points is a broken or
 # misregistered depth image, and an RGB-D model would see next to nothing); also
@@ -35,6 +38,11 @@ MIN_VALID_DEPTH_FRACTION = 0.01
 # the median is taken over at most this many valid points (a stride of them): exact enough
 # for a unit check, and fast on a 50-megapixel frame
 _MEDIAN_SAMPLE = 1_000_000
+
+
+class FrameWarning(UserWarning):
+    """A frame that is segmented but may come out wrong (check_frame's warnings, as a front end
+    shows them: Predictor.predict once per cause)."""
 
 
 class FrameError(UserInputError, DataFileError):
@@ -70,7 +78,8 @@ def check_frame(bgr, xyz, *, where: str, allow_missing_depth: bool = False) -> L
     metres), and, unless ``allow_missing_depth``, no or too little valid depth.
 
     Returns warnings (one line each, starting with ``where``): a median depth within
-    ``FAR_DEPTH_M``-``MAX_DEPTH_M`` (0.1 mm units?), and, when allowed, missing depth.
+    ``FAR_DEPTH_M``-``MAX_DEPTH_M`` (0.1 mm units?) or under ``NEAR_DEPTH_M`` (metres in
+    uint16?), and, when allowed, missing depth.
     """
     bgr = np.asarray(bgr)
     if bgr.ndim != 3 or bgr.shape[2] != 3 or bgr.dtype != np.uint8:
@@ -98,10 +107,10 @@ def check_frame(bgr, xyz, *, where: str, allow_missing_depth: bool = False) -> L
     huge = finite & (np.abs(xyz) > MAX_COORDINATE_M)
     if huge.any():
         raise FrameError(f"{where}: xyz holds {float(xyz[huge][0]):g} at {int(huge.any(axis=2).sum())} pixel(s), "
-                         f"beyond {MAX_COORDINATE_M:g} m: not a depth in metres; write 0 or NaN where depth is "
+                         f"beyond {MAX_COORDINATE_M:g} m: a sentinel, not a depth; write 0 or NaN where depth is "
                          "missing")
     warnings: List[str] = []
-    valid = finite.all(axis=2) & (xyz[..., 2] > 0)
+    valid = valid_depth_mask(xyz)
     n_valid, n = int(valid.sum()), h * w
     hint = ("fix the depth, or allow it (msm-segment --allow-missing-depth; allow_missing_depth=True in "
             "Python)")
@@ -127,6 +136,10 @@ def check_frame(bgr, xyz, *, where: str, allow_missing_depth: bool = False) -> L
         warnings.append(f"{where}: median depth {median:.3g} m ({FAR_DEPTH_M:g}-{MAX_DEPTH_M:g} m) is far for a "
                         "tabletop camera: is the depth in 0.1 mm units? uint16 depth must be millimetres "
                         "(divide 0.1 mm values by 10)")
+    elif median < NEAR_DEPTH_M:
+        warnings.append(f"{where}: median depth {median:.3g} m (under {100 * NEAR_DEPTH_M:g} cm) is nearer than a "
+                        "depth camera measures: is the depth in metres or cm, written where millimetres belong "
+                        "(uint16 depth images are millimetres)?")
     return warnings
 
 

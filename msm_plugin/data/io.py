@@ -141,7 +141,9 @@ def read_depth_mm(path: str) -> np.ndarray:
 
 def check_depth_units(depth: np.ndarray, where: str, *, unit: str = "mm") -> None:
     """Warn (DepthUnitWarning) when the valid (> 0) values of ``depth``, read as ``unit``
-    ("mm" or "m"), have a median implausible for a tabletop camera (2 cm .. 10-20 m)."""
+    ("mm" or "m"), have a median implausible for a tabletop camera (2 cm .. 5 m): metres or
+    0.1 mm units in a uint16 millimetre image, millimetres in a floating-point metre image.
+    (A frame's own check, data.frame_check.check_frame, judges its metres.)"""
     if unit not in ("mm", "m"):
         raise ValueError(f"check_depth_units: unit must be 'mm' or 'm', got {unit!r}")
     depth = np.asarray(depth)
@@ -157,6 +159,9 @@ def check_depth_units(depth: np.ndarray, where: str, *, unit: str = "mm") -> Non
         elif median > 10000:
             warnings.warn(f"{where}: median depth {median:g} (> 10 m) looks like disparity or sub-millimetre "
                           "units, not millimetres", DepthUnitWarning, stacklevel=2)
+        elif median > 5000:  # a table 0.5-1 m away in 0.1 mm units (some RGB-D drivers' 16-bit depth)
+            warnings.warn(f"{where}: median depth {median:g} (5-10 m read as millimetres) looks like 0.1 mm units, "
+                          "not millimetres; divide by 10", DepthUnitWarning, stacklevel=2)
     elif median > 20:
         warnings.warn(f"{where}: median depth {median:g} looks like millimetres, not metres (floating-point "
                       "depth and .pcd points are read as metres); divide by 1000", DepthUnitWarning, stacklevel=2)
@@ -177,13 +182,10 @@ def depth_to_metres(depth: np.ndarray) -> np.ndarray:
     return depth_m
 
 
-def read_depth_m(path: str) -> np.ndarray:
-    """Read a user's depth image as (H, W) float32 metres, 0 where depth is missing.
-
-    uint16 images are millimetres (divided by 1000); float32/float64 images (TIFF, EXR) are
-    metres, and NaN, inf or negative values are missing. Anything else (8-bit, colour) raises
-    DataFileError naming the file; implausible units warn (DepthUnitWarning).
-    """
+def read_depth_image(path: str) -> Tuple[np.ndarray, str]:
+    """A user's depth image as it is stored, with its unit: ((H, W) uint16, "mm") or ((H, W)
+    float32/float64, "m"), without judging its values. Anything else (8-bit, colour, a file
+    that is not an image, EXR this OpenCV cannot read) raises DataFileError naming the file."""
     path = str(path)
     check_image_file(path, "depth")
     with open(path, "rb") as fh:
@@ -202,19 +204,28 @@ def read_depth_m(path: str) -> np.ndarray:
         raise DataFileError(f"depth file {path!r} has {depth.shape[2]} channels; depth must be single-channel "
                             "uint16 millimetres or float32 metres")
     if depth.dtype == np.uint16:
-        depth_m, unit = depth_to_metres(depth), "mm"
-    elif depth.dtype in (np.float32, np.float64):
-        depth_m, unit = depth_to_metres(depth), "m"
+        return depth, "mm"
+    if depth.dtype in (np.float32, np.float64):
         logger.info("%s: %s depth, read as metres", path, depth.dtype)
-    elif depth.dtype == np.uint8:
+        return depth, "m"
+    if depth.dtype == np.uint8:
         raise DataFileError(f"depth file {path!r} is 8-bit: 8-bit depth is usually disparity or a visualisation, "
                             "not depth; save uint16 millimetres (PNG) or float32 metres (TIFF)")
-    else:
-        raise DataFileError(f"depth file {path!r} is {depth.dtype}; depth must be uint16 millimetres or float32 "
-                            "metres")
+    raise DataFileError(f"depth file {path!r} is {depth.dtype}; depth must be uint16 millimetres or float32 metres")
+
+
+def read_depth_m(path: str) -> np.ndarray:
+    """Read a user's depth image as (H, W) float32 metres, 0 where depth is missing.
+
+    uint16 images are millimetres (divided by 1000); float32/float64 images (TIFF, EXR) are
+    metres, and NaN, inf or negative values are missing. Anything else (8-bit, colour) raises
+    DataFileError naming the file (``read_depth_image``); implausible units warn
+    (DepthUnitWarning, ``check_depth_units``).
+    """
+    depth, unit = read_depth_image(path)
     if (depth > 0).any():  # all-missing depth is the caller's to refuse
-        check_depth_units(depth, path, unit=unit)
-    return depth_m
+        check_depth_units(depth, str(path), unit=unit)
+    return depth_to_metres(depth)
 
 
 def read_palette_png(path: str) -> np.ndarray:

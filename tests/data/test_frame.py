@@ -104,14 +104,14 @@ def test_depth_in_the_wrong_unit_or_type_is_named(tmp_path):
         check_depth_units(np.full((4, 4), 800.0), "x.pcd", unit="m")
 
 
-def test_unorganised_pcd_is_refused_and_mm_pcd_warns(tmp_path):
+def test_unorganised_pcd_and_mm_pcd_are_refused(tmp_path):
     xyz = depth_to_xyz(_depth_m(), CAM)
     write_pcd(str(tmp_path / "flat.pcd"), xyz.reshape(1, H * W, 3))
     with pytest.raises(PCDError, match=r"flat.pcd.*unorganised point cloud \(WIDTH 3072 x HEIGHT 1\)"):
         read_pcd_xyz(str(tmp_path / "flat.pcd"))
     rgb = np.zeros((H, W, 3), np.uint8)
     write_pcd(str(tmp_path / "mm.pcd"), xyz * 1000, rgb)
-    with pytest.warns(DepthUnitWarning, match="mm.pcd.*looks like millimetres"):
+    with pytest.raises(DataFileError, match="mm.pcd.*looks like millimetres"):  # data.frame_check: not metres
         read_rgbd_frame(pcd=str(tmp_path / "mm.pcd"))
     write_pcd(str(tmp_path / "m.pcd"), xyz, rgb)
     got, _ = read_pcd_xyz(str(tmp_path / "m.pcd"))

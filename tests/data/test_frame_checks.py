@@ -81,3 +81,28 @@ def test_two_inputs_with_one_output_name_are_refused_naming_both(tmp_path):
     (tmp_path / "rgb" / "scene_rgb.png").rename(tmp_path / "rgb" / "scene2.png")
     (tmp_path / "depth" / "scene_rgb.png").rename(tmp_path / "depth" / "scene2.png")
     assert [frame_name(**j) for j in find_frames(str(tmp_path))] == ["other", "scene", "scene2"]
+
+
+def test_uint16_depth_in_0_1_mm_units_warns():
+    from msm_plugin.data import DepthUnitWarning, check_depth_units
+
+    with pytest.warns(DepthUnitWarning, match=r"d.png: median depth 7000 .* looks like 0.1 mm units"):
+        check_depth_units(np.full((4, 4), 7000, np.uint16), "d.png")  # a table 0.7 m away, in 0.1 mm
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_depth_units(np.full((4, 4), 1800, np.uint16), "d.png")  # 1.8 m, in millimetres
+
+
+def test_a_frame_read_from_files_gets_the_frame_check(tmp_path):
+    """The readers raise check_frame's errors naming the file: floating-point millimetres, a
+    sentinel for no depth (inf and NaN in files are read as missing depth)."""
+    color, _ = _pair(tmp_path, np.full((H, W), 800))
+    cv2.imwrite(str(tmp_path / "mm.tiff"), np.full((H, W), 800.0, np.float32))  # float, but millimetres
+    with pytest.raises(DataFileError, match=r"mm.tiff': median depth 800 m \(over 20 m\) looks like millimetres"):
+        read_rgbd_frame(color=color, depth=str(tmp_path / "mm.tiff"), camera=CAM)
+    xyz = np.zeros((H, W, 3), np.float32)
+    xyz[..., 2] = 0.8
+    xyz[:4, :, 2] = 1e30
+    write_pcd(str(tmp_path / "sentinel.pcd"), xyz, np.zeros((H, W, 3), np.uint8))
+    with pytest.raises(UserInputError, match=r"sentinel.pcd': xyz holds 1e\+30 at 256 pixel\(s\)"):
+        read_rgbd_frame(pcd=str(tmp_path / "sentinel.pcd"))
