@@ -32,7 +32,8 @@ import cv2
 import numpy as np
 
 from msm_plugin.data.camera import check_intrinsics, read_camera_json
-from msm_plugin.data.frame import MIN_VALID_DEPTH_FRACTION, Frame, find_frames, load_frame, valid_depth_fraction
+from msm_plugin.data.frame import Frame, find_frames, load_frame
+from msm_plugin.data.frame_check import FrameWarning, check_frame
 from msm_plugin.inference import Prediction, Predictor, check_input_size, check_score_threshold
 from msm_plugin.utils.errors import UserInputError, report_user_errors, sigterm_as_interrupt
 from msm_plugin.utils.file_io import OutputWriteError, atomic_write_group, check_writable_dir, finish_group_write
@@ -291,14 +292,14 @@ def run(args: argparse.Namespace) -> List[dict]:
     written = []
     for k, job in enumerate(tqdm(jobs, desc="msm-segment", disable=len(jobs) < 2)):
         frame = first if k == 0 else load(job)
-        valid = valid_depth_fraction(frame.xyz)
-        if valid == 0:
-            logger.warning("msm-segment: %s has no valid depth; its result is from colour alone "
-                           "(--allow-missing-depth)", frame.name)
-        elif valid < MIN_VALID_DEPTH_FRACTION:
-            logger.warning("msm-segment: %s has valid depth at only %.2g %% of its pixels; its result is mostly "
-                           "from colour (--allow-missing-depth)", frame.name, 100 * valid)
-        written.append(write_outputs(args.output, frame, predictor(frame)))
+        # the check every front end runs (load_frame ran it too, raising its errors); its
+        # warnings once per frame, naming it (e.g. no valid depth, allowed; 0.1 mm units?)
+        for note in check_frame(frame.bgr, frame.xyz, where=frame.name, allow_missing_depth=args.allow_missing_depth):
+            logger.warning("msm-segment: %s", note)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FrameWarning)  # the Predictor's copies of the lines above
+            pred = predictor.predict(frame.bgr, frame.xyz, allow_missing_depth=args.allow_missing_depth)
+        written.append(write_outputs(args.output, frame, pred))
     return written
 
 
