@@ -9,7 +9,7 @@ its three coordinates are finite and its z is > 0.
 from __future__ import annotations
 
 import re
-from typing import List, Optional
+from typing import List
 
 import numpy as np
 
