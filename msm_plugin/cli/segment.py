@@ -20,23 +20,27 @@ traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
 import re
+import secrets
 import sys
 import warnings
-from typing import List, Optional, Sequence
+from typing import Iterator, List, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
 
 from msm_plugin.data.camera import check_intrinsics, read_camera_json
-from msm_plugin.data.frame import Frame, find_frames, load_frame
+from msm_plugin.data.frame import Frame, find_frames, frame_name, load_frame
 from msm_plugin.data.frame_check import FrameWarning, check_frame
 from msm_plugin.inference import Prediction, Predictor, check_input_size, check_score_threshold
 from msm_plugin.utils.errors import UserInputError, report_user_errors, sigterm_as_interrupt
-from msm_plugin.utils.file_io import OutputWriteError, atomic_write_group, check_writable_dir, finish_group_write
+from msm_plugin.utils.file_io import (OutputWriteError, atomic_write_group, check_writable_dir, finish_group_write,
+                                     group_journal_renames)
+from msm_plugin.utils.folder_lock import FolderLock
 from msm_plugin.utils.precision import PRECISIONS
 
 __all__ = ["finish_interrupted_writes", "instances_json", "main", "output_paths", "write_outputs"]
@@ -83,11 +87,15 @@ def instances_json(label_map: np.ndarray, scores: dict) -> List[dict]:
 
 
 OUTPUTS = (("label", "png"), ("overlay", "png"), ("confidence", "png"), ("instances", "json"))
-_JOURNAL = ".{name}.msm-segment-journal"
-_JOURNAL_RE = re.compile(r"^\.(?P<name>.+)\.msm-segment-journal$")
-# the temporaries of the four outputs (utils.file_io: .<final name>.XXXXXXXX.tmp)
-_TEMPORARY_RE = re.compile(r"^\..+-(label|overlay|confidence)\.png\.[a-z0-9_]{8}\.tmp$|"
-                           r"^\..+-instances\.json\.[a-z0-9_]{8}\.tmp$")
+# One journal per frame written, named by a random token, never by the frame's name (which may
+# hold any character, a newline too): two runs writing one frame never share a journal.
+_JOURNAL = ".msm-segment-journal.{token}"
+_JOURNAL_RE = re.compile(r"\.msm-segment-journal\.[0-9a-f]{16}")
+_OLD_JOURNAL_RE = re.compile(r"\.(?P<name>.+)\.msm-segment-journal", re.DOTALL)  # left by earlier versions
+# the temporaries of the four outputs and of a journal (utils.file_io: .<final name>.XXXXXXXX.tmp);
+# always fullmatch with re.DOTALL: "." and "$" must not stop at a newline in a frame's name
+_TEMPORARY_RE = re.compile(r"\..+-(?:(?:label|overlay|confidence)\.png|instances\.json)\.[a-z0-9_]{8}\.tmp|"
+                           r"\.\.msm-segment-journal\.[0-9a-f]{16}\.[a-z0-9_]{8}\.tmp", re.DOTALL)
 
 
 def output_paths(output_dir: str, name: str) -> dict:
@@ -122,8 +130,21 @@ def write_outputs(output_dir: str, frame: Frame, pred: Prediction) -> dict:
                "confidence": _encoded(paths["confidence"], confidence_heatmap(pred.confidence)),
                "instances": json.dumps(instances_json(label, pred.scores)).encode("utf-8")}
     atomic_write_group([(paths[k], (lambda fh, data=content[k]: fh.write(data))) for k, _ in OUTPUTS],
-                       journal=os.path.join(output_dir, _JOURNAL.format(name=frame.name)))
+                       journal=os.path.join(output_dir, _JOURNAL.format(token=secrets.token_hex(8))))
     return paths
+
+
+def _printable(name: str) -> str:
+    return name if name.isprintable() else ascii(name)
+
+
+def _journal_frame(journal: str) -> str:
+    """The name of the frame whose outputs ``journal`` renames."""
+    suffix = "-instances.json"
+    for _, final in group_journal_renames(journal):
+        if final.endswith(suffix):
+            return final[: -len(suffix)]
+    raise OutputWriteError(f"{journal}: lists no {suffix}, so it is not a journal of msm-segment; remove it")
 
 
 def finish_interrupted_writes(output_dir: str) -> List[str]:
@@ -135,18 +156,87 @@ def finish_interrupted_writes(output_dir: str) -> List[str]:
     if not os.path.isdir(output_dir):
         return done
     for entry in sorted(os.listdir(output_dir)):
-        found = _JOURNAL_RE.match(entry)
-        if found:
-            finish_group_write(os.path.join(output_dir, entry))
-            done.append(found.group("name"))
+        old = _OLD_JOURNAL_RE.fullmatch(entry)
+        if old or _JOURNAL_RE.fullmatch(entry):
+            journal = os.path.join(output_dir, entry)
+            name = old.group("name") if old else _journal_frame(journal)
+            finish_group_write(journal)
+            done.append(name)
     for entry in sorted(os.listdir(output_dir)):
         path = os.path.join(output_dir, entry)
-        if _TEMPORARY_RE.match(entry) and os.path.isfile(path) and not os.path.islink(path):
+        if _TEMPORARY_RE.fullmatch(entry) and os.path.isfile(path) and not os.path.islink(path):
             os.remove(path)
     if done:
         logger.warning(f"msm-segment: completed the outputs of {len(done)} frame(s) in {output_dir} that an earlier "
-                       f"run was killed while writing: {', '.join(done)}")
+                       f"run was killed while writing: {', '.join(map(_printable, done))}")
     return done
+
+
+def ground_truth_label_path(job: dict) -> str:
+    """Where tools/score_frames.py reads a frame's hand-made label: STEM-label.png beside
+    STEM-color.png (or beside the .pcd), else label/NAME.png beside rgb/NAME.png."""
+    if job.get("pcd") and not job.get("color"):
+        return os.path.splitext(job["pcd"])[0] + "-label.png"
+    color = job["color"]
+    if color.endswith("-color.png"):
+        return color[: -len("-color.png")] + "-label.png"
+    folder, name = os.path.split(color)
+    return os.path.join(os.path.dirname(folder), "label", os.path.splitext(name)[0] + ".png")
+
+
+def _entry(path: str) -> Optional[tuple]:
+    """(device, inode of the folder, name): one directory entry however the path is spelt; None
+    when the folder does not exist."""
+    try:
+        st = os.stat(os.path.dirname(os.path.abspath(path)))
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino, os.path.basename(path)
+
+
+def check_outputs_spare_inputs(output_dir: str, jobs: Sequence[dict], others: Sequence[Tuple[str, str]] = ()) -> None:
+    """Refuse a run, before anything is written, whose outputs would replace one of its inputs:
+    a frame's files, the hand-made ground-truth label score_frames reads beside it (that name
+    is msm-segment's label output when --output is the input folder), or ``others`` ((path,
+    what it is): the camera JSON, the model files). UserInputError names the file."""
+    if not os.path.isdir(output_dir):
+        return
+    outputs = {_entry(p) for job in jobs for p in output_paths(output_dir, frame_name(**job)).values()}
+    inputs = [(job[k], f"the input {job[k]}") for job in jobs for k in ("color", "depth", "pcd") if job.get(k)]
+    for job in jobs:
+        label = ground_truth_label_path(job)
+        if os.path.lexists(label):
+            inputs.append((label, f"the ground-truth label of {job.get('color') or job['pcd']} that "
+                                  "tools/score_frames.py reads (msm-segment cannot tell it from an earlier run's "
+                                  "output written into the input folder)"))
+    for path, what in [*inputs, *others]:
+        if _entry(path) in outputs:
+            raise UserInputError(f"--output {output_dir}: would write over {path}, {what}; choose an --output "
+                                 "folder apart from the inputs")
+
+
+def _named_files(args: argparse.Namespace, jobs: Sequence[dict]) -> List[Tuple[str, str]]:
+    """(path, what it is) of the files the command line names besides the frames."""
+    named = [(getattr(args, k), f"the file given as --{k.replace('_', '-')}")
+             for k in ("camera", "config_file", "weights", "refine_config_file", "refine_weights", "onnx",
+                       "zoom_in_onnx") if getattr(args, k, None)]
+    folders = {args.input_dir} if args.input_dir else {os.path.dirname(os.path.abspath(j["color"])) for j in jobs
+                                                        if j.get("color")}
+    named += [(os.path.join(d, "camera_params.json"), "the camera JSON") for d in folders]
+    return named
+
+
+@contextlib.contextmanager
+def claimed_output_folder(args: argparse.Namespace, jobs: Sequence[dict]) -> Iterator[None]:
+    """The output folder, checked and locked for this run: refused when the outputs would
+    replace an input (check_outputs_spare_inputs), created, locked against a second run
+    writing into it (utils.folder_lock: FolderInUseError names the holder), and with the
+    frames an earlier run was killed while writing completed (finish_interrupted_writes)."""
+    check_outputs_spare_inputs(args.output, jobs, _named_files(args, jobs))
+    check_writable_dir(args.output)
+    with FolderLock(args.output, program="msm-segment", label=f"--output {args.output}"):
+        finish_interrupted_writes(args.output)
+        yield
 
 
 # ------------------------------------------------------------------ command line
@@ -278,29 +368,29 @@ def run(args: argparse.Namespace) -> List[dict]:
         for key in ("color", "depth", "pcd"):
             if job.get(key) and not os.path.isfile(job[key]):
                 raise FileNotFoundError(f"{key} file not found: {job[key]!r}")
-    check_writable_dir(args.output)
-    finish_interrupted_writes(args.output)
 
     def load(job):
         return load_frame(camera=camera if "pcd" not in job else None, allow_missing_depth=args.allow_missing_depth,
                           **job)
 
-    first = load(jobs[0])  # a bad frame, depth or camera fails before the model is built
-    predictor = _predictor(args)
-    from tqdm import tqdm
+    with claimed_output_folder(args, jobs):  # checked, locked and repaired until the last frame is written
+        first = load(jobs[0])  # a bad frame, depth or camera fails before the model is built
+        predictor = _predictor(args)
+        from tqdm import tqdm
 
-    written = []
-    for k, job in enumerate(tqdm(jobs, desc="msm-segment", disable=len(jobs) < 2)):
-        frame = first if k == 0 else load(job)
-        # the check every front end runs (load_frame ran it too, raising its errors); its
-        # warnings once per frame, naming it (e.g. no valid depth, allowed; 0.1 mm units?)
-        for note in check_frame(frame.bgr, frame.xyz, where=frame.name, allow_missing_depth=args.allow_missing_depth):
-            logger.warning("msm-segment: %s", note)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", FrameWarning)  # the Predictor's copies of the lines above
-            pred = predictor.predict(frame.bgr, frame.xyz, allow_missing_depth=args.allow_missing_depth)
-        written.append(write_outputs(args.output, frame, pred))
-    return written
+        written = []
+        for k, job in enumerate(tqdm(jobs, desc="msm-segment", disable=len(jobs) < 2)):
+            frame = first if k == 0 else load(job)
+            # the check every front end runs (load_frame ran it too, raising its errors); its
+            # warnings once per frame, naming it (e.g. no valid depth, allowed; 0.1 mm units?)
+            for note in check_frame(frame.bgr, frame.xyz, where=frame.name,
+                                    allow_missing_depth=args.allow_missing_depth):
+                logger.warning("msm-segment: %s", note)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", FrameWarning)  # the Predictor's copies of the lines above
+                pred = predictor.predict(frame.bgr, frame.xyz, allow_missing_depth=args.allow_missing_depth)
+            written.append(write_outputs(args.output, frame, pred))
+        return written
 
 
 def _one_line(e: BaseException) -> str:

@@ -2,6 +2,7 @@
 import argparse
 import logging
 import os
+import sys
 from typing import Any, List, Optional
 
 import torch
@@ -12,6 +13,7 @@ from ..utils import comm
 from ..utils.env import collect_env_info, seed_all_rng
 from ..utils.events import CommonMetricPrinter, EventWriter, JSONWriter, TensorboardXWriter, tensorboard_available
 from ..utils.file_io import OutputWriteError, write_text
+from ..utils.folder_lock import hold_folder_lock
 from ..utils.logger import setup_logger
 from ..utils.precision import resolve_train_amp
 
@@ -75,7 +77,11 @@ def default_argument_parser(epilog: Optional[str] = None) -> argparse.ArgumentPa
 
 
 def default_setup(cfg: Any, args: argparse.Namespace) -> None:
-    """Create the output folder, set up logging, record config/environment, seed the RNGs.
+    """Create and lock the output folder, set up logging, record config/environment, seed the RNGs.
+
+    The main process locks ``cfg.train.output_dir`` until it ends (utils.folder_lock): a
+    second run into the same folder, training or ``--eval-only``, raises FolderInUseError
+    (one line naming the folder and the holder's pid) before it writes anything there.
 
     Writes ``log.txt`` (``log.txt.rank<r>`` for other ranks), ``config.yaml`` and ``env.txt``
     to ``cfg.train.output_dir``; with ``args.eval_only``, ``config_eval.yaml`` and
@@ -89,6 +95,10 @@ def default_setup(cfg: Any, args: argparse.Namespace) -> None:
     rank = comm.get_rank()
     if comm.is_main_process() and output_dir:
         os.makedirs(output_dir, exist_ok=True)
+        # one run per output folder until this process ends (--eval-only too: it writes its logs
+        # and results there); a second run into it stops here: FolderInUseError names the holder
+        hold_folder_lock(output_dir, program=os.path.basename(sys.argv[0] or "") or "a training run",
+                         label=f"train.output_dir={output_dir}")
     comm.synchronize()
     setup_logger(output_dir, distributed_rank=rank, name="fvcore")
     logger = setup_logger(output_dir, distributed_rank=rank, name="msm_plugin")

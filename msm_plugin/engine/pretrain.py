@@ -10,6 +10,7 @@ from ..checkpoint import load_checkpoint_file
 from ..config import LazyConfig, instantiate
 from ..utils import comm
 from ..utils.errors import UserInputError
+from ..utils.folder_lock import hold_folder_lock
 from .run_checks import check_output_dir
 from .train_stages import do_train, unwrap_model
 
@@ -74,6 +75,8 @@ def do_pretrain(cfg: Any, resume: bool = False) -> Optional[str]:
     logger.info(f"Stage 1: training {pre.config_file} into {pre_cfg.train.output_dir}")
     if comm.is_main_process():
         os.makedirs(pre_cfg.train.output_dir, exist_ok=True)
+        hold_folder_lock(pre_cfg.train.output_dir, program="train_net.py (stage 1)",
+                         label=f"train.pretrain.output_dir={pre_cfg.train.output_dir}")
         LazyConfig.save(pre_cfg, os.path.join(pre_cfg.train.output_dir, "config.yaml"))
     model = instantiate(pre_cfg.model)
     model.to(pre_cfg.train.device)

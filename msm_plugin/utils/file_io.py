@@ -40,6 +40,7 @@ __all__ = [
     "atomic_write_group",
     "check_writable_dir",
     "finish_group_write",
+    "group_journal_renames",
     "open_for_append",
     "write_image",
     "write_json",
@@ -270,6 +271,30 @@ def atomic_write_group(files: Sequence[Tuple[str, Callable[[IO[bytes]], Any]]], 
         raise error from e
 
 
+def group_journal_renames(journal: str) -> List[Tuple[str, str]]:
+    """The (temporary, final name) pairs, both plain names in the journal's folder, that the
+    ``atomic_write_group`` journal ``journal`` lists.
+
+    Raises:
+        OutputWriteError: the journal cannot be read or lists something else than renames of
+            ``atomic_write``'s temporaries over their own final names.
+    """
+    journal = str(journal)
+    try:
+        with open(journal, "rb") as fh:
+            renames = json.loads(fh.read().decode("utf-8"))["renames"]
+        pairs = [(str(t), str(p)) for t, p in renames]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise OutputWriteError(f"{journal}: not a journal of an interrupted write ({e}); remove it") from e
+    for tmp, final in pairs:
+        # re.DOTALL: a name may hold any character but "/" and NUL, a newline too
+        if os.path.basename(final) != final or final in ("", ".", "..") or not re.fullmatch(
+                re.escape(f".{final}.") + r"[a-z0-9_]{8}\.tmp", tmp, flags=re.DOTALL):
+            raise OutputWriteError(f"{journal}: lists {tmp!r} -> {final!r}, not a rename of an interrupted write; "
+                                   "remove it")
+    return pairs
+
+
 def finish_group_write(journal: str) -> List[str]:
     """Complete the renames of an ``atomic_write_group`` that a hard kill cut short, as its
     left-over ``journal`` lists them, and remove the journal; returns the paths completed
@@ -283,18 +308,8 @@ def finish_group_write(journal: str) -> List[str]:
     if not os.path.lexists(journal):
         return []
     folder = os.path.dirname(os.path.abspath(journal))
-    try:
-        with open(journal, "rb") as fh:
-            renames = json.loads(fh.read().decode("utf-8"))["renames"]
-        pairs = [(str(t), str(p)) for t, p in renames]
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise OutputWriteError(f"{journal}: not a journal of an interrupted write ({e}); remove it") from e
     done = []
-    for tmp, final in pairs:
-        if os.path.basename(final) != final or final in ("", ".", "..") or not re.fullmatch(
-                re.escape(f".{final}.") + r"[a-z0-9_]{8}\.tmp", tmp):
-            raise OutputWriteError(f"{journal}: lists {tmp!r} -> {final!r}, not a rename of an interrupted write; "
-                                   "remove it")
+    for tmp, final in group_journal_renames(journal):
         src = os.path.join(folder, tmp)
         if os.path.isfile(src) and not os.path.islink(src):
             try:

@@ -161,3 +161,77 @@ def test_metrics_records_past_the_resumed_iteration_are_dropped(tmp_path):
         writer.write()
     writer.close()
     assert [json.loads(line)["iteration"] for line in path.read_text().splitlines()] == [4, 9, 10]
+
+
+# ------------------------------------------------------------------ msm-segment never writes over an input
+def _labelled_folder(folder, stem="000001", label=True):
+    import cv2
+    import numpy as np
+
+    folder.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(folder / f"{stem}-color.png"), np.full((48, 64, 3), 128, np.uint8))
+    cv2.imwrite(str(folder / f"{stem}-depth.png"), np.full((48, 64), 800, np.uint16))
+    (folder / "camera_params.json").write_text(json.dumps({"fx": 60.0, "fy": 60.0, "x_offset": 32, "y_offset": 24}))
+    if label:
+        hand_made = np.zeros((48, 64), np.uint16)
+        hand_made[10:20, 10:30] = 1
+        cv2.imwrite(str(folder / f"{stem}-label.png"), hand_made)
+    return folder
+
+
+def test_msm_segment_refuses_to_write_over_an_input_file(tmp_path):
+    from helpers.cli_batch import one_line, run_batch
+    from msm_plugin.data import write_pcd
+    import numpy as np
+
+    segment = Path(__file__).resolve().parents[2] / "msm_plugin" / "cli" / "segment.py"
+    frames = _labelled_folder(tmp_path / "frames")  # score_frames' layout: STEM-label.png is the ground truth
+    clouds = tmp_path / "clouds"
+    clouds.mkdir()
+    write_pcd(str(clouds / "c.pcd"), np.full((48, 64, 3), 0.8, np.float32), np.full((48, 64, 3), 128, np.uint8))
+    (clouds / "c-label.png").write_bytes((frames / "000001-label.png").read_bytes())
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "000001-instances.json").write_text("weights, oddly named")
+    label = frames / "000001-label.png"
+    pair = ["--color", frames / "000001-color.png", "--depth", frames / "000001-depth.png"]
+    cases = {
+        "input_dir": [segment, "--input-dir", frames, "--output", frames],
+        "pair": [segment, *pair, "--output", frames],
+        "spelt_otherwise": [segment, *pair, "--output", tmp_path / "frames" / ".." / "frames" / ""],
+        "pcd_folder": [segment, "--input-dir", clouds, "--output", clouds],
+        "weights": [segment, *pair, "--config-file", frames / "camera_params.json", "--weights",
+                    out / "000001-instances.json", "--output", out],
+    }
+    before = {p: p.read_bytes() for p in (*frames.iterdir(), *clouds.iterdir(), *out.iterdir())}
+    results = dict(zip(cases, run_batch([{"argv": a} for a in cases.values()], tmp_path)))
+    for name in ("input_dir", "pair", "spelt_otherwise"):
+        line = one_line(results[name], "msm-segment")
+        assert f"would write over {label}, the ground-truth label of {frames / '000001-color.png'}" in line, line
+        assert line.endswith("choose an --output folder apart from the inputs")
+    assert f"would write over {clouds / 'c-label.png'}, the ground-truth label of {clouds / 'c.pcd'}" in one_line(
+        results["pcd_folder"], "msm-segment")
+    assert (f"would write over {out / '000001-instances.json'}, the file given as --weights"
+            in one_line(results["weights"], "msm-segment"))
+    # refused before anything was written: every file as it was, no output, no lock left
+    assert {p: p.read_bytes() for p in (*frames.iterdir(), *clouds.iterdir(), *out.iterdir())} == before
+
+
+def test_the_ground_truth_msm_segment_spares_is_the_one_score_frames_reads(tmp_path):
+    from helpers.shared_data import load_file_module
+    from msm_plugin.cli.segment import check_outputs_spare_inputs, ground_truth_label_path
+
+    sf = load_file_module(Path(__file__).resolve().parents[2] / "tools" / "score_frames.py", "score_frames_tool")
+    jobs = [{"color": "f/000001-color.png", "depth": "f/000001-depth.png"},
+            {"color": "f/rgb/a.png", "depth": "f/depth/a.png"}, {"pcd": "f/c.pcd"},
+            {"pcd": "f/c.pcd", "color": "f/c-color.png"}]
+    for job in jobs:
+        assert ground_truth_label_path(job) == sf.label_path(job)
+    # rgb/ + depth/ with label/: the outputs in the input folder are NAME-label.png, apart from label/NAME.png
+    sub = tmp_path / "sub"
+    for folder in ("rgb", "depth", "label"):
+        (sub / folder).mkdir(parents=True)
+        (sub / folder / "a.png").write_bytes(b"x")
+    check_outputs_spare_inputs(str(sub), [{"color": str(sub / "rgb" / "a.png"), "depth": str(sub / "depth" / "a.png")}])
+    check_outputs_spare_inputs(str(sub / "label"), [{"color": str(sub / "rgb" / "a.png"),
+                                                     "depth": str(sub / "depth" / "a.png")}])
