@@ -76,18 +76,18 @@ def _refused_pickle(filename: str, e: pickle.UnpicklingError) -> CheckpointReadE
 # a shipped checkpoint named in a config, wherever the package is installed:
 # "model_zoo://NAME.pth" is msm_plugin/model_zoo/NAME.pth
 MODEL_ZOO_PREFIX = "model_zoo://"
+# msm_plugin/model_zoo (not imported from there: the model zoo's exports use this package)
+_MODEL_ZOO_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "model_zoo")
 
 
 def resolve_model_zoo_path(path: str) -> str:
     """The file a ``model_zoo://NAME`` path names (msm_plugin/model_zoo/NAME); other paths as given."""
     if not path.startswith(MODEL_ZOO_PREFIX):
         return path
-    from msm_plugin.model_zoo import MODEL_ZOO_DIR
-
     name = path[len(MODEL_ZOO_PREFIX):]
     if not name or os.path.isabs(name) or ".." in name.replace("\\", "/").split("/"):
         raise UserFacingError(f"{path}: name a file of msm_plugin/model_zoo, e.g. model_zoo://real_msmformer_rgbd.pth")
-    return os.path.join(MODEL_ZOO_DIR, name)
+    return os.path.join(_MODEL_ZOO_DIR, name)
 
 
 def load_checkpoint_file(filename: str, *, weights_only: bool = True) -> Dict[str, Any]:
