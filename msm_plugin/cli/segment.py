@@ -10,9 +10,11 @@ Depth images are uint16 millimetres (PNG) or floating-point metres (float32 TIFF
 OpenCV reads it); .pcd points are metres. Without --config-file/--weights the shipped
 model for real frames (msm_plugin/model_zoo: 240 x 320, masks refined with the table plane) is used.
 Per frame it writes <stem>-label.png (uint16 ids, 0 background), <stem>-overlay.png,
-<stem>-confidence.png (heat map) and <stem>-instances.json (score, bbox [x, y, w, h], area,
-COCO RLE with ascii counts, for every id of the label map; score 0.0: an object the table
-refiner found from depth alone, left out under --score-threshold). The four files of a frame
+<stem>-confidence.png (heat map) and <stem>-instances.json ({"frame", "notes", "instances"}:
+per id of the label map its score, bbox [x, y, w, h], area and COCO RLE with ascii counts;
+score 0.0: an object the table refiner found from depth alone, left out under
+--score-threshold; a note, also printed as one warning line, per test-time stage that found
+no table plane or dropped more than half of the objects it received). The four files of a frame
 change together: after an error, Ctrl-C or SIGTERM a frame's files are all of this run or all
 as before. Errors are one line (exit 2); Ctrl-C exits 130, SIGTERM 143; --debug shows the
 traceback.
@@ -43,7 +45,7 @@ from msm_plugin.utils.file_io import (OutputWriteError, atomic_write_group, chec
 from msm_plugin.utils.folder_lock import FolderLock
 from msm_plugin.utils.precision import PRECISIONS
 
-__all__ = ["finish_interrupted_writes", "instances_json", "main", "output_paths", "write_outputs"]
+__all__ = ["finish_interrupted_writes", "instance_entries", "instances_json", "main", "output_paths", "write_outputs"]
 
 logger = logging.getLogger("msm_plugin.segment")
 
@@ -70,7 +72,16 @@ def resolve_camera(args: argparse.Namespace, search_dirs: Sequence[str]) -> Opti
 
 
 # ------------------------------------------------------------------ outputs
-def instances_json(label_map: np.ndarray, scores: dict) -> List[dict]:
+def instances_json(name: str, pred: Prediction) -> dict:
+    """The content of frame ``name``'s <stem>-instances.json: ``{"frame": name, "notes": [...],
+    "instances": [...]}``; the notes are the prediction's (the test-time stages that found no
+    table plane or dropped most of the objects they received: {"stage", "reason", "message"}),
+    the instances :func:`instance_entries` of its label map."""
+    return {"frame": name, "notes": [dict(note) for note in pred.notes],
+            "instances": instance_entries(pred.label_map, pred.scores)}
+
+
+def instance_entries(label_map: np.ndarray, scores: dict) -> List[dict]:
     """One entry per id present in ``label_map``: id, score, bbox [x, y, w, h], area, COCO RLE."""
     from pycocotools import mask as mask_utils
 
@@ -128,7 +139,7 @@ def write_outputs(output_dir: str, frame: Frame, pred: Prediction) -> dict:
     content = {"label": _encoded(paths["label"], label.astype(np.uint16)),
                "overlay": _encoded(paths["overlay"], overlay(label, frame.bgr)),
                "confidence": _encoded(paths["confidence"], confidence_heatmap(pred.confidence)),
-               "instances": json.dumps(instances_json(label, pred.scores)).encode("utf-8")}
+               "instances": json.dumps(instances_json(frame.name, pred)).encode("utf-8")}
     atomic_write_group([(paths[k], (lambda fh, data=content[k]: fh.write(data))) for k, _ in OUTPUTS],
                        journal=os.path.join(output_dir, _JOURNAL.format(token=secrets.token_hex(8))))
     return paths
@@ -391,6 +402,8 @@ def run(args: argparse.Namespace) -> List[dict]:
                 pred = predictor.predict(frame.bgr, frame.xyz, allow_missing_depth=args.allow_missing_depth)
             written.append(write_outputs(args.output, frame, pred))
         return written
+            for note in pred.notes:  # a stage found no table plane, or dropped most objects: say so
+                tqdm.write(f"msm-segment: warning: {frame.name}: {note['message']}", file=sys.stderr)  # above the bar
 
 
 def _one_line(e: BaseException) -> str:

@@ -85,3 +85,41 @@ def make_scene(*, height: int = 120, width: int = 160, tilt_deg: float = 50.0, d
     xyz = (rays * depth[..., None]).astype(np.float32)
     label = np.where(surface >= 3, surface - 2, 0)
     return Scene(xyz=xyz, label=label, surface=surface, normal=normal, offset=offset, origin=origin, axes=axes)
+
+
+# the pinhole camera of the numpy-drawn frames below (120 x 160)
+RAMP_CAMERA = {"fx": 154.0, "fy": 154.0, "cx": 80.0, "cy": 60.0}
+
+
+def _back_project(z: np.ndarray, camera: dict) -> np.ndarray:
+    v, u = np.mgrid[0:z.shape[0], 0:z.shape[1]].astype(np.float64)
+    return np.stack([(u - camera["cx"]) * z / camera["fx"], (v - camera["cy"]) * z / camera["fy"], z],
+                    -1).astype(np.float32)
+
+
+def ramp_table_scene(*, height: int = 120, width: int = 160, near: float = 0.6, far: float = 1.6,
+                     box_height: float = 0.1, camera: dict = RAMP_CAMERA) -> Tuple[np.ndarray, np.ndarray]:
+    """Four boxes on a tilted table drawn with numpy, as a user trying the tools would: the
+    table's depth a linear ramp over the rows (``far`` at the top, ``near`` at the bottom),
+    each box a rectangle ``box_height`` nearer than the table at its bottom edge, depth in
+    whole millimetres. A depth linear in the rows is no plane in 3-D: the table bends, and a
+    plane fits one band of it. Returns xyz (H, W, 3) float32 metres (``camera``) and the
+    boxes' label map (H, W) int64, ids 1..4."""
+    rows = np.arange(height, dtype=np.float64)[:, None]
+    z = np.broadcast_to(far + (near - far) * rows / (height - 1), (height, width)).copy()
+    label = np.zeros((height, width), np.int64)
+    bh, bw = height // 6, 3 * width // 16
+    for k, (y0, x0) in enumerate(((height // 4, width // 8), (height // 4, 11 * width // 16),
+                                  (5 * height // 8, width // 8), (5 * height // 8, 11 * width // 16)), start=1):
+        label[y0:y0 + bh, x0:x0 + bw] = k
+        z[y0:y0 + bh, x0:x0 + bw] = z[y0 + bh - 1, x0] - box_height
+    return _back_project(np.round(z * 1000) / 1000, camera), label
+
+
+def face_scene(*, height: int = 120, width: int = 160, distance: float = 0.35,
+               camera: dict = RAMP_CAMERA) -> Tuple[np.ndarray, np.ndarray]:
+    """A close-up of one box: its flat face, slightly tilted, fills the frame. Returns xyz
+    (H, W, 3) float32 metres and the label map (H, W) int64 of the one object (the face)."""
+    rows = np.arange(height, dtype=np.float64)[:, None]
+    z = np.broadcast_to(distance + 0.0005 * (rows - height / 2), (height, width))
+    return _back_project(np.round(z * 1000) / 1000, camera), np.ones((height, width), np.int64)

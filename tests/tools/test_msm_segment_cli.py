@@ -292,4 +292,4 @@ def test_a_frame_left_half_renamed_by_a_hard_kill_is_completed_at_the_next_start
     assert "completed the outputs of 1 frame(s)" in caplog.text and "000001" in caplog.text
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(os.path.basename(p) for p in
                                                                 segment_cli.output_paths(str(tmp_path), "000001").values())
-    assert json.loads((tmp_path / "000001-instances.json").read_text())[0]["score"] == pytest.approx(0.9)
+    assert json.loads((tmp_path / "000001-instances.json").read_text())["instances"][0]["score"] == pytest.approx(0.9)

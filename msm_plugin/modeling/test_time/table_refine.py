@@ -42,10 +42,15 @@ frame, on the other hand, marks an object's extent sharply wherever it stands on
    lie inside the convex hull of its own support pixels (a bowl's inside, parts whose depth
    is missing). This comes after step 5: the hull of an instance that merged two objects
    would span the table between them (and give one object the inside of the other).
+
+:meth:`TableRefiner.refine` also returns a :class:`TableReport`: how many instances it kept,
+dropped (and why) or joined, and the notes (msm_plugin.modeling.test_time.notes) that say so when
+it found no plane or dropped most of the instances.
 """
 from __future__ import annotations
 
-from typing import Dict, Optional, Tuple
+from dataclasses import dataclass
+from typing import Dict, List, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -57,7 +62,90 @@ from scipy.sparse.csgraph import connected_components
 from msm_plugin.geometry import (TablePlane, above_table, components_3d, fit_table_plane, min_pixels, objects_standing,
                                 table_plane_candidates, valid_points)
 
-__all__ = ["TableRefiner"]
+from .notes import MOST_DROPPED, drops_most, make_note
+
+__all__ = ["TableRefiner", "TableReport", "TableResult"]
+
+_OFF = "turn the table refiner off (msm-segment --no-table-refine) to keep them"
+
+
+@dataclass(frozen=True)
+class TableReport:
+    """What one :meth:`TableRefiner.refine` did with the instances of a label map.
+
+    Every instance received is counted once: ``scored_out`` (at or under ``score_threshold``:
+    the user's threshold, not counted as dropped), ``no_depth`` (no valid depth pixel),
+    ``too_small`` (enough of it above the table, but on parts under the minimum area,
+    ``min_pixels`` at the frame's size), ``unsupported`` (under ``min_support`` of its valid
+    pixels is above the table: it lies on the plane, beside or under it), ``untaken`` (kept,
+    but no support component went to it), ``merged`` (joined to another mask of its surface:
+    a print cut out of a face) or ``kept`` (an object of the output). ``split_off`` and
+    ``added`` count the output's further objects (parts of a merged instance, objects from
+    depth alone). ``standing``: of the instances not scored out, those standing on the plane
+    (:func:`msm_plugin.geometry.objects_standing`), counted only when most were dropped
+    (else None).
+    """
+
+    received: int
+    plane: bool
+    valid_points: int
+    scored_out: int = 0
+    no_depth: int = 0
+    too_small: int = 0
+    unsupported: int = 0
+    untaken: int = 0
+    merged: int = 0
+    kept: int = 0
+    split_off: int = 0
+    added: int = 0
+    standing: Optional[int] = None
+    min_support: float = 0.3
+    min_pixels: int = 1
+
+    @property
+    def dropped(self) -> int:
+        """The instances (not scored out) that are no object of the output, nor joined to one."""
+        return self.no_depth + self.too_small + self.unsupported + self.untaken
+
+    @property
+    def considered(self) -> int:
+        """The instances the refiner weighed: those not scored out."""
+        return self.received - self.scored_out
+
+    def notes(self) -> List[Dict[str, str]]:
+        """The stage's notes (msm_plugin.modeling.test_time.notes): "no_plane" when the frame has
+        no plane; when more than half the instances weighed were dropped, "plane_explains_few_objects"
+        (at most half of them stand on the plane) or "dropped_most_objects"; else none."""
+        if not self.plane:
+            return [make_note("table", "no_plane", f"the table refiner found no table plane in the depth "
+                              f"({self.valid_points} valid points): the {self.received} object(s) are left unrefined")]
+        n, dropped = self.considered, self.dropped
+        if not drops_most(n, dropped):
+            return []
+        added = f"; it added {self.added} object(s) from depth alone" if self.added else ""
+        if self.standing is not None and not self.standing > MOST_DROPPED * n:
+            return [make_note("table", "plane_explains_few_objects",
+                              f"the table refiner dropped {dropped} of the {n} objects it received: only "
+                              f"{self.standing} of them stand on the plane it took for the table (are they masks on "
+                              f"the bare table, or is that plane a box face or a wall, or the table not flat?)"
+                              f"{added}; {_OFF}")]
+        causes = [f"{k} {what}" for k, what in (
+            (self.unsupported, f"with under {self.min_support:.0%} of their valid pixels above the table"),
+            (self.too_small, f"on parts above the table smaller than {self.min_pixels} pixels (min_area)"),
+            (self.no_depth, "without depth"), (self.untaken, "given no part of what stands on the table")) if k]
+        return [make_note("table", "dropped_most_objects", f"the table refiner dropped {dropped} of the {n} objects it "
+                          f"received ({', '.join(causes)}){added}; {_OFF}")]
+
+
+@dataclass(frozen=True)
+class TableResult:
+    """:meth:`TableRefiner.refine`'s result: the refined (H, W) int64 label map, its id -> score,
+    the frame's plane (None: none, and the label map is the input's) and the report."""
+
+    label_map: np.ndarray
+    scores: Dict[int, float]
+    plane: Optional[TablePlane]
+    report: TableReport
 
 
 def _hull_mask(mask: np.ndarray) -> np.ndarray:
@@ -306,41 +394,54 @@ class TableRefiner:
     def __call__(self, label_map: np.ndarray, xyz: np.ndarray, scores: Optional[Dict[int, float]] = None, *,
                  plane: Optional[TablePlane] = None, bgr: Optional[np.ndarray] = None
                  ) -> Tuple[np.ndarray, Dict[int, float]]:
+        """The refined label map and its id -> score of :meth:`refine` (same arguments)."""
+        result = self.refine(label_map, xyz, scores, plane=plane, bgr=bgr)
+        return result.label_map, result.scores
+
+    def refine(self, label_map: np.ndarray, xyz: np.ndarray, scores: Optional[Dict[int, float]] = None, *,
+               plane: Optional[TablePlane] = None, bgr: Optional[np.ndarray] = None) -> TableResult:
         """label_map: (H, W) int ids (0 background, 1..N by decreasing confidence); xyz: (H, W, 3)
         metres at the same size; scores: id -> score; plane: the frame's table plane, fitted
         once and shared (:meth:`fit_plane`; None: fitted here); bgr: (H, W, 3) uint8 colour
-        of the frame, for the colour evidence of a join (None: none). Returns the refined
-        (H, W) int64 label map (kept instances first, in their order, then the added ones) and
-        its id -> score (0.0 for an object added from depth alone; a split-off part keeps its
-        instance's score). A frame without a plane comes back as it is."""
+        of the frame, for the colour evidence of a join (None: none). Returns a
+        :class:`TableResult`: the refined (H, W) int64 label map (kept instances first, in
+        their order, then the added ones), its id -> score (0.0 for an object added from depth
+        alone; a split-off part keeps its instance's score), the plane and the
+        :class:`TableReport`. A frame without a plane comes back as it is."""
         label_map = np.asarray(label_map)
         if label_map.shape != xyz.shape[:2]:
             raise ValueError(f"TableRefiner: label map {label_map.shape} and xyz {xyz.shape[:2]} differ in size")
         scores = dict(scores or {})
         if plane is None:
             plane = self.fit_plane(xyz, objects=label_map)
+        valid = valid_points(xyz)
+        ids = [int(i) for i in np.unique(label_map) if i > 0]
         if plane is None:  # no plane in the frame: nothing to refine with
-            return label_map.astype(np.int64), scores
+            report = TableReport(received=len(ids), plane=False, valid_points=int(valid.sum()),
+                                 min_support=self.min_support)
+            return TableResult(label_map=label_map.astype(np.int64), scores=scores, plane=None, report=report)
         h, w = label_map.shape
         lab = None  # L*a*b* colour (OpenCV's 8-bit scale) for the colour evidence of a join
         if bgr is not None and self.min_colour_similarity is not None:
             lab = cv2.cvtColor(np.ascontiguousarray(bgr, dtype=np.uint8), cv2.COLOR_BGR2LAB)
         smallest = min_pixels(self.min_area, h, w)
-        comps = components_3d(xyz, above_table(xyz, plane, min_height=self.min_height),
-                              neighbour_gap=self.neighbour_gap, min_size=smallest)
+        above = above_table(xyz, plane, min_height=self.min_height)
+        comps = components_3d(xyz, above, neighbour_gap=self.neighbour_gap, min_size=smallest)
         support = comps > 0  # components under the minimum area are no support either
-        valid = valid_points(xyz)
         label_map = label_map.astype(np.int64)
 
-        ids = [int(i) for i in np.unique(label_map) if i > 0]
-        kept = []
+        kept, weighed, no_depth, small = [], [], 0, 0  # weighed: the instances not scored out
         for i in ids:
             if self._scored_out(float(scores.get(i, 0.0))):
                 continue
+            weighed.append(i)
             m = label_map == i
             n_valid = int((m & valid).sum())
+            no_depth += n_valid == 0
             if n_valid and (m & support).sum() >= self.min_support * n_valid:
                 kept.append(i)
+            elif n_valid and (m & above).sum() >= self.min_support * n_valid:
+                small += 1  # above the table, but on parts under the minimum area
 
         out = np.zeros((h, w), dtype=np.int64)
         owner = np.where(np.isin(label_map, kept), label_map, 0)
@@ -405,4 +506,19 @@ class TableRefiner:
             extra = ((label_map[box] == source[k]) & (refined[box] == 0) & ~support[box]
                      & _hull_mask(refined[box] == k))
             refined[box][extra] = k
-        return refined, new_scores
+        n_kept = int(lookup[kept].astype(bool).sum()) if kept else 0
+        untaken = sum(1 for i in kept if not taken[i])
+        dropped = len(weighed) - len(kept) + untaken
+        standing = None
+        if drops_most(len(weighed), dropped):  # why: does the plane explain the model's objects?
+            standing = objects_standing(plane, xyz, np.where(np.isin(label_map, weighed), label_map, 0),
+                                        min_height=self.min_height, min_support=self.min_support,
+                                        rest_height=self.rest_height)
+        n_split = sum(1 for _, _, src in added if src is not None)
+        report = TableReport(received=len(ids), plane=True, valid_points=int(valid.sum()),
+                             scored_out=len(ids) - len(weighed), no_depth=no_depth, too_small=small,
+                             min_pixels=smallest, unsupported=len(weighed) - len(kept) - no_depth - small,
+                             untaken=untaken,
+                             merged=len(kept) - untaken - n_kept, kept=n_kept, split_off=n_split,
+                             added=len(added) - n_split, standing=standing, min_support=self.min_support)
+        return TableResult(label_map=refined, scores=new_scores, plane=plane, report=report)

@@ -12,6 +12,8 @@ from msm_plugin.registry import META_ARCH_REGISTRY
 from msm_plugin.structures import check_inputs, model_input
 from msm_plugin.utils.arrays import as_numpy
 
+from .notes import dropped_ids_note
+
 __all__ = ["TestTimeWrapper", "trained_model"]
 
 _INNER = "model."
@@ -56,7 +58,11 @@ class TestTimeWrapper(nn.Module):
     frame's TablePlane (fitted once, None without one or without a table refiner), and
     ``"stage_label_maps"``: {stage: (H, W) int64 NumPy label map} of each stage that ran, in
     order: "model" (the refiners' input), "edges", "table" (when a plane was found),
-    "final_edges". The evaluator scores ``refined_label_map`` as "uois+".
+    "final_edges", and ``"notes"``: a list of ``{"stage", "reason", "message"}`` dicts of
+    strings (msm_plugin.modeling.test_time.notes; the model's own first, e.g. a ZoomInRefiner's),
+    one per stage that found no table plane or dropped more than half of the objects it
+    received, so that no stage drops everything without saying so. The evaluator scores
+    ``refined_label_map`` as "uois+".
 
     The wrapper has no tensors of its own and its state dict is the model's (same names), so a
     checkpoint of the model loads into it and vice versa. In training mode it is the model
@@ -139,16 +145,20 @@ class TestTimeWrapper(nn.Module):
         bgr = None  # the full-resolution colour the refiners read (edges; the table refiner's joins), made once
         if self.edge_refiner is not None or self.final_edge_refiner is not None or self.table_refiner is not None:
             bgr = np.clip(_hwc(x["image"]), 0, 255).astype(np.uint8)
+        notes = list(out.get("notes") or [])  # the model's own (a ZoomInRefiner's), then each stage's
         if self.edge_refiner is not None:
-            refined = stages["edges"] = self.edge_refiner(refined, bgr, xyz)
+            refined = stages["edges"] = self._edges(self.edge_refiner, "edges", refined, bgr, xyz, notes)
         plane = None
         if self.table_refiner is not None:
-            plane = self.table_refiner.fit_plane(xyz, objects=refined)
+            table = self.table_refiner.refine(refined, xyz, scores, bgr=bgr)
+            notes += table.report.notes()
+            plane = table.plane
             if plane is not None:
-                refined, scores = self.table_refiner(refined, xyz, scores, plane=plane, bgr=bgr)
+                refined, scores = table.label_map, table.scores
                 stages["table"] = refined
         if self.final_edge_refiner is not None:
-            refined = stages["final_edges"] = self.final_edge_refiner(refined, bgr, xyz)
+            refined = stages["final_edges"] = self._edges(self.final_edge_refiner, "final_edges", refined, bgr, xyz,
+                                                          notes)
         refined = torch.from_numpy(refined).to(label.device)
         ids = torch.arange(1, int(refined.max()) + 1 if refined.numel() else 1, device=refined.device)
         result = dict(out)
@@ -159,7 +169,18 @@ class TestTimeWrapper(nn.Module):
         }
         result["table_plane"] = plane
         result["stage_label_maps"] = stages
+        result["notes"] = notes
         return result
+
+    @staticmethod
+    def _edges(refiner, stage: str, label: np.ndarray, bgr: np.ndarray, xyz, notes: List[Dict[str, str]]
+               ) -> np.ndarray:
+        """``refiner``'s (an EdgeRefiner's) label map of ``label``; a note in ``notes`` when it
+        voted most of the objects away."""
+        out = refiner(label, bgr, xyz)
+        notes += dropped_ids_note(stage, len(np.unique(label[label > 0])), len(np.unique(out[out > 0])),
+                                  f"the edge refiner ({stage})")
+        return out
 
 
 

@@ -1,6 +1,6 @@
 """ZoomInRefiner: a first-stage segmenter, then a second-stage segmenter on a zoomed crop of
 each first-stage object (the "+ zoom-in" rows of the published tables)."""
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 import torch
 from torch import Tensor, nn
@@ -15,6 +15,8 @@ from msm_plugin.structures import (
     resize_nearest,
 )
 from msm_plugin.structures.crops import crop_rgbd, pad_boxes, tight_boxes
+
+from ..test_time.notes import drops_most, make_note
 
 from .paste import filter_crop_labels, filter_crop_labels_with_free, paste_crop_labels, paste_order, paste_unrefined
 
@@ -48,8 +50,11 @@ class ZoomInRefiner(nn.Module):
     bowl beside a teal one, under one first-stage mask that covers a third of it).
 
     Each output dict is the first stage's, unchanged, plus ``"refined_label_map"`` (H, W)
-    int64 and ``"refined_instances"`` ``{"masks": (N, H, W) bool, "scores": (N,) float}``
-    (scores are 1.0: the label map carries no per-object score).
+    int64, ``"refined_instances"`` ``{"masks": (N, H, W) bool, "scores": (N,) float}``
+    (scores are 1.0: the label map carries no per-object score) and ``"notes"``: the first
+    stage's (if any), then a "zoom_in" note (msm_plugin.modeling.test_time.notes) when the
+    refined map holds under half of the first stage's objects (dropped by the depth filter,
+    or their crops kept no instance and their masks were not given back).
 
     Inference only: train the two stages separately.
 
@@ -113,9 +118,10 @@ class ZoomInRefiner(nn.Module):
             crop_labels = self._run_second_stage(crops)
             results = []
             for output, crop, labels in zip(outputs, crops, crop_labels):
-                refined = self._paste(crop, labels)
+                refined, found = self._paste(crop, labels)
                 result = dict(output)
                 result["refined_label_map"] = refined
+                result["notes"] = list(output.get("notes") or []) + self._notes(crop, found)
                 masks = label_map_to_masks(refined)
                 result["refined_instances"] = {
                     "masks": masks,
@@ -136,6 +142,7 @@ class ZoomInRefiner(nn.Module):
         out_size = tuple(label_map.shape[-2:])
         if out_size != (height, width):
             label_map = resize_nearest(label_map, height=height, width=width)
+        received = int(torch.unique(label_map[label_map > 0]).numel())  # the first stage's objects
         if xyz is not None and self.depth_filter_threshold is not None:
             label_map = filter_labels_by_depth(label_map, xyz, self.depth_filter_threshold)
         label_map = renumber_labels(label_map)
@@ -152,6 +159,7 @@ class ZoomInRefiner(nn.Module):
             "label_map": label_map,
             "image_size": (height, width),
             "out_size": out_size,
+            "received": received,
         }
 
     def _run_second_stage(self, crops: List[Dict[str, Any]]) -> List[Tensor]:
@@ -181,7 +189,24 @@ class ZoomInRefiner(nn.Module):
             start += n
         return per_image
 
-    def _paste(self, crop: Dict[str, Any], crop_labels: Tensor) -> Tensor:
+    def _notes(self, crop: Dict[str, Any], found: int) -> List[Dict[str, str]]:
+        """[a "dropped_most_objects" note] when the zoom-in kept under half of the first
+        stage's objects (the depth filter's and the empty crops' together), else []."""
+        received, cropped = crop["received"], crop["masks"].shape[0]
+        if not drops_most(received, received - found):
+            return []
+        causes = []
+        if received > cropped:  # only with a depth filter
+            causes.append(f"{received - cropped} with valid depth on under {self.depth_filter_threshold:.0%} of "
+                          "their pixels")
+        if cropped > found:
+            causes.append(f"{cropped - found} whose crops kept no instance")
+        return [make_note("zoom_in", "dropped_most_objects", f"the zoom-in dropped {received - found} of the first "
+                          f"stage's {received} objects ({', '.join(causes)})")]
+
+    def _paste(self, crop: Dict[str, Any], crop_labels: Tensor) -> Tuple[Tensor, int]:
+        """The refined label map of one image, and how many of its crops' objects it holds (a
+        kept crop instance, or the object's own first-stage mask given back)."""
         height, width = crop["image_size"]
         kept = filter_crop_labels(crop_labels, crop["masks"], threshold=self.overlap_threshold)
         pasted = kept
@@ -191,10 +216,15 @@ class ZoomInRefiner(nn.Module):
             pasted = torch.where(kept > 0, kept, extra)
         order = paste_order(pasted, crop["boxes"], crop["xyz"])
         refined = paste_crop_labels(pasted, crop["boxes"], order, height=height, width=width)
+        found = (pasted > 0).flatten(1).any(dim=1)  # (N,) crops that kept an instance
         if self.keep_unrefined:
+            claimed = refined > 0
             refined = paste_unrefined(refined, crop["label_map"], kept, threshold=self.overlap_threshold)
+            back = torch.unique(crop["label_map"][(refined > 0) & ~claimed])  # objects given their own mask back
+            back = back[back > 0] - 1
+            found[back] = True
         if crop["out_size"] != (height, width):
             refined = renumber_labels(
                 resize_nearest(refined, height=crop["out_size"][0], width=crop["out_size"][1])
             )
-        return refined
+        return refined, int(found.sum())

@@ -202,3 +202,38 @@ def test_filter_crop_labels_with_free_keeps_instances_on_the_mask_or_uncovered_p
     assert torch.unique(filter_crop_labels_with_free(labels, mask, free, min_inside=0.4)).tolist() == [0, 1]
     with pytest.raises(ValueError, match="crop_free"):
         filter_crop_labels_with_free(labels, mask, free[:, :2])
+
+
+class _EmptyStage(GreyLevelStage):
+    """Second stage that finds nothing in any crop."""
+
+    def forward(self, batched_inputs):
+        outs = super().forward(batched_inputs)
+        for out in outs:
+            out["label_map"] = torch.zeros_like(out["label_map"])
+        return outs
+
+
+def test_a_zoom_in_that_drops_most_first_stage_objects_says_so():
+    from msm_plugin.inference import Predictor
+
+    sample = scene()
+    sample["xyz"][2, 22:31, 8:17] = 0.0  # object 3 has no depth: the depth filter drops it
+    # the first stage reads the objects off the painted image (as the Predictor below gives no "label")
+    published = ZoomInRefiner(first_stage=GreyLevelStage(), second_stage=_EmptyStage(), crop_size=13).eval()
+    (out,) = published([sample])
+    assert not out["refined_label_map"].any()
+    (note,) = out["notes"]
+    assert note == {"stage": "zoom_in", "reason": "dropped_most_objects",
+                    "message": "the zoom-in dropped 3 of the first stage's 3 objects (1 with valid depth on under 50% "
+                               "of their pixels, 2 whose crops kept no instance)"}
+    # the note reaches the Prediction, with or without the test-time stages after it
+    frame = (sample["image"].permute(1, 2, 0).numpy().copy(), sample["xyz"].permute(1, 2, 0).numpy().copy())
+    assert Predictor.from_model(published).predict(*frame).notes == [note]
+    # given their own masks back (keep_unrefined), objects 1 and 2 stay: 1 of 3 dropped, no note
+    keeping = ZoomInRefiner(first_stage=GreyLevelStage(), second_stage=_EmptyStage(), crop_size=13,
+                            keep_unrefined=True).eval()
+    (out,) = keeping([sample])
+    assert torch.unique(out["refined_label_map"]).tolist() == [0, 1, 2] and out["notes"] == []
+    (out,) = ZoomInRefiner(first_stage=GroundTruthStage(), second_stage=GreyLevelStage(), crop_size=13).eval()([scene()])
+    assert out["notes"] == []
