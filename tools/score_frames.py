@@ -42,7 +42,7 @@ import numpy as np
 from msm_plugin.baselines import PlaneComponents
 from msm_plugin.data import read_camera_json
 from msm_plugin.data.datasets.tabletop import load_tabletop
-from msm_plugin.data.frame import Frame, find_frames, load_frame
+from msm_plugin.data.frame import Frame, find_frames, label_path, load_frame
 from msm_plugin.data.io import read_label
 from msm_plugin.evaluation import METRIC_KEYS, summarise_uois, uois_metrics
 from msm_plugin.geometry import filter_label_map_off_table
@@ -84,18 +84,6 @@ def read_camera(path: str) -> dict:
     checked as msm-segment checks it (msm_plugin.data.read_camera_json)."""
     camera = read_camera_json(path)
     return {k: camera[k] for k in ("fx", "fy", "cx", "cy")}
-
-
-def label_path(job: dict) -> str:
-    """Where a frame's label lies: STEM-label.png beside STEM-color.png (or the .pcd), or
-    label/NAME.png beside rgb/NAME.png."""
-    if "pcd" in job and not job.get("color"):
-        return os.path.splitext(job["pcd"])[0] + "-label.png"
-    color = job["color"]
-    if color.endswith("-color.png"):
-        return color[: -len("-color.png")] + "-label.png"
-    folder, name = os.path.split(color)
-    return os.path.join(os.path.dirname(folder), "label", os.path.splitext(name)[0] + ".png")
 
 
 # ------------------------------------------------------------------ drawing

@@ -17,7 +17,7 @@ from .io import DataFileError, depth_to_metres, read_depth_image, read_image_bgr
 from .pcd import read_pcd_xyz
 
 __all__ = ["COLOR_EXTS", "DEPTH_EXTS", "Frame", "MIN_CLOUD_SIDE", "MIN_VALID_DEPTH_FRACTION", "find_frames",
-           "frame_name", "load_frame", "n_pixels", "read_rgbd_frame", "valid_depth_fraction"]
+           "frame_name", "label_path", "load_frame", "n_pixels", "read_rgbd_frame", "valid_depth_fraction"]
 
 # An organised cloud is an image: both sides at least this many points (WIDTH 1 x HEIGHT N
 # is a list of points written as a column)
@@ -164,6 +164,19 @@ def _listing(folder: str, sub: str = "") -> List[str]:
 def _names(paths: Sequence[str], root: str, limit: int = 10) -> str:
     names = [os.path.relpath(p, root) for p in paths]
     return ", ".join(names[:limit]) + (f" and {len(names) - limit} more" if len(names) > limit else "")
+
+
+def label_path(job: dict) -> str:
+    """Where a frame of :func:`find_frames` keeps its hand-made label (tools/score_frames.py
+    reads it; msm-segment never writes over it): STEM-label.png beside STEM-color.png (or
+    beside the .pcd), else label/NAME.png beside rgb/NAME.png."""
+    if job.get("pcd") and not job.get("color"):
+        return os.path.splitext(job["pcd"])[0] + "-label.png"
+    color = job["color"]
+    if color.endswith("-color.png"):
+        return color[: -len("-color.png")] + "-label.png"
+    folder, name = os.path.split(color)
+    return os.path.join(os.path.dirname(folder), "label", os.path.splitext(name)[0] + ".png")
 
 
 def find_frames(input_dir: str) -> List[dict]:

@@ -219,14 +219,17 @@ def test_msm_segment_refuses_to_write_over_an_input_file(tmp_path):
 
 def test_the_ground_truth_msm_segment_spares_is_the_one_score_frames_reads(tmp_path):
     from helpers.shared_data import load_file_module
-    from msm_plugin.cli.segment import check_outputs_spare_inputs, ground_truth_label_path
+    from msm_plugin.cli.segment import check_outputs_spare_inputs
+    from msm_plugin.data.frame import label_path
 
     sf = load_file_module(Path(__file__).resolve().parents[2] / "tools" / "score_frames.py", "score_frames_tool")
-    jobs = [{"color": "f/000001-color.png", "depth": "f/000001-depth.png"},
-            {"color": "f/rgb/a.png", "depth": "f/depth/a.png"}, {"pcd": "f/c.pcd"},
-            {"pcd": "f/c.pcd", "color": "f/c-color.png"}]
-    for job in jobs:
-        assert ground_truth_label_path(job) == sf.label_path(job)
+    assert sf.label_path is label_path  # one rule: score_frames reads where msm-segment spares
+    jobs = {("f/000001-color.png", "f/000001-depth.png", None): "f/000001-label.png",
+            ("f/rgb/a.png", "f/depth/a.png", None): "f/label/a.png", (None, None, "f/c.pcd"): "f/c-label.png",
+            ("f/c-color.png", None, "f/c.pcd"): "f/c-label.png"}
+    for (color, depth, pcd), expected in jobs.items():
+        job = {k: v for k, v in (("color", color), ("depth", depth), ("pcd", pcd)) if v}
+        assert label_path(job) == expected
     # rgb/ + depth/ with label/: the outputs in the input folder are NAME-label.png, apart from label/NAME.png
     sub = tmp_path / "sub"
     for folder in ("rgb", "depth", "label"):
