@@ -6,9 +6,11 @@ started by torchrun (reads RANK / WORLD_SIZE / LOCAL_RANK / MASTER_ADDR from the
 """
 import logging
 import os
+import math
 import re
 import socket
 from datetime import timedelta
+from urllib.parse import urlparse
 from typing import Any, Callable, Optional, Sequence
 
 import torch
@@ -18,11 +20,14 @@ import torch.multiprocessing as mp
 from ..utils import comm
 from ..utils.errors import UserInputError
 
-__all__ = ["launch", "find_free_port", "started_by_torchrun"]
+__all__ = ["launch", "find_free_port", "started_by_torchrun", "DEFAULT_RENDEZVOUS_TIMEOUT"]
 
 logger = logging.getLogger(__name__)
 
 DEFAULT_TIMEOUT = timedelta(minutes=30)
+# How long the workers wait for each other at --dist-url before giving up (torch's own
+# default is the 30-minute collective timeout, so a wrong address used to hang that long).
+DEFAULT_RENDEZVOUS_TIMEOUT = timedelta(seconds=60)
 
 
 def find_free_port() -> int:
@@ -52,6 +57,7 @@ def launch(
     dist_url: Optional[str] = None,
     args: Sequence[Any] = (),
     timeout: timedelta = DEFAULT_TIMEOUT,
+    rendezvous_timeout: timedelta = DEFAULT_RENDEZVOUS_TIMEOUT,
 ) -> None:
     """Run ``main_func(*args)`` in every worker.
 
@@ -65,6 +71,9 @@ def launch(
             port (single machine only).
         args: arguments of ``main_func``.
         timeout: timeout of collective operations.
+        rendezvous_timeout: how long the workers wait for each other at ``dist_url`` (an
+            address that cannot be reached, a machine that was never started) before each
+            stops with a one-line error (``train_net.py --dist-timeout``).
     """
     if started_by_torchrun():
         world_size = int(os.environ["WORLD_SIZE"])
@@ -82,10 +91,11 @@ def launch(
         raise UserInputError(
             f"launch: --num-gpus ({num_gpus_per_machine}) and --num-machines ({num_machines}) must be >= 1"
         )
-    if dist_url not in (None, "auto") and not re.match(r"^[a-z]+://", str(dist_url)):
-        raise UserInputError(
-            f"launch: --dist-url {dist_url!r} is not a URL: give tcp://host:port (or file:///path, env://), or auto"
-        )
+    if dist_url not in (None, "auto"):
+        _check_dist_url(str(dist_url))
+    seconds = rendezvous_timeout.total_seconds() if isinstance(rendezvous_timeout, timedelta) else float("nan")
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise UserInputError(f"launch: --dist-timeout {rendezvous_timeout} must be a positive number of seconds")
     if not 0 <= machine_rank < num_machines:
         raise UserInputError(f"launch: --machine-rank {machine_rank} is not in [0, {num_machines})")
     world_size = num_machines * num_gpus_per_machine
@@ -103,10 +113,52 @@ def launch(
     mp.start_processes(
         _distributed_worker,
         nprocs=num_gpus_per_machine,
-        args=(main_func, world_size, num_gpus_per_machine, machine_rank, dist_url, tuple(args), timeout),
+        args=(main_func, world_size, num_gpus_per_machine, machine_rank, dist_url, tuple(args), timeout,
+              rendezvous_timeout),
         daemon=False,
         start_method="spawn",
     )
+
+
+def _check_dist_url(dist_url: str) -> None:
+    """Refuse a --dist-url that cannot work: not a URL, or a tcp:// one without a usable port
+    (port 0 would make the first worker listen on a random port the others never learn)."""
+    if not re.match(r"^[a-z]+://", dist_url):
+        raise UserInputError(
+            f"launch: --dist-url {dist_url!r} is not a URL: give tcp://host:port (or file:///path, env://), or auto"
+        )
+    url = urlparse(dist_url)
+    if url.scheme != "tcp":
+        return
+    try:
+        port = url.port
+    except ValueError:
+        port = -1
+    if not url.hostname or port is None or not 1 <= port <= 65535:
+        what = "has no host" if not url.hostname else "has no port" if port is None else (
+            "has port 0, which the other workers cannot find" if port == 0 else "has no valid port")
+        raise UserInputError(
+            f"launch: --dist-url {dist_url!r} {what}: give tcp://host:port with a free port in 1-65535 "
+            "(every machine the same), or --dist-url auto on one machine"
+        )
+
+
+def _first_line(e: BaseException) -> str:
+    lines = str(e).strip().splitlines()
+    return lines[0].rstrip(".") if lines else type(e).__name__
+
+
+def _rendezvous(dist_url: str, rank: int, world_size: int, timeout: timedelta):
+    """The store all workers meet at, within ``timeout``; raises UserInputError otherwise."""
+    try:
+        store, _, _ = next(dist.rendezvous(dist_url, rank, world_size, timeout=timeout))
+    except Exception as e:  # DistStoreError (timed out), RuntimeError (bad address), ValueError
+        raise UserInputError(
+            f"launch: the {world_size} workers did not meet at --dist-url {dist_url} within "
+            f"{timeout.total_seconds():g} s (--dist-timeout): {_first_line(e)}; check the address and port (this "
+            "machine's or one every machine reaches) and that every machine of the job was started"
+        ) from None
+    return store
 
 
 def _distributed_worker(
@@ -118,6 +170,7 @@ def _distributed_worker(
     dist_url: str,
     args: Sequence[Any],
     timeout: timedelta,
+    rendezvous_timeout: timedelta = DEFAULT_RENDEZVOUS_TIMEOUT,
 ) -> None:
     global_rank = machine_rank * num_gpus_per_machine + local_rank
     if torch.cuda.is_available():
@@ -125,14 +178,18 @@ def _distributed_worker(
     elif "OMP_NUM_THREADS" not in os.environ:
         # CPU workers share the cores instead of each starting one thread per core
         torch.set_num_threads(max(1, (os.cpu_count() or 1) // num_gpus_per_machine))
+    # the rendezvous (and the backend's connection of the workers) waits rendezvous_timeout;
+    # the collectives of training wait `timeout`
+    store = _rendezvous(dist_url, global_rank, world_size, rendezvous_timeout)
     try:
-        dist.init_process_group(
-            backend=_backend(), init_method=dist_url, world_size=world_size, rank=global_rank, timeout=timeout
-        )
+        dist.init_process_group(backend=_backend(), store=store, world_size=world_size, rank=global_rank,
+                                timeout=timeout)
     except Exception as e:
         raise UserInputError(
-            f"launch: process group initialisation failed at --dist-url {dist_url} ({e}); check the address"
-        ) from e
+            f"launch: process group initialisation failed at --dist-url {dist_url} ({_first_line(e)}); check the "
+            "address"
+        ) from None
+    store.set_timeout(timeout)
     comm.set_local_rank(local_rank)
     comm.synchronize()
     try:

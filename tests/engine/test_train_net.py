@@ -119,3 +119,56 @@ def test_bf16_training_says_which_precision_ran_and_why(tmp_path):
                          capture_output=True, text=True, env=cli_env(), timeout=120, cwd=tmp_path)
     assert bad.returncode != 0 and "train.amp='half': expected one of fp32, bf16, fp16, auto" in bad.stderr
     assert "Traceback" not in bad.stderr
+
+
+def test_launch_and_data_mistakes_end_in_one_line_before_any_iteration(tmp_path):
+    """--dist-url with port 0 (the first worker would listen on a port the others never
+    learn: a 30-minute hang) or without a port, a bad --dist-timeout, and a dataset without
+    samples each stop with one line; the empty dataset before any iteration."""
+    from helpers.cli_batch import one_line, run_batch
+
+    empty_root = tmp_path / "datasets"
+    (empty_root / "tabletop" / "training_set").mkdir(parents=True)
+    model_cfg = ROOT / "configs" / "tabletop" / "msmformer_rgbd.py"
+    two, out = [TRAIN_NET, "--config-file", TINY, "--num-gpus", "2"], f"train.output_dir={tmp_path / 'ddp'}"
+    cases = {  # KEY=VALUE overrides come last: every word after the first is an override
+        "port0": [*two, "--dist-url", "tcp://127.0.0.1:0", out],
+        "no_port": [*two, "--dist-url", "tcp://127.0.0.1", out],
+        "timeout0": [*two, "--dist-timeout", "0", out],
+        "empty": [TRAIN_NET, "--config-file", model_cfg, f"train.output_dir={tmp_path / 'empty'}", "train.device=cpu"],
+        "no_dicts": [TRAIN_NET, "--config-file", model_cfg, f"train.output_dir={tmp_path / 'none'}",
+                     "train.device=cpu", "dataloader.train.dataset=[]"],
+    }
+    found = dict(zip(cases, run_batch([{"argv": argv, "env": {"MSM_DATASETS": str(empty_root)}}
+                                       for argv in cases.values()], tmp_path)))
+    assert re.search(r"--dist-url 'tcp://127\.0\.0\.1:0' has port 0.*free port in 1-65535.*--dist-url auto",
+                     one_line(found["port0"], "train_net.py"))
+    assert re.search(r"--dist-url 'tcp://127\.0\.0\.1' has no port", one_line(found["no_port"], "train_net.py"))
+    assert re.search(r"--dist-timeout: '0' must be a positive number of seconds",
+                     one_line(found["timeout0"], "train_net.py"))
+    line = one_line(found["empty"], "train_net.py")
+    assert re.search(r"dataset 'tabletop_train' has no samples in '.*datasets/tabletop'.*\$MSM_DATASETS", line), line
+    assert re.search(r"dataset is an empty list of dicts", one_line(found["no_dicts"], "train_net.py"))
+    for name in ("empty", "none"):
+        assert not (tmp_path / name / "metrics.json").exists() and not list((tmp_path / name).glob("model_*.pth"))
+
+
+def test_an_unreachable_dist_url_times_out_in_seconds(tmp_path):
+    """Two workers at an address no machine answers (192.0.2.1, TEST-NET-1) give up after
+    --dist-timeout with one line, instead of torch's 30-minute store timeout."""
+    import time
+
+    from msm_plugin.engine.launch import find_free_port
+
+    url = f"tcp://192.0.2.1:{find_free_port()}"
+    cmd = [sys.executable, str(TRAIN_NET), "--config-file", str(TINY), "--num-gpus", "2", "--dist-url", url,
+           "--dist-timeout", "1", f"train.output_dir={tmp_path / 'out'}"]
+    t0 = time.monotonic()
+    run = subprocess.run(cmd, capture_output=True, text=True, env=cli_env(), timeout=240, cwd=tmp_path)
+    elapsed = time.monotonic() - t0
+    text = run.stdout[-2000:] + run.stderr[-3000:]
+    assert run.returncode == 2 and "Traceback" not in run.stderr, text
+    last = run.stderr.strip().splitlines()[-1]
+    assert re.fullmatch(rf"train_net\.py: error: launch: the 2 workers did not meet at --dist-url {re.escape(url)} "
+                        r"within 1 s \(--dist-timeout\): .*check the address and port.*", last), text
+    assert elapsed < 60, f"{elapsed:.0f} s"  # spawning two workers, then 1 s of waiting
