@@ -15,19 +15,13 @@ import numpy as np
 from tqdm import tqdm
 
 import msm_plugin.scenegen  # noqa: F401  (registers the synthetic set names)
-from msm_plugin.data import DatasetCatalog, MetadataCatalog, RGBDDatasetMapper, register_all_builtin
-from msm_plugin.data.datasets.builtin import datasets_root
+from msm_plugin.data import DatasetCatalog, RGBDDatasetMapper, get_dataset_dicts, register_all_builtin
 from msm_plugin.data.datasets.coco import OUTSIDE_ROOT_ENV
 from msm_plugin.utils.errors import UserFacingError, UserInputError, report_user_errors
 
 
 def check(name: str, limit: int = 0, *, max_instances: int = 255, debug: bool = False) -> int:
-    dicts = DatasetCatalog.get(name)
-    if not dicts:
-        meta = MetadataCatalog.get(name)
-        folder = meta.get("root") or meta.get("json_file") or os.path.join(datasets_root(), meta.get("root_folder", ""))
-        raise UserInputError(f"dataset {name!r} has no samples in {folder!r}: check --root (or $MSM_DATASETS) and the "
-                             "folder layout (datasets/README.md)")
+    dicts = get_dataset_dicts(name)  # none at all: UserInputError naming the folder, as in training
     if limit:
         dicts = dicts[:limit]
     mapper = RGBDDatasetMapper(is_train=False, max_instances=max_instances)

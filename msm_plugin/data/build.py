@@ -9,6 +9,7 @@ an uninterrupted one yields from its i-th batch on, without loading the skipped 
 from __future__ import annotations
 
 import itertools
+import os
 import random
 from typing import Callable, Iterator, List, Optional, Sequence, Union
 
@@ -16,7 +17,8 @@ import numpy as np
 import torch
 import torch.utils.data as tud
 
-from .catalog import DatasetCatalog
+from ..utils.errors import UserInputError
+from .catalog import DatasetCatalog, MetadataCatalog
 from .mapper import RGBDDatasetMapper, accepts_rng
 
 DatasetSpec = Union[str, Sequence[str], Sequence[dict]]
@@ -28,22 +30,43 @@ def _rank_world() -> tuple:
     return 0, 1
 
 
+def _dataset_folder(name: str) -> str:
+    """Where the registered dataset ``name`` is read from, as its metadata says."""
+    from .datasets.builtin import datasets_root  # resolved now: $MSM_DATASETS may change after import
+
+    meta = MetadataCatalog.get(name)
+    folder = meta.get("root") or meta.get("json_file")
+    if not folder and meta.get("root_folder") is not None:
+        folder = os.path.join(datasets_root(), meta.get("root_folder"))
+    return str(folder or "its registered folder")
+
+
 def get_dataset_dicts(dataset: DatasetSpec) -> List[dict]:
-    """A registered name, a list of names (concatenated), or a list of dicts as they are."""
+    """A registered name, a list of names (concatenated), or a list of dicts as they are.
+
+    Raises UserInputError for a dataset without any sample (an empty or misplaced folder),
+    naming the dataset and the folder it was read from."""
+    names: List[str] = []
     if isinstance(dataset, str):
-        dicts = DatasetCatalog.get(dataset)
-        where = dataset
-    else:
+        names = [dataset]
+    elif isinstance(dataset, (list, tuple)) or (hasattr(dataset, "__iter__") and not isinstance(dataset, dict)):
         dataset = list(dataset)
         if dataset and all(isinstance(x, str) for x in dataset):
-            dicts = [d for name in dataset for d in DatasetCatalog.get(name)]
-            where = ", ".join(dataset)
-        elif all(isinstance(x, dict) for x in dataset):
-            dicts, where = dataset, "the given list of dicts"
-        else:
-            raise TypeError("dataset must be a name, a list of names or a list of dicts")
+            names = dataset
+        elif not all(isinstance(x, dict) for x in dataset):
+            raise UserInputError(f"dataset must be a name, a list of names or a list of dicts, got {dataset!r:.80}")
+    else:
+        raise UserInputError(f"dataset must be a name, a list of names or a list of dicts, got {dataset!r:.80}")
+    if not names:
+        if not dataset:
+            raise UserInputError("dataset is an empty list of dicts: give at least one sample")
+        return dataset
+    dicts = [d for name in names for d in DatasetCatalog.get(name)]
     if not dicts:
-        raise ValueError(f"dataset {where} is empty")
+        which = ", ".join(f"{n!r}" for n in names)
+        folders = ", ".join(repr(_dataset_folder(n)) for n in names)
+        raise UserInputError(f"dataset {which} has no samples in {folders}: check the datasets root ($MSM_DATASETS; "
+                             "check_dataset.py --root) and the folder layout (datasets/README.md)")
     return dicts
 
 
