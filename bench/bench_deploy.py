@@ -95,9 +95,9 @@ def export_child(spec: dict) -> dict:
     torch.set_num_threads(spec["threads"])
     t0 = time.perf_counter()
     if spec["model"] == "shipped":
-        from msm_plugin.model_zoo import DEFAULT_CONFIG, DEFAULT_WEIGHTS
+        from msm_plugin.model_zoo import DEFAULT_CONFIG
 
-        first_stage, test_time = load_first_stage(DEFAULT_CONFIG, DEFAULT_WEIGHTS)
+        first_stage, test_time = load_first_stage(DEFAULT_CONFIG)  # the pipeline's first stage, its own weights
     else:
         from msm_plugin.config import LazyConfig
 

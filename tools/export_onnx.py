@@ -1,24 +1,28 @@
 #!/usr/bin/env python
-"""Export MSMFormer's network (backbone, pixel decoder, transformer decoder) to ONNX.
+"""Export a model's networks (backbone, pixel decoder, transformer decoder) to ONNX.
 
-    python tools/export_onnx.py --output model.onnx                 # the shipped model, 240 x 320
-    python tools/export_onnx.py --zoom-in --output zoom.onnx        # its zoom-in network, 96 x 96
+    python tools/export_onnx.py --output model.onnx                 # the shipped pipeline, 240 x 320
     python tools/export_onnx.py --output model.onnx --dynamic       # any height and width
     python tools/export_onnx.py --config-file configs/tabletop/msmformer_rgbd.py \\
         --weights rgbd.pth --output rgbd.onnx --height 480 --width 640
 
-The graph's inputs are "image" (B, 3, H, W) normalised and "xyz" (B, 3, H, W) metres (RGB-D
-models), zero-padded to the model's size divisibility; its outputs are "pred_logits" and
-"pred_masks". The preprocessing and the instance post-processing stay in Python:
-msm_plugin.export.OnnxRuntimeModel runs the file as a model (``msm-segment --backend
-onnxruntime --onnx model.onnx``, with ``--zoom-in-onnx zoom.onnx`` for the zoom-in that the
-torch backend runs by default). The size defaults to the config's input size; --dynamic
-frees it (checked by onnxruntime at a second size; a model whose graph keeps the traced size
-is refused). Needs the ``onnx`` extra (pip install -e ".[onnx]").
+A config whose model has a zoom-in (the shipped pipeline: a ZoomInRefiner of two networks)
+exports both: the first stage to --output (model.onnx) and the zoom-in network beside it
+(model.zoom_in.onnx, at its crop size); the first stage's metadata names that file and the
+zoom-in's paste rule, so ``msm-segment --backend onnxruntime --onnx model.onnx`` runs the
+whole pipeline (keep the two files together). The graphs' inputs are "image" (B, 3, H, W)
+normalised and "xyz" (B, 3, H, W) metres (RGB-D models), zero-padded to the model's size
+divisibility; their outputs are "pred_logits" and "pred_masks". The preprocessing, the
+instance post-processing and the test-time stages stay in Python (msm_plugin.export).
+--height/--width: the size the frames are resized to (the metadata's input size) and the
+graph is traced at (default: the config's input size); --dynamic frees the graphs' height
+and width (checked by onnxruntime at a second size; a model whose graph keeps the traced
+size is refused). Needs the ``onnx`` extra (pip install -e ".[onnx]").
 """
 import argparse
+import os
 import sys
-from typing import Optional, Sequence
+from typing import List, Optional, Sequence, Tuple
 
 from msm_plugin.utils.errors import UserInputError, report_user_errors
 
@@ -26,11 +30,11 @@ from msm_plugin.utils.errors import UserInputError, report_user_errors
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config-file", help="model config (.py or .yaml); default: the shipped model for real frames")
-    p.add_argument("--weights", help="checkpoint (.pth); required with --config-file")
-    p.add_argument("--zoom-in", action="store_true",
-                   help="export the shipped zoom-in network instead of the shipped model (no --config-file)")
-    p.add_argument("--output", required=True, help="the .onnx file to write")
+    p.add_argument("--config-file", help="model config (.py or .yaml); default: the shipped pipeline for real frames")
+    p.add_argument("--weights", help="checkpoint (.pth) of the whole model; default: the weights the config's "
+                                     "networks name (the shipped pipeline's)")
+    p.add_argument("--output", required=True, help="the .onnx file to write (the first stage); a zoom-in network "
+                                                   "goes beside it as NAME.zoom_in.onnx")
     p.add_argument("--height", type=int, help="input height (default: the config's input size)")
     p.add_argument("--width", type=int, help="input width (default: the config's input size)")
     p.add_argument("--dynamic", action="store_true", help="free input height and width")
@@ -40,33 +44,29 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def run(args: argparse.Namespace) -> dict:
-    from msm_plugin.export import ONNX_OPSET, export_onnx, load_first_stage
-    from msm_plugin.model_zoo import DEFAULT_CONFIG, DEFAULT_WEIGHTS, DEFAULT_ZOOM_IN_CONFIG, DEFAULT_ZOOM_IN_WEIGHTS
+def run(args: argparse.Namespace) -> List[Tuple[str, dict]]:
+    from msm_plugin.export import ONNX_OPSET, check_export_size, check_opset, export_model_files
+    from msm_plugin.model_zoo import DEFAULT_CONFIG
 
-    if args.zoom_in and (args.config_file is not None or args.weights is not None):
-        raise UserInputError("--zoom-in exports the shipped zoom-in network: drop --config-file and --weights "
-                             "(a zoom-in network of your own is exported like any model, with them)")
-    if args.config_file is None:
-        if args.weights is not None:
-            raise UserInputError("--weights needs its --config-file")
-        config, weights = (DEFAULT_ZOOM_IN_CONFIG, DEFAULT_ZOOM_IN_WEIGHTS) if args.zoom_in else (DEFAULT_CONFIG,
-                                                                                                  DEFAULT_WEIGHTS)
-    elif args.weights is None:
-        raise UserInputError("--config-file needs --weights")
-    else:
-        config, weights = args.config_file, args.weights
+    # the numbers first, before anything is loaded
     if (args.height is None) != (args.width is None):
         raise UserInputError("give both --height and --width, or neither")
-    first_stage, test_time = load_first_stage(config, weights, overrides=args.opts)
-    size = (args.height, args.width) if args.height is not None else test_time["input_size"]
-    if size is None:
-        raise UserInputError(f"{config} names no input size: give --height and --width")
-    meta = export_onnx(first_stage, args.output, height=size[0], width=size[1], dynamic=args.dynamic,
-                       test_time=test_time, opset=args.opset or ONNX_OPSET)
-    shape = "dynamic height and width" if meta["fixed_size"] is None else "x".join(map(str, meta["fixed_size"]))
-    print(f"Wrote {args.output}: {meta['input_format']} model, inputs {', '.join(meta['input_names'])} ({shape})")
-    return meta
+    if args.height is not None:
+        check_export_size(args.height, args.width, "--height/--width")
+    opset = check_opset(ONNX_OPSET if args.opset is None else args.opset, "--opset")
+    if args.config_file is None and args.weights is not None:
+        raise UserInputError("--weights needs its --config-file")
+    if os.path.isdir(args.output):
+        raise UserInputError(f"--output {args.output!r} is a folder: name the .onnx file to write")
+    config = args.config_file or DEFAULT_CONFIG
+    written = export_model_files(config, args.weights, args.output, height=args.height, width=args.width,
+                                 dynamic=args.dynamic, opset=opset, overrides=args.opts)
+    for path, meta in written:
+        shape = "dynamic height and width" if meta["fixed_size"] is None else "x".join(map(str, meta["fixed_size"]))
+        what = "first stage" if meta["graph"] == "first_stage" else "zoom-in network"
+        zoom = f"; runs the zoom-in graph {meta['zoom_in']['onnx']}" if meta.get("zoom_in") else ""
+        print(f"Wrote {path}: {what}, {meta['input_format']} ({shape}){zoom}")
+    return written
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

@@ -4,7 +4,7 @@
     msm-segment --input-dir data/demo --output out/            # NNNNNN-color/-depth.png, rgb/ + depth/, *.pcd
     msm-segment --pcd cloud.pcd --output out/
     msm-segment ... --config-file cfg.py --weights model_final.pth [--refine --refine-config-file ... --refine-weights ...]
-    msm-segment ... --backend onnxruntime --onnx model.onnx [--zoom-in-onnx zoom.onnx]   # graphs from tools/export_onnx.py
+    msm-segment ... --backend onnxruntime --onnx model.onnx   # tools/export_onnx.py's graphs (model.zoom_in.onnx beside it)
 
 Depth images are uint16 millimetres (PNG) or floating-point metres (float32 TIFF; EXR where
 OpenCV reads it); .pcd points are metres. Without --config-file/--weights the shipped
@@ -277,8 +277,9 @@ def argument_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", default="torch", choices=("torch", "onnxruntime"),
                    help="run the model in torch (default) or an exported graph (--onnx) in onnxruntime (CPU)")
     p.add_argument("--onnx", help="the graph tools/export_onnx.py wrote (with --backend onnxruntime)")
-    p.add_argument("--zoom-in-onnx", help="with --backend onnxruntime: the zoom-in network's graph "
-                                          "(tools/export_onnx.py --zoom-in), run on a crop of each object")
+    p.add_argument("--zoom-in-onnx", help="with --backend onnxruntime: the zoom-in graph the --onnx pipeline runs "
+                                          "on a crop of each object, when not beside it (NAME.zoom_in.onnx, "
+                                          "as tools/export_onnx.py writes it)")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the backbone (first frame compiles; eager where compiling fails)")
     p.add_argument("--precision", choices=PRECISIONS,
@@ -329,13 +330,13 @@ def _jobs(args: argparse.Namespace):
 
 
 def _onnx_predictor(args: argparse.Namespace) -> Predictor:
-    """The exported graph in onnxruntime, with the test-time stages (input size, table
-    refiner) of the config it was exported from, and the zoom-in graph when given."""
+    """The exported pipeline in onnxruntime: the first stage's graph with the test-time stages
+    its metadata records, and the zoom-in graph its metadata names (beside it, or
+    --zoom-in-onnx; refused when missing, unless --no-zoom-in)."""
     if not args.onnx:
         raise UserInputError("--backend onnxruntime needs --onnx (a graph from tools/export_onnx.py)")
     for flag, given in (("--config-file", args.config_file), ("--weights", args.weights), ("--refine", args.refine),
-                        ("--no-zoom-in", args.no_zoom_in), ("--compile", args.compile),
-                        ("--precision", args.precision)):
+                        ("--compile", args.compile), ("--precision", args.precision)):
         if given:
             raise UserInputError(f"{flag} does not apply to --backend onnxruntime (the graph is the model)")
     if args.device != "cpu":
@@ -343,7 +344,8 @@ def _onnx_predictor(args: argparse.Namespace) -> Predictor:
     from msm_plugin.export import build_onnxruntime_predictor
 
     return build_onnxruntime_predictor(args.onnx, score_threshold=args.score_threshold, input_size=args.input_size,
-                                       table_refine=not args.no_table_refine, zoom_in_onnx=args.zoom_in_onnx)
+                                       table_refine=not args.no_table_refine, zoom_in_onnx=args.zoom_in_onnx,
+                                       zoom_in=not args.no_zoom_in)
 
 
 def _predictor(args: argparse.Namespace) -> Predictor:

@@ -6,16 +6,16 @@ part of it: they stay in Python (``msm_plugin.structures.batch_inputs``,
 """
 import copy
 import os
-from typing import Optional, Sequence, Tuple, Union
+from typing import Any, List, Optional, Sequence, Tuple, Union
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig
 from torch import nn
 
 from msm_plugin.modeling.meta_arch import MSMFormer
 from msm_plugin.utils.errors import UserInputError
 
-__all__ = ["EXPORT_ATTENTION_IMPL", "FirstStage", "build_first_stage", "load_first_stage"]
+__all__ = ["EXPORT_ATTENTION_IMPL", "FirstStage", "build_first_stage", "load_export_model", "load_first_stage"]
 
 # The hypersphere attention an exported graph uses: the straightforward dense form (it
 # materialises the (B, heads, Q, K) weights). It traces to plain ONNX ops; the other forms
@@ -114,43 +114,127 @@ def build_first_stage(model_cfg: DictConfig, *, weights: Union[None, str, dict] 
     return FirstStage(model=model.eval())
 
 
-def load_first_stage(config_file: str, weights: str, *, overrides: Sequence[str] = ()) -> Tuple[FirstStage, dict]:
-    """``FirstStage`` of a config file's MSMFormer with its checkpoint, and the config's
-    test-time settings ``{"input_size": [h, w] or None, "table_refiner", "edge_refiner",
-    "final_edge_refiner": config dict or None}``
-    (a TestTimeWrapper's, or an older export's ``demo`` entry's).
+# where configs exported before the TableRefiner moved name it (old ``demo.table_refine`` entries)
+_LEGACY_TARGETS = {"msm_plugin.geometry.table_refine.TableRefiner": "msm_plugin.modeling.test_time.TableRefiner"}
 
-    The config's ``model`` is an MSMFormer, or a TestTimeWrapper around one (the shipped
-    models); the wrapper's test-time stages stay in Python, around the exported network.
-    ``overrides``: config overrides (``KEY=VALUE``) applied first.
+
+def _export_attention(node: Any) -> int:
+    """Set ``attention_impl`` of every transformer decoder under a config node to the export's;
+    returns how many there are."""
+    count = 0
+    if isinstance(node, DictConfig):
+        if "transformer_decoder" in node and isinstance(node.transformer_decoder, DictConfig):
+            node.transformer_decoder.attention_impl = EXPORT_ATTENTION_IMPL  # both decoders take it
+            count += 1
+        children = [v for k, v in node.items_ex(resolve=False) if k != "transformer_decoder"]
+    elif isinstance(node, ListConfig):
+        children = list(node)
+    else:
+        return 0
+    return count + sum(_export_attention(c) for c in children if isinstance(c, (DictConfig, ListConfig)))
+
+
+def _own_weights(node: Any) -> List[str]:
+    """The ``weights`` of every ``with_weights`` call under a plain config node ("" unset)."""
+    found = []
+    if isinstance(node, dict):
+        target = node.get("_target_")
+        if isinstance(target, str) and target.rsplit(".", 1)[-1] == "with_weights":
+            found.append(node.get("weights") or "")
+        nodes = node.values()
+    elif isinstance(node, list):
+        nodes = node
+    else:
+        return found
+    for child in nodes:
+        found += _own_weights(child)
+    return found
+
+
+def load_export_model(config_file: str, weights: Optional[str] = None, *, overrides: Sequence[str] = ()
+                      ) -> Tuple[FirstStage, Optional[FirstStage], dict]:
+    """The networks a config's model runs, for export, and its test-time settings as plain values.
+
+    The config's ``model`` is an MSMFormer, or a TestTimeWrapper around one or around a
+    ZoomInRefiner of two (the shipped pipeline); an older export's ``demo`` entry gives the
+    test-time settings of a bare MSMFormer. Every network is built with the export attention
+    (``EXPORT_ATTENTION_IMPL``).
+
+    Args:
+        config_file: the config (.py or .yaml).
+        weights: a checkpoint of the whole model (a ZoomInRefiner's keys ``first_stage.*`` and
+            ``second_stage.*``), loaded strictly; None: the config's networks load their own
+            (``with_weights`` calls naming a file each).
+        overrides: config overrides (``KEY=VALUE``) applied first.
+
+    Returns:
+        (first stage, zoom-in network or None, settings ``{"input_size": [h, w] or None,
+        "table_refiner", "edge_refiner", "final_edge_refiner", "zoom_in": keyword values or
+        None}``; ``zoom_in`` is the ZoomInRefiner's paste rule, its networks left out).
     """
-    from msm_plugin.config import LazyConfig
+    import msm_plugin.modeling  # noqa: F401 - registers the components a YAML config names
+    from msm_plugin.checkpoint import Checkpointer
+    from msm_plugin.config import LazyConfig, instantiate
+    from msm_plugin.inference import check_finite_weights
+    from msm_plugin.modeling.test_time import TestTimeWrapper
+    from msm_plugin.modeling.zoom_in import ZoomInRefiner
 
-    for path, what in ((config_file, "config file"), (weights, "weights")):
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"{what} not found: {path!r}")
+    from .metadata import STAGES, stage_settings
+
+    if not os.path.isfile(config_file):
+        raise FileNotFoundError(f"config file not found: {config_file!r}")
+    if weights is not None and not os.path.isfile(weights):
+        raise FileNotFoundError(f"weights not found: {weights!r}")
     cfg = LazyConfig.apply_overrides(LazyConfig.load(config_file), list(overrides))
     if "model" not in cfg:
         raise UserInputError(f"{config_file}: no 'model' entry: not a model config")
-    node, test_time = cfg.model, None
-    if "transformer_decoder" not in node and "model" in node:  # a TestTimeWrapper
-        node, test_time = node.model, node
-    elif "demo" in cfg:
-        test_time = cfg.demo
-    if "transformer_decoder" not in node:
+    if _export_attention(cfg.model) == 0:
         raise UserInputError(f"{config_file}: its model has no transformer_decoder; only an MSMFormer exports")
-    size = None if test_time is None else test_time.get("input_size", None)
-
-    def stage(*names):  # the first of ``names`` the test-time settings have, as a plain dict
-        specs = [test_time.get(n, None) for n in names] if test_time is not None else []
-        spec = next((x for x in specs if x is not None), None)
-        return None if spec is None else LazyConfig.to_container(
-            OmegaConf.to_container(spec, resolve=True) if isinstance(spec, DictConfig) else spec)
-
+    if weights is None:
+        own = _own_weights(LazyConfig.to_container(cfg.model))
+        if not own or not all(own):
+            raise UserInputError(f"{config_file}: give its weights (--weights): "
+                                 + ("its networks name none of their own" if not own else
+                                    "one of its networks' with_weights names none"))
+    model = instantiate(cfg.model)
+    wrapper = model if isinstance(model, TestTimeWrapper) else None
+    inner = model.model if wrapper is not None else model
+    if weights is not None:
+        Checkpointer(inner).load(weights)
+    if isinstance(inner, ZoomInRefiner):
+        first, second, rule = inner.first_stage, inner.second_stage, stage_settings(inner, "zoom_in", config_file)
+    else:
+        first, second, rule = inner, None, None
+    for net in (first, second):
+        if net is not None and not isinstance(net, MSMFormer):
+            raise UserInputError(f"{config_file}: its model runs a {type(net).__name__}; only MSMFormer networks "
+                                 "export")
+        if net is not None:
+            check_finite_weights(net, weights or config_file)
+    if wrapper is not None:
+        size, stages = wrapper.input_size, {n: getattr(wrapper, n) for n in STAGES}
+    elif "demo" in cfg:  # an older export: a bare MSMFormer and its test-time settings
+        spec = cfg.demo.get("table_refine", None)
+        if spec is not None and spec.get("_target_", None) in _LEGACY_TARGETS:
+            spec = LazyConfig.to_container(spec)
+            spec["_target_"] = _LEGACY_TARGETS[spec["_target_"]]
+        size = cfg.demo.get("input_size", None)
+        stages = {"table_refiner": None if spec is None else instantiate(spec),
+                  "edge_refiner": None, "final_edge_refiner": None}
+    else:
+        size, stages = None, dict.fromkeys(STAGES)
     settings = {
         "input_size": None if size is None else [int(size[0]), int(size[1])],
-        "table_refiner": stage("table_refiner", "table_refine"),
-        "edge_refiner": stage("edge_refiner"),
-        "final_edge_refiner": stage("final_edge_refiner"),
+        **{n: stage_settings(stage, n, config_file) for n, stage in stages.items()},
+        "zoom_in": rule,
     }
-    return build_first_stage(node, weights=weights), settings
+    return (FirstStage(model=first.eval()), None if second is None else FirstStage(model=second.eval()),
+            settings)
+
+
+def load_first_stage(config_file: str, weights: Optional[str] = None, *, overrides: Sequence[str] = ()
+                     ) -> Tuple[FirstStage, dict]:
+    """The first stage of a config's model and its test-time settings (``load_export_model``
+    without the zoom-in network; the settings keep its paste rule, ``"zoom_in"``)."""
+    first, _, settings = load_export_model(config_file, weights, overrides=overrides)
+    return first, settings

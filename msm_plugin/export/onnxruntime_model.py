@@ -5,7 +5,6 @@ It takes and returns what MSMFormer does at inference (docs/CONTRACTS.md, "Model
 "Model output"), so the inference layer wraps it like any model:
 ``Predictor.from_model(OnnxRuntimeModel(onnx_file="model.onnx"), input_size=(240, 320))``.
 """
-import json
 import os
 from typing import Dict, List, Optional
 
@@ -17,7 +16,8 @@ from msm_plugin.structures import batch_inputs
 from msm_plugin.utils.arrays import as_numpy
 from msm_plugin.utils.errors import UserInputError
 
-from .onnx_export import METADATA_KEY, OUTPUT_NAMES, import_extra
+from .metadata import METADATA_KEY, OUTPUT_NAMES, OnnxMetadata
+from .onnx_export import import_extra
 
 __all__ = ["OnnxRuntimeModel"]
 
@@ -30,10 +30,13 @@ class OnnxRuntimeModel:
     ``batch_instance_inference`` with the model's thresholds: the steps MSMFormer takes
     around its network, in the same code.
 
-    Attributes ``score_threshold``, ``topk`` and ``overlap_threshold`` are read at every
-    call. ``input_size``, ``build_table_refiner()`` and ``build_edge_refiners()`` are the
-    exported config's test-time stages, for the Predictor that wraps the runner (msm-segment
-    does so).
+    The file's metadata is data (``OnnxMetadata``, checked field by field: a bad or older
+    one is a UserInputError naming the file and the field); ``metadata.graph`` says which
+    network it is ("first_stage" or "zoom_in"). Attributes ``score_threshold``, ``topk`` and
+    ``overlap_threshold`` are read at every call. ``input_size``, ``build_table_refiner()``
+    and ``build_edge_refiners()`` are the exported config's test-time stages, for the
+    Predictor that wraps the runner (``build_onnxruntime_predictor``), built from their
+    checked keyword values as msm_plugin's own classes.
 
     Args:
         onnx_file: the exported graph.
@@ -56,39 +59,37 @@ class OnnxRuntimeModel:
         raw = self.session.get_modelmeta().custom_metadata_map.get(METADATA_KEY)
         if raw is None:
             raise UserInputError(f"{onnx_file}: no {METADATA_KEY!r} metadata: not written by tools/export_onnx.py")
-        meta = json.loads(raw)
+        meta = OnnxMetadata.from_json(raw, source=onnx_file)
+        inputs = [i.name for i in self.session.get_inputs()]
+        outputs = [o.name for o in self.session.get_outputs()]
+        if inputs != list(meta.input_names) or not set(OUTPUT_NAMES) <= set(outputs):
+            raise UserInputError(
+                f"{onnx_file}: the graph's inputs {inputs} and outputs {outputs} are not those of its metadata "
+                f"(input_format {meta.input_format!r}: {list(meta.input_names)}; {list(OUTPUT_NAMES)}): re-export it "
+                "with tools/export_onnx.py")
         self.onnx_file = onnx_file
-        self.input_format: str = meta["input_format"]
-        self.input_names: List[str] = list(meta["input_names"])
-        self.pixel_mean = torch.tensor(meta["pixel_mean"], dtype=torch.float32).view(3, 1, 1)
-        self.pixel_std = torch.tensor(meta["pixel_std"], dtype=torch.float32).view(3, 1, 1)
-        self.size_divisibility: int = int(meta["size_divisibility"])
-        self.score_threshold = float(meta["score_threshold"] if score_threshold is None else score_threshold)
-        self.topk: int = int(meta["topk"])
-        self.overlap_threshold = float(meta["overlap_threshold"])
-        self.num_queries: int = int(meta["num_queries"])
-        fixed = meta.get("fixed_size")
-        self.fixed_size = None if fixed is None else (int(fixed[0]), int(fixed[1]))
+        self.metadata = meta
+        self.graph: str = meta.graph
+        self.input_format: str = meta.input_format
+        self.input_names: List[str] = list(meta.input_names)
+        self.pixel_mean = torch.tensor(meta.pixel_mean, dtype=torch.float32).view(3, 1, 1)
+        self.pixel_std = torch.tensor(meta.pixel_std, dtype=torch.float32).view(3, 1, 1)
+        self.size_divisibility: int = meta.size_divisibility
+        self.score_threshold = float(meta.score_threshold if score_threshold is None else score_threshold)
+        self.topk: int = meta.topk
+        self.overlap_threshold: float = meta.overlap_threshold
+        self.num_queries: int = meta.num_queries
+        self.fixed_size = meta.fixed_size
         # the exported config's test-time stages, which run around this model (Predictor)
-        size = meta.get("input_size")
-        self.input_size = None if size is None else (int(size[0]), int(size[1]))
-        self.table_refiner_config: Optional[dict] = meta.get("table_refiner")
-        # absent from files exported before the edge refiners existed: none
-        self.edge_refiner_config: Optional[dict] = meta.get("edge_refiner")
-        self.final_edge_refiner_config: Optional[dict] = meta.get("final_edge_refiner")
+        self.input_size = meta.input_size
 
     def build_table_refiner(self):
         """The exported config's TableRefiner (msm_plugin.modeling.test_time), or None when it had none."""
-        from msm_plugin.config import instantiate
-
-        return None if self.table_refiner_config is None else instantiate(self.table_refiner_config)
+        return self.metadata.build_stage("table_refiner")
 
     def build_edge_refiners(self):
         """(edge_refiner, final_edge_refiner): the exported config's EdgeRefiners, None where it had none."""
-        from msm_plugin.config import instantiate
-
-        return tuple(None if c is None else instantiate(c)
-                     for c in (self.edge_refiner_config, self.final_edge_refiner_config))
+        return self.metadata.build_stage("edge_refiner"), self.metadata.build_stage("final_edge_refiner")
 
     @property
     def device(self) -> torch.device:

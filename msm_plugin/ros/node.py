@@ -75,7 +75,7 @@ PARAMETERS = {
     "precision": "",  # "": the config's (fp32); fp32, bf16 or auto (bf16 where the CPU / GPU has it natively)
     "backend": "torch",  # or "onnxruntime": the graph in ``onnx`` (tools/export_onnx.py), on the CPU
     "onnx": "",
-    "zoom_in_onnx": "",  # with backend onnxruntime: the zoom-in network's graph (tools/export_onnx.py --zoom-in)
+    "zoom_in_onnx": "",  # with backend onnxruntime: the zoom-in graph, when not beside onnx (NAME.zoom_in.onnx)
     "score_threshold": Parameter.Type.DOUBLE,
     "input_size": Parameter.Type.INTEGER_ARRAY,  # [H, W]
     "table_refine": True,  # refine the masks with the table plane where the config says so
@@ -128,7 +128,8 @@ def build_predictor(params: dict):
                                            input_size=tuple(size) if size else None,
                                            table_refine=params["table_refine"],
                                            num_threads=params["num_threads"] or None,
-                                           zoom_in_onnx=params["zoom_in_onnx"] or None)
+                                           zoom_in_onnx=params["zoom_in_onnx"] or None,
+                                           zoom_in=params["zoom_in"])
     return Predictor(params["config_file"] or None, params["weights"] or None, device=params["device"],
                      score_threshold=params["score_threshold"], input_size=tuple(size) if size else None,
                      table_refine=None if params["table_refine"] else False,

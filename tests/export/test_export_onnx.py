@@ -1,7 +1,9 @@
-"""ONNX export of MSMFormer's network and its onnxruntime runner, in real onnxruntime: the
-graph's outputs against torch (the shipped model and seeded published-size models), the shared
-post-processing's label maps on the real frames, the runner's contract and errors, and the
-two command lines (tools/export_onnx.py, msm-segment --backend onnxruntime)."""
+"""ONNX export of MSMFormer's networks and their onnxruntime runner, in real onnxruntime: the
+graph's outputs against torch (the shipped pipeline's first stage and seeded published-size
+models), the shared post-processing's label maps on the real frames (the shipped pipeline with
+and without its zoom-in graph), the runner's contract and errors, and the two command lines
+(tools/export_onnx.py, msm-segment --backend onnxruntime). The metadata's schema and hostile
+files: test_onnx_metadata.py; a tiny pipeline's zoom-in and the export's checks: test_onnx_pipeline.py."""
 import json
 
 import numpy as np
@@ -16,11 +18,11 @@ pytest.importorskip("onnx")
 pytest.importorskip("onnxruntime")
 
 from msm_plugin.config import LazyConfig, instantiate  # noqa: E402
-from msm_plugin.export import (OnnxRuntimeModel, build_first_stage, build_onnxruntime_predictor, export_onnx,  # noqa: E402
-                               load_first_stage)
+from msm_plugin.export import (OnnxRuntimeModel, build_first_stage, build_onnxruntime_predictor,  # noqa: E402
+                               export_model_files, export_onnx, load_first_stage)
 from msm_plugin.inference import Predictor  # noqa: E402
-from msm_plugin.inference.predictor import build_model  # noqa: E402
-from msm_plugin.model_zoo import DEFAULT_CONFIG, DEFAULT_WEIGHTS  # noqa: E402
+from msm_plugin.inference.predictor import build_model, zoom_in_rule  # noqa: E402
+from msm_plugin.model_zoo import DEFAULT_CONFIG  # noqa: E402
 from msm_plugin.modeling.test_time import trained_model  # noqa: E402
 from msm_plugin.utils.errors import UserInputError  # noqa: E402
 
@@ -47,12 +49,12 @@ def _assert_raw_close(got, expected):
 # ---------------------------------------------------------------- the shipped model
 @pytest.fixture(scope="module")
 def shipped(tmp_path_factory):
-    """(MSMFormer of the shipped model in torch, its graph exported with free height and
-    width, traced at its input size 240 x 320)."""
+    """(the shipped pipeline's first-stage MSMFormer in torch, the pipeline exported with free
+    height and width: shipped.onnx traced at its input size 240 x 320, shipped.zoom_in.onnx at
+    its crop size 96 x 96 beside it)."""
     path = tmp_path_factory.mktemp("onnx") / "shipped.onnx"
-    first_stage, test_time = load_first_stage(DEFAULT_CONFIG, DEFAULT_WEIGHTS)
-    export_onnx(first_stage, str(path), height=240, width=320, dynamic=True, test_time=test_time)
-    model = trained_model(build_model(DEFAULT_CONFIG, DEFAULT_WEIGHTS))
+    export_model_files(DEFAULT_CONFIG, None, str(path), dynamic=True)
+    model = trained_model(build_model(DEFAULT_CONFIG)).first_stage
     return model, str(path)
 
 
@@ -77,15 +79,24 @@ def test_the_file_carries_the_preprocessing_and_the_test_time_stages(shipped):
     assert (runner.score_threshold, runner.topk, runner.overlap_threshold) == (
         model.score_threshold, model.topk, model.overlap_threshold)
     assert runner.input_size == (240, 320)
-    refiner = runner.build_table_refiner()
-    assert type(refiner).__name__ == "TableRefiner"
-    # the edge refiners travel too, with the config's settings
-    wrapper = build_model(DEFAULT_CONFIG, DEFAULT_WEIGHTS)
+    # the test-time stages travel with the config's settings: the refiners and the zoom-in's rule
+    wrapper = build_model(DEFAULT_CONFIG)
     edge, final_edge = runner.build_edge_refiners()
-    for got, want in ((edge, wrapper.edge_refiner), (final_edge, wrapper.final_edge_refiner)):
+    for got, want in ((runner.build_table_refiner(), wrapper.table_refiner), (edge, wrapper.edge_refiner),
+                      (final_edge, wrapper.final_edge_refiner)):
         assert (got is None) == (want is None)
         if want is not None:
             assert type(got) is type(want) and vars(got) == vars(want)
+    assert runner.metadata.zoom_in_graph == "shipped.zoom_in.onnx"
+    from torch import nn
+
+    from msm_plugin.modeling.zoom_in import ZoomInRefiner
+
+    def rule_of(kwargs):  # every setting of a ZoomInRefiner with these keywords (the file has them all)
+        z = ZoomInRefiner(first_stage=nn.Identity(), second_stage=nn.Identity(), **kwargs)
+        return {k: v for k, v in vars(z).items() if not k.startswith("_") and k != "training"}
+
+    assert rule_of(runner.metadata.zoom_in_rule) == rule_of(zoom_in_rule())
     assert OnnxRuntimeModel(onnx_file=path, score_threshold=0.9).score_threshold == 0.9
 
 
@@ -95,8 +106,8 @@ def test_label_maps_equal_torch_on_the_real_frames(shipped):
     from msm_plugin.data.frame import find_frames, load_frame
 
     _, path = shipped
-    torch_predictor = Predictor(zoom_in=False)  # the graph is the first stage: no zoom-in network
-    onnx_predictor = build_onnxruntime_predictor(path, num_threads=THREADS)  # msm-segment --backend onnxruntime
+    torch_predictor = Predictor(zoom_in=False)  # msm-segment --no-zoom-in: the first stage alone
+    onnx_predictor = build_onnxruntime_predictor(path, num_threads=THREADS, zoom_in=False)
     camera = read_camera_json(str(FRAMES / "camera_params.json"))
     # two frames of ten objects each, two scenes (the zoom-in graph's test below takes a third)
     jobs = [j for j in find_frames(str(FRAMES)) if any(n in str(j) for n in ("000000", "000003"))]
@@ -112,21 +123,15 @@ def test_label_maps_equal_torch_on_the_real_frames(shipped):
 
 
 @pytest.mark.skipif(not (FRAMES / "camera_params.json").is_file(), reason="../shared/real_frames is absent")
-def test_shipped_zoom_in_graph_gives_msm_segments_default_label_maps(shipped, tmp_path):
+def test_the_exported_pipeline_gives_msm_segments_default_label_maps(shipped):
     from msm_plugin.data.camera import read_camera_json
     from msm_plugin.data.frame import find_frames, load_frame
 
     _, path = shipped
-    export_cli = load_file_module(ROOT / "tools" / "export_onnx.py", "export_onnx_cli")
-    zoom = tmp_path / "zoom.onnx"
-    assert export_cli.main(["--zoom-in", "--output", str(zoom)]) == 0
-    assert OnnxRuntimeModel(onnx_file=str(zoom)).input_size == (96, 96)  # the zoom-in config's crop size
-    with pytest.raises(SystemExit) as e:  # --zoom-in is the shipped network: no config of one's own
-        export_cli.main(["--zoom-in", "--config-file", DEFAULT_CONFIG, "--weights", DEFAULT_WEIGHTS,
-                         "--output", str(tmp_path / "x.onnx")])
-    assert e.value.code == 2 and not (tmp_path / "x.onnx").exists()
-    torch_predictor = Predictor()  # msm-segment's default: the shipped model and its zoom-in network
-    onnx_predictor = build_onnxruntime_predictor(path, zoom_in_onnx=str(zoom), num_threads=THREADS)
+    zoom = OnnxRuntimeModel(onnx_file=path.replace(".onnx", ".zoom_in.onnx"))
+    assert zoom.metadata.graph == "zoom_in" and zoom.input_size == (96, 96)  # the pipeline's crop size
+    torch_predictor = Predictor()  # msm-segment's default: the shipped pipeline, zoom-in included
+    onnx_predictor = build_onnxruntime_predictor(path, num_threads=THREADS)  # finds the zoom-in graph beside it
     camera = read_camera_json(str(FRAMES / "camera_params.json"))
     jobs = [j for j in find_frames(str(FRAMES)) if "000006" in str(j)]  # 13 objects
     assert jobs
@@ -225,24 +230,6 @@ def test_a_fixed_size_graph_refuses_another_size_naming_the_file(tiny):
     assert len(runner([_rgbd_input(48, 64)])) == 1
     with pytest.raises(UserInputError, match=r"fixed.onnx.*64x64.*96x128"):
         runner([_rgbd_input(96, 128)])
-
-
-def test_a_zoom_in_graph_runs_as_the_torch_zoom_in(tiny):
-    from msm_plugin.modeling.zoom_in import ZoomInRefiner
-
-    cfg, weights, _, fixed, dynamic = tiny
-    frame, _ = box_frame()
-    torch_predictor = Predictor(cfg, weights, zoom_in_config_file=cfg, zoom_in_weights=weights)
-    # the tiny config's input size is not square: 224 x 224 crops, which the dynamic graph takes
-    onnx_predictor = build_onnxruntime_predictor(fixed, zoom_in_onnx=dynamic, num_threads=THREADS)
-    a_zoom, b_zoom = torch_predictor.model.model, onnx_predictor.model.model
-    assert isinstance(b_zoom, ZoomInRefiner) and isinstance(b_zoom.second_stage, OnnxRuntimeModel)
-    assert (b_zoom.crop_size, b_zoom.keep_unrefined) == (a_zoom.crop_size, a_zoom.keep_unrefined) == (224, True)
-    a, b = torch_predictor(frame), onnx_predictor(frame)
-    assert a.model_label_map.max() >= 1
-    np.testing.assert_array_equal(b.model_label_map, a.model_label_map)
-    np.testing.assert_array_equal(b.stage_label_maps["model"], a.stage_label_maps["model"])
-    np.testing.assert_array_equal(b.label_map, a.label_map)
 
 
 def test_runner_errors_name_the_file(tmp_path):

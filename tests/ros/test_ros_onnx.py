@@ -1,6 +1,9 @@
 """The ROS 2 node on the onnxruntime backend, with real rclpy and real onnxruntime: a tiny
-exported graph gives on ~/label the label map of Predictor.from_model of its runner, and bad
-backend parameters stop the node at start. Skipped where the ros or onnx extra is missing."""
+exported graph gives on ~/label the label map of Predictor.from_model of its runner, an exported
+pipeline runs its zoom-in graph with the rule its metadata records, a hostile .onnx runs nothing,
+and bad backend parameters stop the node at start. Skipped where the ros or onnx extra is missing."""
+import json
+
 import numpy as np
 import pytest
 
@@ -9,11 +12,13 @@ pytest.importorskip("onnx")
 pytest.importorskip("onnxruntime")
 
 from msm_plugin.data.transforms import depth_to_xyz  # noqa: E402
-from msm_plugin.export import OnnxRuntimeModel, export_onnx, load_first_stage  # noqa: E402
+from msm_plugin.export import (METADATA_KEY, OnnxRuntimeModel, export_model_files, export_onnx,  # noqa: E402
+                               load_first_stage)
 from msm_plugin.inference import Predictor  # noqa: E402
 from msm_plugin.utils.errors import UserInputError  # noqa: E402
 from helpers.ros_harness import DOMAIN_ID, RosGraph, make_frame  # noqa: E402
 from helpers.tiny_model import save_tiny_model  # noqa: E402
+from helpers.tiny_pipeline import save_tiny_pipeline  # noqa: E402
 
 H, W = 120, 160
 SEC = 1_000_000_000
@@ -33,7 +38,7 @@ def onnx_file(tmp_path_factory):
 def test_onnxruntime_backend_label_is_the_runners(onnx_file):
     bgr, depth_mm, camera = make_frame(0, height=H, width=W)
     runner = OnnxRuntimeModel(onnx_file=onnx_file, num_threads=1)
-    assert runner.input_size == (48, 64) and runner.table_refiner_config is not None
+    assert runner.input_size == (48, 64) and runner.metadata.table_refiner is not None
     want = Predictor.from_model(runner, input_size=runner.input_size, table_refine=runner.build_table_refiner()
                                 ).predict(bgr, depth_to_xyz(depth_mm.astype(np.float32) / 1000.0, camera))
     assert want.label_map.max() >= 1
@@ -46,16 +51,45 @@ def test_onnxruntime_backend_label_is_the_runners(onnx_file):
         np.testing.assert_array_equal(g.label_at(5 * SEC), want.label_map)
 
 
-def test_onnxruntime_backend_runs_the_zoom_in_graph(onnx_file):
-    from msm_plugin.export import build_onnxruntime_predictor
+def test_onnxruntime_backend_runs_the_pipelines_zoom_in_graph(tmp_path):
     from msm_plugin.modeling.zoom_in import ZoomInRefiner
 
-    with RosGraph(None, namespace="/t_onnx_zoom", backend="onnxruntime", onnx=onnx_file, zoom_in_onnx=onnx_file,
+    cfg, weights = save_tiny_pipeline(tmp_path)  # its rule: crop 64, min_inside 0.45
+    export_model_files(cfg, weights, str(tmp_path / "m.onnx"))
+    with RosGraph(None, namespace="/t_onnx_zoom", backend="onnxruntime", onnx=str(tmp_path / "m.onnx"),
                   num_threads=1) as g:
         zoom = g.node.predictor.model.model
         assert isinstance(zoom, ZoomInRefiner) and isinstance(zoom.second_stage, OnnxRuntimeModel)
-        want = build_onnxruntime_predictor(onnx_file, zoom_in_onnx=onnx_file, num_threads=1).model.model
-        assert (zoom.crop_size, zoom.keep_unrefined) == (want.crop_size, True)
+        assert (zoom.crop_size, zoom.keep_unrefined, zoom.min_inside) == (64, True, 0.45)
+        assert zoom.second_stage.onnx_file == str(tmp_path / "m.zoom_in.onnx")
+    with RosGraph(None, namespace="/t_onnx_nozoom", backend="onnxruntime", onnx=str(tmp_path / "m.onnx"),
+                  zoom_in=False, num_threads=1) as g:
+        assert isinstance(g.node.predictor.model.model, OnnxRuntimeModel)
+    (tmp_path / "m.zoom_in.onnx").unlink()
+    with pytest.raises(UserInputError, match=r"m.onnx: its pipeline runs a zoom-in whose graph .* is missing"), \
+            RosGraph(None, namespace="/t_onnx_missing", backend="onnxruntime", onnx=str(tmp_path / "m.onnx")):
+        pass
+
+
+@pytest.mark.parametrize("table_refine", [True, False])
+def test_a_hostile_onnx_runs_nothing_when_the_node_loads_it(onnx_file, tmp_path, table_refine):
+    """The older metadata layout named its stages as callables: one naming os.system is refused."""
+    import onnx
+
+    marker = tmp_path / "marker"
+    proto = onnx.load(onnx_file)
+    entry = next(e for e in proto.metadata_props if e.key == METADATA_KEY)
+    meta = json.loads(entry.value)
+    old = {k: v for k, v in meta.items() if k not in ("schema_version", "graph", "zoom_in")}
+    payload = {"_target_": "os.system", "command": f"touch {marker}"}
+    old.update(format_version=1, table_refiner=payload, edge_refiner=payload, final_edge_refiner=payload)
+    entry.value = json.dumps(old)
+    onnx.save(proto, str(tmp_path / "hostile.onnx"))
+    with pytest.raises(UserInputError, match=r"hostile.onnx: .*older export.*re-export it with tools/export_onnx.py"), \
+            RosGraph(None, namespace="/t_onnx_hostile", backend="onnxruntime", onnx=str(tmp_path / "hostile.onnx"),
+                     table_refine=table_refine):
+        pass
+    assert not marker.exists()
 
 
 @pytest.mark.parametrize("params, match", [
