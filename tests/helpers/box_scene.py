@@ -123,3 +123,22 @@ def face_scene(*, height: int = 120, width: int = 160, distance: float = 0.35,
     rows = np.arange(height, dtype=np.float64)[:, None]
     z = np.broadcast_to(distance + 0.0005 * (rows - height / 2), (height, width))
     return _back_project(np.round(z * 1000) / 1000, camera), np.ones((height, width), np.int64)
+
+
+def fold_scene(*, fold_deg: float = 45.0, height: int = 120, width: int = 160, focal: float = 200.0,
+               distance: float = 1.0, base: float = 0.03, half: Tuple[float, float] = (0.1, 0.08)
+               ) -> Tuple[np.ndarray, np.ndarray]:
+    """A roof-shaped object on a table seen straight from above: two flat faces meeting at a
+    ridge along the image's columns, their normals ``fold_deg`` apart, the eaves ``base``
+    metres over the table (a plane ``distance`` away, filling the frame). Ray-cast exactly
+    (camera: ``focal`` pixels, centred). Returns xyz (H, W, 3) float32 and the label map
+    (H, W) int64 with the faces apart: 1 left of the ridge, 2 right of it."""
+    k = np.tan(np.radians(fold_deg / 2))  # each face's slope
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    a, b = (u - (width - 1) / 2) / focal, (v - (height - 1) / 2) / focal  # rays (a, b, 1)
+    t_roof = (distance - base - k * half[0]) / (1 - k * np.abs(a))
+    roof = (np.abs(a * t_roof) <= half[0]) & (np.abs(b * t_roof) <= half[1])
+    z = np.where(roof, t_roof, distance)
+    xyz = np.stack([a * z, b * z, z], -1).astype(np.float32)
+    label = np.where(roof, np.where(a < 0, 1, 2), 0).astype(np.int64)
+    return xyz, label

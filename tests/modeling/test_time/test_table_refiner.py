@@ -4,7 +4,7 @@ import pytest
 from scipy import ndimage
 
 from msm_plugin.modeling.test_time import TableRefiner
-from helpers.box_scene import CAMERA, make_scene
+from helpers.box_scene import CAMERA, fold_scene, make_scene
 
 # two boxes apart, and two boxes touching (depth alone merges them; of different heights, so
 # that depth steps along their common border: flush boxes with coplanar faces look like one)
@@ -14,6 +14,10 @@ TOUCHING = ((-0.05, 0.0, 0.05, 0.05, 0.08), (0.05, 0.0, 0.05, 0.05, 0.05))
 
 def _refiner():
     return TableRefiner()  # min_area 300 at 640 x 480: 19 pixels here; the boxes cover 250-340
+
+
+def _objects(label) -> int:
+    return len(np.unique(label[label > 0]))
 
 
 def _iou(a, b):
@@ -249,3 +253,104 @@ def test_two_halves_of_one_printed_box_are_joined_on_their_colours():
     assert sorted(np.unique(out).tolist()) == [0, 1, 2]
     with pytest.raises(ValueError, match="min_colour_similarity"):
         TableRefiner(min_colour_similarity=1.5)
+
+
+# ------------------------------------------------------------------ rules a wrong change broke unnoticed
+def test_a_mask_mostly_over_missing_depth_keeps_its_id_and_score():
+    """Support is counted among a mask's valid pixels: a box whose depth is missing on three
+    quarters of it (all but a rim one pixel wide: a shiny box) is kept, with its id and score,
+    not dropped for the pixels without depth (and its hull gives it back its inside)."""
+    s = make_scene(boxes=APART)
+    xyz = s.xyz.copy()
+    box = s.label == 2
+    hole = ndimage.binary_erosion(box)
+    assert hole.sum() > 0.75 * box.sum()
+    xyz[hole] = 0.0
+    out, scores = _refiner()(s.label, xyz, {1: 0.9, 2: 0.8})
+    assert scores == {1: 0.9, 2: 0.8} and sorted(np.unique(out)) == [0, 1, 2]
+    mine = out == 2  # the rim and what of the inside lies within the hull of its support
+    assert (mine & box).sum() >= 0.95 * mine.sum() and mine.sum() > 0.4 * box.sum() and _is_box(out, s, 1)
+
+
+def test_a_small_box_touching_a_large_one_in_3d_stays_its_own_object():
+    """The two boxes are one 3-D component (the small one is taller: its side meets the large
+    one's top), the small one an eighth of it (under min_share): it takes part because all
+    of its own support lies there."""
+    s = make_scene(boxes=((-0.02, 0.0, 0.1, 0.08, 0.08), (0.105, 0.0, 0.025, 0.025, 0.1)), height=160, width=200)
+    small = s.label == 2
+    assert small.sum() < 0.15 * (s.label > 0).sum()
+    out, scores = _refiner()(s.label, s.xyz, {1: 0.9, 2: 0.8})
+    assert sorted(np.unique(out)) == [0, 1, 2] and scores == {1: 0.9, 2: 0.8}
+    assert _iou(out == 2, small) > 0.7 and _iou(out == 1, s.label == 1) > 0.9
+
+
+def test_a_small_print_cut_out_of_a_face_is_joined_again():
+    """The enclosure test measures the smaller mask's outline: a print of a few pixels inside a
+    large face borders it all round (its outline is a small share of the face's)."""
+    s = _large_scene(((-0.1, 0.0, 0.1, 0.08, 0.05), (0.15, 0.05, 0.04, 0.06, 0.05)))
+    height = np.abs(s.xyz @ s.normal + s.offset)
+    top = (s.label == 1) & (np.abs(height - 0.05) < 0.002)
+    ys, xs = np.nonzero(ndimage.binary_erosion(top, iterations=10))
+    cy, cx = int(np.median(ys)), int(np.median(xs))
+    pred = s.label.copy()
+    pred[cy - 3: cy + 3, cx - 3: cx + 3] = 3  # a 6 x 6 print (a logo) that the model cut out
+    assert (pred == 3).sum() == 36 and top[pred == 3].all()
+    out, scores = _refiner()(pred, s.xyz, {1: 0.9, 2: 0.8, 3: 0.7})
+    assert sorted(np.unique(out)) == [0, 1, 2] and scores == {1: 0.9, 2: 0.8}
+    assert (out[pred == 3] == 1).all() and _is_box(out, s, 1)
+
+
+@pytest.mark.parametrize("tall_first", [True, False])
+def test_two_touching_boxes_of_different_heights_and_one_colour_stay_two(tall_first):
+    """Side by side in one colour: their shared border and colours would join them, the
+    surfaces' normals do not tell them apart (no crease along most of the border); only the
+    depth step along it (the lower box's top beside the taller one's) keeps them two."""
+    tall, low = (-0.05, 0.0, 0.05, 0.05, 0.08), (0.05, 0.0, 0.05, 0.05, 0.05)
+    if not tall_first:
+        tall, low = (tall[0], *low[1:]), (low[0], *tall[1:])
+    s = _large_scene((tall, low))
+    grey = np.full(s.label.shape + (3,), 120, np.uint8)
+    out, scores = _refiner()(s.label, s.xyz, {1: 0.9, 2: 0.8}, bgr=grey)
+    assert sorted(np.unique(out)) == [0, 1, 2] and scores == {1: 0.9, 2: 0.8}
+    assert _is_box(out, s, 1) and _is_box(out, s, 2)
+
+
+@pytest.mark.parametrize("fold_deg, faces", [(45.0, 2), (20.0, 1)])
+def test_a_fold_sharper_than_the_crease_angle_stays_split(fold_deg, faces):
+    """crease_angle is in degrees (30): two faces of one colour meeting along a ridge, without a
+    depth step, stay two objects when their normals are 45 degrees apart, and join at 20."""
+    xyz, label = fold_scene(fold_deg=fold_deg)
+    grey = np.full(label.shape + (3,), 120, np.uint8)
+    out, _ = _refiner()(label, xyz, {1: 0.9, 2: 0.8}, bgr=grey)
+    assert _objects(out) == faces and _iou(out > 0, label > 0) > 0.9
+
+
+def test_two_halves_of_a_two_tone_print_are_joined_on_their_colours():
+    """The colour similarity is the Bhattacharyya coefficient of the halves' histograms: two
+    halves printed in the same two colours, one half to half, the other three to one, are
+    alike (about 0.96; their histograms' intersection, 0.74, or dot product, 0.5, would not be)."""
+    s = make_scene(boxes=((0.0, 0.0, 0.15, 0.05, 0.02),), height=160, width=200)
+    box = s.label == 1
+    ys, xs = np.nonzero(box)
+    cut = int(np.median(xs))
+    cols = np.arange(s.label.shape[1])[None, :]
+    pred = np.where(box, np.where(cols < cut, 1, 2), 0)
+    red, blue = (40, 40, 200), (200, 60, 40)
+    bgr = np.full(s.label.shape + (3,), 120, np.uint8)
+    bgr[(pred == 1) & (cols % 2 == 0)], bgr[(pred == 1) & (cols % 2 == 1)] = red, blue  # 1 : 1 stripes
+    bgr[(pred == 2) & (cols % 4 != 0)], bgr[(pred == 2) & (cols % 4 == 0)] = red, blue  # 3 : 1 stripes
+    out, _ = _refiner()(pred, s.xyz, {1: 0.9, 2: 0.8}, bgr=bgr)
+    assert _objects(out) == 1 and _iou(out > 0, box) > 0.85
+
+
+@pytest.mark.parametrize("trim", [0.015, 0.018])
+def test_the_books_table_is_found_with_masks_missing_their_bottom_centimetres(trim):
+    """A model's masks often miss an object's lowest centimetre or two: an object stands on a
+    plane when its lowest points lie within rest_height (5 cm) of it, not min_height (1 cm,
+    the support's threshold), or no candidate holds any object and the book's top wins."""
+    s = make_scene(boxes=BOOK, height=160, width=200)
+    height = s.xyz @ s.normal + s.offset
+    trimmed = np.where(height >= trim, s.label, 0)
+    assert all(((trimmed == k) & (s.label == k)).sum() > 0.3 * (s.label == k).sum() for k in (1, 2, 3))
+    plane = _refiner().fit_plane(s.xyz, objects=trimmed)
+    assert abs(plane.offset - s.offset) < 0.005 and abs(float(plane.normal @ s.normal)) > 0.999
