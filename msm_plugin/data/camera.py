@@ -3,7 +3,8 @@ checking the values, on :class:`msm_plugin.structures.Camera` (which does the wo
 
 A camera JSON holds fx, fy and the principal point as x_offset / y_offset (the authors'
 camera_params.json) or cx / cy, in pixels; img_width / img_height (optional) give the image
-size the intrinsics are for.
+size the intrinsics are for. A file giving both names of one value (x_offset and cx) with
+different values is refused, naming both keys.
 """
 from __future__ import annotations
 

@@ -76,7 +76,8 @@ class Camera:
     @classmethod
     def from_dict(cls, values: Union["Camera", Mapping[str, object]], where: str = "camera") -> "Camera":
         """A camera from a dict with fx, fy and cx / cy (or x_offset / y_offset), and optionally
-        width / height (or img_width / img_height); errors name ``where``."""
+        width / height (or img_width / img_height); errors name ``where``. Both names of one
+        value (x_offset and cx) are refused unless they agree."""
         if isinstance(values, Camera):
             return values
         if not isinstance(values, Mapping):
@@ -90,14 +91,20 @@ class Camera:
                     continue
                 raise CameraError(f"{where}: camera intrinsics lack {' or '.join(map(repr, names))} "
                                   f"(keys: {sorted(values)})")
-            value = values[name]
-            try:
-                if isinstance(value, bool):
-                    raise ValueError
-                out[key] = float(value) if key in _KEYS else int(value)
-            except (TypeError, ValueError):
-                kind = "a number" if key in _KEYS else "an integer"
-                raise CameraError(f"{where}: {name!r} is {value!r}, not {kind}") from None
+            for name in [n for n in names if n in values]:  # x_offset and cx: both must agree
+                value = values[name]
+                try:
+                    if isinstance(value, bool):
+                        raise ValueError
+                    number = float(value) if key in _KEYS else int(value)
+                except (TypeError, ValueError):
+                    kind = "a number" if key in _KEYS else "an integer"
+                    raise CameraError(f"{where}: {name!r} is {value!r}, not {kind}") from None
+                if key in out and not (number == out[key] or (number != number and out[key] != out[key])):
+                    first = next(n for n in names if n in values)
+                    raise CameraError(f"{where}: {first!r} = {values[first]!r} and {name!r} = {value!r} both give the "
+                                      f"camera's {key} and differ; keep one of them")
+                out[key] = number
         _check_values(out, where)
         return cls(**out)
 

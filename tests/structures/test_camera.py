@@ -71,3 +71,19 @@ def test_resized_and_zoomed():
     np.testing.assert_allclose([half.fx * x / z + half.cx, half.fy * y / z + half.cy], [u / 2, v / 2])
     with pytest.raises(CameraError, match="size is unknown"):
         Camera(1.0, 1.0, 0.0, 0.0).resized(2, 2)
+
+
+def test_two_names_of_one_value_must_agree(tmp_path):
+    """x_offset and a different cx (or img_width and width) are refused naming both keys;
+    the same value under both names is accepted."""
+    from msm_plugin.data import read_camera_json
+
+    p = tmp_path / "camera.json"
+    p.write_text(json.dumps({"fx": 500, "fy": 500, "x_offset": 320, "cx": 300, "y_offset": 240}))
+    with pytest.raises(CameraError, match=r"camera\.json'.*'x_offset' = 320 and 'cx' = 300 both give the camera's cx "
+                                          r"and differ; keep one of them"):
+        read_camera_json(str(p))
+    with pytest.raises(CameraError, match=r"'img_width' = 640 and 'width' = 320 both give the camera's width"):
+        Camera.from_dict({"fx": 5, "fy": 5, "cx": 2, "cy": 2, "img_width": 640, "width": 320}, "calib")
+    p.write_text(json.dumps({"fx": 500, "fy": 500, "x_offset": 320, "cx": 320.0, "y_offset": 240}))
+    assert read_camera_json(str(p)) == {"fx": 500.0, "fy": 500.0, "cx": 320.0, "cy": 240.0}
