@@ -16,13 +16,15 @@ from ..structures import Camera
 from .cache import SyntheticSetSpec, ensure_cached
 from .cameras import CameraPose, camera_rays, look_at, tabletop_camera
 from .datasets import register_synthetic_main_job_sets, register_synthetic_tabletop, synthetic_tabletop_dicts
-from .source import GENERATORS, RenderedView, SceneSource
-from .writers import FORMATS, depth_to_pcd_xyz, generate_dataset, make_source
+from .source import GENERATORS, MAX_OBJECTS, RenderedView, SceneSource, check_objects
+from .writers import (FORMATS, LAYOUT_MAX_OBJECTS, MAX_FRAMES_PER_SEQUENCE, depth_to_pcd_xyz, generate_dataset,
+                      make_source)
 
 register_synthetic_main_job_sets()
 
 __all__ = [
     "Camera", "SyntheticSetSpec", "ensure_cached", "CameraPose", "camera_rays", "look_at", "tabletop_camera",
     "register_synthetic_main_job_sets", "register_synthetic_tabletop", "synthetic_tabletop_dicts", "GENERATORS",
-    "RenderedView", "SceneSource", "FORMATS", "depth_to_pcd_xyz", "generate_dataset", "make_source",
+    "MAX_OBJECTS", "check_objects", "RenderedView", "SceneSource", "FORMATS", "LAYOUT_MAX_OBJECTS",
+    "MAX_FRAMES_PER_SEQUENCE", "depth_to_pcd_xyz", "generate_dataset", "make_source",
 ]

@@ -22,7 +22,7 @@ from ..utils.errors import UserFacingError, UserInputError
 from .cameras import tabletop_camera
 from .physics.depth_cameras import CAMERA_CHOICES
 from .physics.source import DEFAULT_OBJECTS
-from .source import GENERATORS
+from .source import GENERATORS, check_objects
 from .writers import generate_dataset
 
 __all__ = ["SyntheticSetSpec", "ensure_cached", "CACHE_FOLDER", "GENERATOR_VERSION", "SIM_VERSION"]
@@ -83,12 +83,20 @@ class SyntheticSetSpec:
             _fail(f"focal_scale must be > 0, got {self.focal_scale}")
         if self.generator not in GENERATORS:
             _fail(f"generator must be 'raycast' or 'pybullet', got {self.generator!r}")
-        lo, hi = (int(x) for x in self.objects)
-        if self.generator == "pybullet":  # the raycast generator ignores both
-            if not 1 <= lo <= hi:
-                _fail(f"objects must be (min, max) with 1 <= min <= max, got {self.objects}")
+        if int(self.seed) < 0:
+            _fail(f"seed must be >= 0, got {self.seed}")
+        if self.generator == "pybullet":
+            try:
+                lo, hi = check_objects(self.objects)
+            except UserInputError as e:
+                _fail(str(e))
             if self.camera not in CAMERA_CHOICES:
                 _fail(f"camera must be mixed, realsense or kinect, got {self.camera!r}")
+        else:  # the ray caster draws 1-20 objects with the Tabletop camera: these would be ignored
+            lo, hi = (int(x) for x in self.objects)
+            if (lo, hi) != tuple(DEFAULT_OBJECTS) or self.camera != "mixed":
+                _fail(f"objects={self.objects!r} and camera={self.camera!r} are options of the pybullet generator; "
+                      "the raycast generator draws 1-20 objects per scene with the Tabletop camera")
         degrade = self.generator == "pybullet" if self.degrade is None else bool(self.degrade)
         for name, value in (("num_scenes", int(self.num_scenes)), ("seed", int(self.seed)),
                             ("height", int(self.height)), ("width", int(self.width)), ("degrade", degrade),

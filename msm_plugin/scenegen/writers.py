@@ -10,12 +10,13 @@ from __future__ import annotations
 import json
 import os
 import re
+import warnings
 from typing import Optional
 
 import cv2
 import numpy as np
 
-from ..data.io import write_palette_png
+from ..data.io import MAX_PIXELS_ENV, max_image_pixels, write_palette_png
 from ..data.pcd import write_pcd
 from ..structures import Camera
 from ..utils.errors import UserFacingError, UserInputError
@@ -23,12 +24,16 @@ from ..utils.file_io import atomic_write, write_image, write_json
 from .cameras import tabletop_camera
 from .physics import PhysicsSource
 from .raycast import RaycastSource
-from .source import GENERATORS, LABEL_FIRST_OBJECT, RenderedView, SceneSource
+from .source import GENERATORS, LABEL_FIRST_OBJECT, MAX_OBJECTS, RenderedView, SceneSource
 
 FORMATS = ("tod", "ocid", "osd", "coco")
 TOD_SPLIT_DIRS = {"train": "training_set", "test": "test_set"}
 COCO_JSON = "annotations/coco_anns_synthetic_{split}.json"
 _PLAIN_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*")
+# The most objects a scene of these layouts holds, as in the real sets (others: MAX_OBJECTS).
+LAYOUT_MAX_OBJECTS = {"ocid": 12, "osd": 15}
+# OCID frame names carry the frame's minute and second within the sequence's hour.
+MAX_FRAMES_PER_SEQUENCE = 3600
 
 
 def make_source(generator: str = "raycast", **options) -> SceneSource:
@@ -90,12 +95,14 @@ def _write_ocid_sequence(root: str, i: int, rng, intr: Camera, degrade: bool, fr
     seq = os.path.join(root, "ARID20", kind, level, f"seq{i // 4 + 1:02d}")  # (kind, level) cycles every 4
     for sub in ("rgb", "depth", "label", "pcd"):
         os.makedirs(os.path.join(seq, sub), exist_ok=True)
-    scene = source.scene(rng, on_floor=kind == "floor", max_objects=12)
+    scene = source.scene(rng, on_floor=kind == "floor", max_objects=LAYOUT_MAX_OBJECTS["ocid"])
     intr = source.camera(scene, intr)
     elev = (50.0, 70.0) if level == "top" else (20.0, 45.0)
     pose = source.pose(rng, scene, distance_range=(0.6, 1.3), elevation_deg=elev)
     n = len(scene.objects)
-    counts = sorted({max(1, int(np.ceil(n * (j + 1) / frames))) for j in range(frames)})
+    # frame j shows the first ceil(n (j + 1) / frames) objects: added group by group; with more
+    # frames than objects, a frame repeats the one before it (same view, new sensor noise)
+    counts = [max(1, int(np.ceil(n * (j + 1) / frames))) for j in range(frames)]
     for j, count in enumerate(counts):
         r = source.render(scene, intr, pose, objects=list(range(count)), degrade=degrade, rng=rng)
         # OCID labels: 1 floor, 2 table (table scenes), objects above that.
@@ -115,7 +122,7 @@ def _osd_names(num: int) -> list:
 
 
 def _write_osd_scene(root: str, name: str, rng, intr: Camera, degrade: bool, pcd_data: str, source) -> int:
-    scene = source.scene(rng, max_objects=15)
+    scene = source.scene(rng, max_objects=LAYOUT_MAX_OBJECTS["osd"])
     intr = source.camera(scene, intr)
     pose = source.pose(rng, scene, distance_range=(0.6, 1.3))
     r = source.render(scene, intr, pose, degrade=degrade, rng=rng)
@@ -154,6 +161,15 @@ def _coco_scene(root: str, split: str, i: int, rng, intr: Camera, degrade: bool,
         anns.append({"image_id": i, "category_id": 1, "iscrowd": 0, "segmentation": rle,
                      "area": float(mask_utils.area(rle)), "bbox": [float(x) for x in mask_utils.toBbox(rle)]})
     return image, anns
+
+
+def _check_size(height: int, width: int) -> None:
+    """Refuse images larger than the readers take (max_image_pixels): they could not be read."""
+    limit = max_image_pixels()
+    if int(height) * int(width) > limit:
+        raise UserInputError(f"{height} x {width} images are {int(height) * int(width):,} pixels, more than the limit "
+                             f"of {limit:,} ({MAX_PIXELS_ENV}) of the readers: choose a smaller height and width, or "
+                             f"raise {MAX_PIXELS_ENV} if such frames are meant")
 
 
 _WORKER_SOURCE: dict = {}
@@ -208,7 +224,8 @@ def generate_dataset(
         degrade: sensor-like depth; default: on for the real-sensor layouts (ocid, osd) with
             raycast, always on with pybullet (its sensor model).
         split: tod: "train" -> out/training_set, "test" -> out/test_set; coco: the JSON's name.
-        frames_per_sequence: OCID: frames per sequence, objects added one group at a time.
+        frames_per_sequence: OCID: frames per sequence (1 to MAX_FRAMES_PER_SEQUENCE), objects
+            added one group at a time (more frames than objects repeat a view, new noise).
         generator: "raycast" or "pybullet"; generator_options: the pybullet generator's
             options (objects=(min, max), camera="mixed"|"realsense"|"kinect", focal_scale).
         num_workers: > 1: scenes are written by a pool of processes (same output).
@@ -219,8 +236,7 @@ def generate_dataset(
     options = dict(generator_options or {})
     if generator == "pybullet" and intrinsics is not None:
         options["intrinsics"] = intrinsics
-    make_source(generator, **options)  # checks the generator and its options before any work
-    intr = intrinsics or tabletop_camera(height=height, width=width)
+    source = make_source(generator, **options)  # checks the generator and its options before any work
     if degrade is None:
         degrade = fmt in ("ocid", "osd") or generator == "pybullet"
     if fmt == "tod" and split not in TOD_SPLIT_DIRS:
@@ -228,8 +244,23 @@ def generate_dataset(
     if fmt == "coco" and not _PLAIN_NAME.fullmatch(str(split)):
         raise UserInputError(f"coco split {split!r} must be a plain name (letters, digits, '_', '-', '.', not "
                              "starting with '.'): it names files and folders inside the output root")
-    if int(frames_per_sequence) < 1:
-        raise UserInputError(f"frames_per_sequence must be >= 1, got {frames_per_sequence}")
+    if not 1 <= int(frames_per_sequence) <= MAX_FRAMES_PER_SEQUENCE:
+        raise UserInputError(f"frames_per_sequence must be in 1-{MAX_FRAMES_PER_SEQUENCE} (an OCID sequence's frame "
+                             f"names hold its minute and second), got {frames_per_sequence}")
+    if int(seed) < 0:
+        raise UserInputError(f"seed must be >= 0 (scene i is drawn from numpy.random.default_rng([seed, i])), got {seed}")
+    _check_size(height if intrinsics is None or intrinsics.height is None else intrinsics.height,
+                width if intrinsics is None or intrinsics.width is None else intrinsics.width)
+    intr = intrinsics or tabletop_camera(height=height, width=width)
+    # the rule check_dataset (the mapper) applies to what it reads, before anything is written
+    for camera in source.nominal_cameras(intr):
+        camera.check_image(camera.height or height, camera.width or width,
+                           "intrinsics" if intrinsics is not None else "focal_scale")
+    lo, hi = options.get("objects", (1, MAX_OBJECTS))
+    cap = LAYOUT_MAX_OBJECTS.get(fmt)
+    if cap is not None and "objects" in options and hi > cap:
+        warnings.warn(f"{fmt} scenes hold at most {cap} objects, as the real {fmt.upper()} frames: objects {lo}-{hi} "
+                      f"are drawn as {lo}-{max(lo, cap)} per scene", UserWarning, stacklevel=2)
     if os.path.exists(out) and not os.path.isdir(out):
         raise UserInputError(f"output {out!r} is a file; give a folder (the dataset root to write)")
     try:

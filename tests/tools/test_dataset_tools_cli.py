@@ -96,6 +96,23 @@ def results(tmp_path_factory):
         "fx_negative": [MAKE, "--out", str(work / "made3"), "--format", "tod", "--fx", "-50", *SMALL],
         "fx_zero": [MAKE, "--out", str(work / "made3"), "--format", "tod", "--fx", "0", *SMALL],
         "frames": [MAKE, "--out", str(work / "made4"), "--format", "ocid", "--frames-per-sequence", "0", *SMALL],
+        # nothing below may write a file (made5): each is refused before any work
+        "seed": [MAKE, "--out", str(work / "made5"), "--format", "tod", "--seed", "-1", *SMALL],
+        "huge_size": [MAKE, "--out", str(work / "made5"), "--format", "tod", "--scenes", "1", "--height", "100000",
+                 "--width", "100000"],
+        "fx_1e9": [MAKE, "--out", str(work / "made5"), "--format", "tod", "--fx", "1e9", *SMALL],
+        "focal_1e9": [MAKE, "--out", str(work / "made5"), "--format", "tod", "--focal-scale", "1e9", *SMALL],
+        "frames_many": [MAKE, "--out", str(work / "made5"), "--format", "ocid", "--frames-per-sequence", "100000",
+                        *SMALL],
+        "objects_huge": [MAKE, "--out", str(work / "made5"), "--format", "tod", "--objects", "100000", "100000",
+                         *SMALL],
+        "objects_raycast": [MAKE, "--out", str(work / "made5"), "--format", "tod", "--objects", "3", "5", *SMALL],
+        "objects_physics": [MAKE, "--out", str(work / "made5"), "--format", "tod", "--generator", "pybullet",
+                            "--objects", "2000", "2000", *SMALL],
+        # honoured: 16 frames (more than a scene's at most 12 objects), then a check of the set
+        "frames_16": [MAKE, "--out", str(work / "ocid16" / "OCID-dataset"), "--format", "ocid",
+                      "--frames-per-sequence", "16", *SMALL],
+        "check_16": [CHECK, "ocid", "--root", str(work / "ocid16")],
     }
     found = run_batch([{"argv": argv} for argv in cases.values()], work)
     return dict(zip(cases, found)), work
@@ -119,6 +136,18 @@ def results(tmp_path_factory):
     ("fx_negative", "make_synthetic_tabletop", r"camera fx = -50\.0 must be a focal length in pixels, > 0"),
     ("fx_zero", "make_synthetic_tabletop", r"camera fx = 0\.0 must be a focal length in pixels, > 0"),
     ("frames", "make_synthetic_tabletop.py", r"--frames-per-sequence 0 must be >= 1"),
+    ("seed", "make_synthetic_tabletop.py", r"--seed -1 must be >= 0"),
+    ("huge_size", "make_synthetic_tabletop", r"100000 x 100000 images are 10,000,000,000 pixels, more than the limit of "
+                                        r"50,000,000 \(MSM_MAX_IMAGE_PIXELS\)"),
+    # the rule check_dataset applies (Camera.check_image), before anything is written
+    ("fx_1e9", "make_synthetic_tabletop", r"--fx/--fy/--cx/--cy: camera fx = 1e\+09 gives a 0\.0 degree horizontal "
+                                          r"field of view"),
+    ("focal_1e9", "make_synthetic_tabletop", r"--focal-scale: camera fx = .* gives a 0\.0 degree"),
+    ("frames_many", "make_synthetic_tabletop.py", r"--frames-per-sequence 100000: at most 3600"),
+    ("objects_huge", "make_synthetic_tabletop.py", r"--objects 100000 100000: a scene holds at most 20 objects"),
+    ("objects_raycast", "make_synthetic_tabletop.py", r"--objects is an option of --generator pybullet; the raycast "
+                                                      r"generator draws 1-20 objects per scene"),
+    ("objects_physics", "make_synthetic_tabletop.py", r"--objects 2000 2000: a scene holds at most 20 objects"),
 ])
 def test_user_errors_end_in_one_line(results, case, prog, expected):
     line = one_line(results[0][case], prog)
@@ -143,3 +172,13 @@ def test_paths_outside_the_root_are_read_when_allowed_and_nothing_escapes_out(re
     assert r["rc"] == 0 and "1 samples, 1 ok, 0 bad" in r["stdout"], r["stdout"] + r["stderr"]
     assert not (work / "made" / "escaped").exists() and not (work / "escaped").exists()
     assert not (work / "made4").exists() or not any((work / "made4").iterdir())
+    assert not (work / "made5").exists() or not any((work / "made5").iterdir())
+
+
+def test_frames_per_sequence_is_honoured_and_the_set_passes_check_dataset(results):
+    found, work = results
+    assert found["frames_16"]["rc"] == 0, found["frames_16"]["stderr"][-2000:]
+    for sub in ("rgb", "depth", "label", "pcd"):
+        assert len(list((work / "ocid16").rglob(f"{sub}/result_*"))) == 16, sub
+    r = found["check_16"]
+    assert r["rc"] == 0 and "16 samples, 16 ok, 0 bad" in r["stdout"], r["stdout"] + r["stderr"]

@@ -10,8 +10,8 @@ import numpy as np
 from ...structures import Camera
 from ...utils.errors import UserInputError
 from ..cameras import CameraPose
-from ..source import RenderedView, SceneSource
-from .depth_cameras import CAMERA_CHOICES, pick_camera, sample_view
+from ..source import MAX_OBJECTS, RenderedView, SceneSource, check_objects
+from .depth_cameras import CAMERA_CHOICES, CAMERAS, pick_camera, sample_view
 from .render import render_physics_view
 from .sensor import SensorOptions
 from .world import PhysicsScene, World
@@ -25,8 +25,9 @@ class PhysicsSource(SceneSource):
     on first use).
 
     Args:
-        objects: (min, max) objects per scene (some may fall off and be removed): a third of
-            the scenes draw from (max(min, 10), max), the others from (min, max).
+        objects: (min, max) objects per scene, max at most MAX_OBJECTS (some may fall off and
+            be removed): a third of the scenes draw from (max(min, 10), max), the others from
+            (min, max).
         camera: "mixed" (RealSense or Kinect per scene), "realsense" or "kinect".
         sensor: the sensor model's default when the writer does not decide (see degrade).
         focal_scale: multiplies the camera's focal length (2: the central half of the view).
@@ -38,9 +39,7 @@ class PhysicsSource(SceneSource):
     def __init__(self, *, objects: Sequence[int] = DEFAULT_OBJECTS, camera: str = "mixed",
                  focal_scale: float = 1.0, intrinsics: Optional[Camera] = None,
                  sensor_options: SensorOptions = SensorOptions(), max_steps: int = 1200):
-        lo, hi = (int(x) for x in objects)
-        if not 1 <= lo <= hi:
-            raise UserInputError(f"objects must be (min, max) with 1 <= min <= max, got {tuple(objects)}")
+        lo, hi = check_objects(objects)
         if camera not in CAMERA_CHOICES:
             raise UserInputError(f"unknown camera {camera!r}; expected one of {CAMERA_CHOICES}")
         if not float(focal_scale) > 0:
@@ -62,7 +61,15 @@ class PhysicsSource(SceneSource):
             self._world.close()
             self._world = None
 
-    def scene(self, rng: np.random.Generator, *, on_floor: bool = False, max_objects: int = 20) -> PhysicsScene:
+    def nominal_cameras(self, camera: Camera) -> list:
+        if self.fixed_intrinsics is not None:
+            return [self.fixed_intrinsics]
+        kinds = tuple(CAMERAS) if self.camera_choice == "mixed" else (self.camera_choice,)
+        return [CAMERAS[k].intrinsics(height=camera.height, width=camera.width, focal_scale=self.focal_scale)
+                for k in kinds]
+
+    def scene(self, rng: np.random.Generator, *, on_floor: bool = False,
+              max_objects: int = MAX_OBJECTS) -> PhysicsScene:
         lo, hi = self.objects
         hi = max(lo, min(hi, int(max_objects)))
         camera = pick_camera(self.camera_choice, rng)

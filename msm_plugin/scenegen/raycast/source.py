@@ -8,7 +8,7 @@ import numpy as np
 
 from ...structures import Camera
 from ..cameras import CameraPose, look_at
-from ..source import RenderedView, SceneSource
+from ..source import MAX_OBJECTS, RenderedView, SceneSource
 from .render import render_view
 from .scene import Scene, sample_scene
 
@@ -39,7 +39,7 @@ class RaycastSource(SceneSource):
 
     name = "raycast"
 
-    def scene(self, rng: np.random.Generator, *, on_floor: bool = False, max_objects: int = 20) -> Scene:
+    def scene(self, rng: np.random.Generator, *, on_floor: bool = False, max_objects: int = MAX_OBJECTS) -> Scene:
         return sample_scene(rng, on_floor=on_floor, max_objects=max_objects)
 
     def camera(self, scene: Scene, camera: Camera) -> Camera:
