@@ -31,6 +31,12 @@ import numpy as np
 __all__ = ["EdgeRefiner"]
 
 
+# The distance the 3 x 3 L2 transform gives a pixel beside an outline pixel (0.955, not 1: OpenCV's
+# mask approximates the Euclidean metric): the least an anchor's distance may be. With 1.0, a
+# bar 4 pixels wide (inner pixels at 0.955) had no anchor and was voted away whole.
+_STEP = float(cv2.distanceTransform(np.array([[0, 1]], np.uint8), cv2.DIST_L2, 3)[0, 1])
+
+
 def _offsets(radius: int, step: int) -> np.ndarray:
     """(K, 2) int (dy, dx): the points of a square grid of spacing ``step`` within a disc of
     ``radius`` pixels, the centre left out."""
@@ -94,7 +100,7 @@ class EdgeRefiner:
         deepest = np.zeros(len(need), np.float32)
         np.maximum.at(deepest, label.ravel(), dist.ravel())
         need = np.minimum(need, 0.5 * deepest)
-        return dist >= np.maximum(need[label], 1.0)
+        return dist >= np.maximum(need[label], _STEP)
 
     def __call__(self, label_map: np.ndarray, bgr: np.ndarray, xyz: Optional[np.ndarray] = None) -> np.ndarray:
         """label_map: (H, W) int ids >= 0 (0 background); bgr: (H, W, 3) uint8; xyz: (H, W, 3)

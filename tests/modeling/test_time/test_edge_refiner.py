@@ -50,6 +50,57 @@ def test_a_blocky_square_snaps_to_the_colour_and_depth_edge():
     assert _errors(out, truth) <= 2
 
 
+@pytest.mark.parametrize("width", [4, 5, 8, 12, 16, 24, 32])
+def test_a_thin_bar_snaps_within_a_pixel_per_row(width):
+    """A bar narrower than twice the band keeps its medial core as anchors (down to the pixel
+    beside its outline: a 4-pixel bar's inner two), so it snaps to its edges, not away."""
+    rng = np.random.default_rng(width)
+    truth = np.zeros((H, W), np.int64)
+    truth[TOP:BOTTOM, 27:27 + width] = 1
+    bgr = np.where(truth[..., None] == 1, [40, 40, 200], [120, 120, 120]).astype(np.float64)
+    bgr = np.clip(bgr + rng.normal(0, 3, bgr.shape), 0, 255).astype(np.uint8)
+    z = np.where(truth == 1, 0.85, 0.9) + rng.normal(0, 0.001, truth.shape)
+    v, u = np.mgrid[0:H, 0:W]
+    xyz = np.stack([(u - W / 2) * z / 100, (v - H / 2) * z / 100, z], -1).astype(np.float32)
+    blocky = _blocky(truth)
+    assert (blocky == 1).any() and _errors(blocky, truth) > 0
+    assert _errors(_refiner()(blocky, bgr, xyz), truth) <= BOTTOM - TOP  # at most one pixel per row
+
+
+@pytest.mark.parametrize("shift", [(0, 5), (0, -5), (5, 0), (-5, 0)])
+def test_a_mask_five_pixels_off_snaps_back_under_the_defaults(shift):
+    """EdgeRefiner() as the shipped config runs it (band 8, anchors up to 20 pixels away, votes
+    weighted by distance at sigma_px 6) on a 96 x 128 crop of a 640 x 480-like camera (600 px
+    focal length), a greyish-blue box 5 cm in front of a grey table: a mask shifted by 5 pixels
+    comes back onto the box. For the pixels to flip, the right label's nearest anchors lie 9-13
+    pixels away, the wrong one's 4-8: a distance weight much steeper than exp(-d^2 / 2 sigma_px^2)
+    (d^2 / sigma_px, say) leaves over a hundred of them wrong."""
+    rng = np.random.default_rng(1)
+    truth = np.zeros((96, 128), np.int64)
+    truth[28:68, 40:88] = 1
+    bgr = np.where(truth[..., None] == 1, [100, 100, 150], [120, 120, 120]).astype(np.float64)
+    bgr = np.clip(bgr + rng.normal(0, 3, bgr.shape), 0, 255).astype(np.uint8)
+    z = np.where(truth == 1, 0.85, 0.9) + rng.normal(0, 0.001, truth.shape)
+    v, u = np.mgrid[0:96, 0:128]
+    xyz = np.stack([(u - 64) * z / 600, (v - 48) * z / 600, z], -1).astype(np.float32)
+    shifted = np.roll(truth, shift, axis=(0, 1))
+    assert _errors(shifted, truth) >= 400
+    assert _errors(EdgeRefiner()(shifted, bgr, xyz), truth) <= 4
+
+
+def test_an_object_whose_core_has_no_depth_is_not_made_worse():
+    """A black or shiny object: depth on its rim only. Its core's anchors vote by colour alone
+    (the 3-D term needs depth at both pixels; a missing point is no point at the origin), so its
+    outline still snaps."""
+    bgr, xyz, truth = _frame()
+    core = np.zeros_like(truth, dtype=bool)
+    core[TOP + 4:BOTTOM - 4, LEFT + 4:RIGHT - 4] = True
+    xyz[core] = 0.0
+    blocky = _blocky(truth)
+    assert _errors(blocky, truth) > 50
+    assert _errors(_refiner()(blocky, bgr, xyz), truth) <= 2
+
+
 @pytest.mark.parametrize("depth", ["none", "all missing", "half missing"])
 def test_colour_alone_snaps_where_depth_is_missing(depth):
     bgr, xyz, truth = _frame()
