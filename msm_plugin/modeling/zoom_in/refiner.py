@@ -205,8 +205,8 @@ class ZoomInRefiner(nn.Module):
                           f"stage's {received} objects ({', '.join(causes)})")]
 
     def _paste(self, crop: Dict[str, Any], crop_labels: Tensor) -> Tuple[Tensor, int]:
-        """The refined label map of one image, and how many of its crops' objects it holds (a
-        kept crop instance, or the object's own first-stage mask given back)."""
+        """The refined label map of one image, and how many of its crops' objects it holds (an
+        instance the published rule keeps, or the object's own first-stage mask given back)."""
         height, width = crop["image_size"]
         kept = filter_crop_labels(crop_labels, crop["masks"], threshold=self.overlap_threshold)
         pasted = kept
@@ -216,7 +216,8 @@ class ZoomInRefiner(nn.Module):
             pasted = torch.where(kept > 0, kept, extra)
         order = paste_order(pasted, crop["boxes"], crop["xyz"])
         refined = paste_crop_labels(pasted, crop["boxes"], order, height=height, width=width)
-        found = (pasted > 0).flatten(1).any(dim=1)  # (N,) crops that kept an instance
+        # (N,) crops that kept an instance of their object (min_inside's extra ones are neighbours)
+        found = (kept > 0).flatten(1).any(dim=1)
         if self.keep_unrefined:
             claimed = refined > 0
             refined = paste_unrefined(refined, crop["label_map"], kept, threshold=self.overlap_threshold)

@@ -237,3 +237,40 @@ def test_a_zoom_in_that_drops_most_first_stage_objects_says_so():
     assert torch.unique(out["refined_label_map"]).tolist() == [0, 1, 2] and out["notes"] == []
     (out,) = ZoomInRefiner(first_stage=GroundTruthStage(), second_stage=GreyLevelStage(), crop_size=13).eval()([scene()])
     assert out["notes"] == []
+
+
+class _BlindTo(GreyLevelStage):
+    """Second stage that never finds object ``k`` (its grey level) in any crop."""
+
+    def __init__(self, k):
+        super().__init__()
+        self.k = k
+
+    def forward(self, batched_inputs):
+        outs = super().forward(batched_inputs)
+        for out in outs:
+            out["label_map"] = torch.where(out["label_map"] == self.k, 0, out["label_map"])
+        return outs
+
+
+def test_an_object_whose_crop_keeps_only_a_min_inside_neighbour_keeps_its_first_stage_mask():
+    """A's crop: the second stage misses A and finds B, which lies 3/8 inside A's first-stage
+    mask and otherwise on uncovered pixels (kept by min_inside). B is no refinement of A: A
+    keeps its own first-stage pixels that B does not claim (keep_unrefined counts only the
+    instances the published rule keeps)."""
+    truth = torch.zeros(30, 40, dtype=torch.long)
+    truth[4:12, 4:12] = 1  # A
+    truth[4:12, 12:21] = 2  # B, beside A: the first stage joins its three left columns to A
+    first = torch.zeros_like(truth)
+    first[truth == 1] = 1
+    first[4:12, 12:15] = 1
+    sample = {"image": paint(truth), "label": first, "xyz": torch.ones(3, 30, 40)}
+    model = ZoomInRefiner(first_stage=GroundTruthStage(), second_stage=_BlindTo(1), crop_size=16,
+                          padding=0.5, keep_unrefined=True, min_inside=0.3).eval()
+    (out,) = model([sample])
+    refined = out["refined_label_map"]
+    a_ids, b_ids = torch.unique(refined[truth == 1]), refined[truth == 2]
+    b_id = int(torch.mode(b_ids).values)
+    assert a_ids.numel() == 1 and int(a_ids) not in (0, b_id)  # A, whole, apart from B
+    assert b_id != 0 and (b_ids == b_id).float().mean() >= 0.6  # B: from A's crop only (its edges resized)
+    assert torch.unique(refined).numel() == 3 and out["notes"] == []
