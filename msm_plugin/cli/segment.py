@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 
 from msm_plugin.data.camera import check_intrinsics, read_camera_json
-from msm_plugin.data.frame import Frame, find_frames, frame_name, load_frame
+from msm_plugin.data.frame import Frame, find_frames, frame_name, label_path, load_frame
 from msm_plugin.data.frame_check import FrameWarning, check_frame
 from msm_plugin.inference import Prediction, Predictor, check_input_size, check_score_threshold
 from msm_plugin.utils.errors import UserInputError, report_user_errors, sigterm_as_interrupt
@@ -183,18 +183,6 @@ def finish_interrupted_writes(output_dir: str) -> List[str]:
     return done
 
 
-def ground_truth_label_path(job: dict) -> str:
-    """Where tools/score_frames.py reads a frame's hand-made label: STEM-label.png beside
-    STEM-color.png (or beside the .pcd), else label/NAME.png beside rgb/NAME.png."""
-    if job.get("pcd") and not job.get("color"):
-        return os.path.splitext(job["pcd"])[0] + "-label.png"
-    color = job["color"]
-    if color.endswith("-color.png"):
-        return color[: -len("-color.png")] + "-label.png"
-    folder, name = os.path.split(color)
-    return os.path.join(os.path.dirname(folder), "label", os.path.splitext(name)[0] + ".png")
-
-
 def _entry(path: str) -> Optional[tuple]:
     """(device, inode of the folder, name): one directory entry however the path is spelt; None
     when the folder does not exist."""
@@ -215,7 +203,7 @@ def check_outputs_spare_inputs(output_dir: str, jobs: Sequence[dict], others: Se
     outputs = {_entry(p) for job in jobs for p in output_paths(output_dir, frame_name(**job)).values()}
     inputs = [(job[k], f"the input {job[k]}") for job in jobs for k in ("color", "depth", "pcd") if job.get(k)]
     for job in jobs:
-        label = ground_truth_label_path(job)
+        label = label_path(job)
         if os.path.lexists(label):
             inputs.append((label, f"the ground-truth label of {job.get('color') or job['pcd']} that "
                                   "tools/score_frames.py reads (msm-segment cannot tell it from an earlier run's "
@@ -402,10 +390,10 @@ def run(args: argparse.Namespace) -> List[dict]:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", FrameWarning)  # the Predictor's copies of the lines above
                 pred = predictor.predict(frame.bgr, frame.xyz, allow_missing_depth=args.allow_missing_depth)
-            written.append(write_outputs(args.output, frame, pred))
-        return written
             for note in pred.notes:  # a stage found no table plane, or dropped most objects: say so
                 tqdm.write(f"msm-segment: warning: {frame.name}: {note['message']}", file=sys.stderr)  # above the bar
+            written.append(write_outputs(args.output, frame, pred))
+        return written
 
 
 def _one_line(e: BaseException) -> str:
