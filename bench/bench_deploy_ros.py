@@ -55,19 +55,21 @@ def main() -> None:
     p.add_argument("--frames", type=int, default=10, help="pairs in the one-at-a-time row (after 1 warm-up)")
     p.add_argument("--rate", type=float, default=30.0, help="pairs per second in the stream row")
     p.add_argument("--stream-seconds", type=float, default=3.0)
+    p.add_argument("--domain-id", type=int, default=60 + os.getpid() % 40,
+                   help="ROS domain of the benchmark's private graph (default: one from the process id)")
     args = p.parse_args()
 
     from msm_plugin.inference import Predictor
-    from tests.helpers.ros_harness import RosGraph, make_frame
+    from msm_plugin.ros.loopback import LoopbackGraph, make_frame
 
     torch.set_num_threads(args.threads)
     h, w = args.size
     bgr, depth_mm, camera = make_frame(0, height=h, width=w)
     predictor = Predictor(input_size=tuple(args.input_size) if args.input_size else None)
     rows = []
-    with RosGraph(predictor, namespace="/bench", reliable=False, num_threads=args.threads) as g:
+    with LoopbackGraph(predictor, domain_id=args.domain_id, namespace="/bench", reliable=False,
+                       num_threads=args.threads) as g:
         g.publish_camera_info(camera, h, w)
-        g.wait_until(lambda: g.node._camera_info is not None, what="camera_info")
         sec = 1_000_000_000
 
         def one(k: int) -> float:

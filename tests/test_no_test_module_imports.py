@@ -36,3 +36,11 @@ def test_test_files_mirror_the_package():
     assert not strays, f"test folders that match no part of msm_plugin: {strays}"
     names = [p.name for p in TESTS.rglob("test_*.py")]
     assert len(names) == len(set(names)), "two test files share a name"
+
+
+def test_bench_scripts_import_no_test_code():
+    """bench/ measures the package: what a script needs lives in msm_plugin, not in tests/."""
+    bench = TESTS.parent / "bench"
+    offenders = [f"{path.name} imports {name}" for path in sorted(bench.glob("*.py"))
+                 for name in _imported_modules(path) if name.split(".")[0] in ("tests", "helpers", "conftest")]
+    assert not offenders, offenders

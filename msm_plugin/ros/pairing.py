@@ -13,7 +13,11 @@ class StampPairer:
     """Pairs each colour message with the depth message nearest in stamp, within ``slop``.
 
     Each side keeps its last ``buffer`` messages unpaired; a pair consumes both messages and
-    every older one on both sides (they can only pair with stale partners).
+    every older one on both sides (they can only pair with stale partners). A message dropped
+    without a partner is counted in ``unpaired``; ``misses`` counts those since the last pair
+    and ``nearest_miss_ns`` is the smallest stamp difference any of them had to a message of
+    the other side (None when the other side sent none: ``miss_side`` is the side of the last
+    one), which says why they do not pair.
     """
 
     def __init__(self, *, slop: float, buffer: int = 5):
@@ -22,27 +26,46 @@ class StampPairer:
             slop: largest stamp difference of a pair, seconds.
             buffer: unpaired messages kept per side.
         """
-        if slop < 0:
+        if not slop >= 0:
             raise ValueError(f"slop must be >= 0 seconds, got {slop}")
         self.slop_ns = int(round(slop * 1e9))
-        self._sides = {"color": deque(maxlen=buffer), "depth": deque(maxlen=buffer)}
+        self.buffer = int(buffer)
+        # per side: [stamp_ns, item, nearest stamp difference to the other side so far (None: none seen)]
+        self._sides = {"color": deque(), "depth": deque()}
         self.unpaired = 0  # messages dropped without a partner
+        self.misses = 0  # of those, since the last pair
+        self.nearest_miss_ns: Optional[int] = None
+        self.miss_side: Optional[str] = None
+
+    def _drop(self, side: str, entry: list) -> None:
+        self.unpaired += 1
+        self.misses += 1
+        self.miss_side = side
+        if entry[2] is not None and (self.nearest_miss_ns is None or entry[2] < self.nearest_miss_ns):
+            self.nearest_miss_ns = entry[2]
 
     def add(self, side: str, stamp_ns: int, item: Any) -> Optional[Tuple[Any, Any]]:
         """Add a message of ``side`` ("color" or "depth"); returns (colour item, depth item) when
         it completes a pair, else None."""
         other_side = "depth" if side == "color" else "color"
         mine, other = self._sides[side], self._sides[other_side]
-        if len(mine) == mine.maxlen:
-            self.unpaired += 1
-        mine.append((stamp_ns, item))
+        if len(mine) == self.buffer:
+            self._drop(side, mine.popleft())
+        entry = [stamp_ns, item, None]
+        for e in other:
+            gap = abs(e[0] - stamp_ns)
+            e[2] = gap if e[2] is None else min(e[2], gap)
+            entry[2] = gap if entry[2] is None else min(entry[2], gap)
+        mine.append(entry)
         best = min(other, key=lambda e: abs(e[0] - stamp_ns), default=None)
         if best is None or abs(best[0] - stamp_ns) > self.slop_ns:
             return None
-        for queue, stamp in ((mine, stamp_ns), (other, best[0])):
-            while queue and queue[0][0] <= stamp:
-                if queue.popleft()[0] != stamp:
-                    self.unpaired += 1
+        for queue_side, queue, used in ((side, mine, entry), (other_side, other, best)):
+            while queue and queue[0][0] <= used[0]:
+                e = queue.popleft()
+                if e is not used:
+                    self._drop(queue_side, e)
+        self.misses, self.nearest_miss_ns = 0, None
         return (item, best[1]) if side == "color" else (best[1], item)
 
 

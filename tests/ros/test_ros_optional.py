@@ -5,7 +5,7 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[2] / "msm_plugin"
 ROS_MODULES = {"rclpy", "sensor_msgs", "std_msgs", "std_srvs", "visualization_msgs", "builtin_interfaces",
-               "geometry_msgs", "rosidl_runtime_py"}
+               "geometry_msgs", "rosidl_runtime_py", "rcl_interfaces"}
 
 
 def _imported(tree: ast.AST):
