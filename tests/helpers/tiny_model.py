@@ -1,5 +1,11 @@
-"""A tiny, seeded MSMFormer RGB-D in the layout of the real-frames config (a TestTimeWrapper with
-an input size and a table refiner), saved as YAML + weights, and a box scene frame to run it on."""
+"""The tests' tiny, seeded MSMFormer RGB-D, in two forms of one set of sizes:
+
+- ``tiny_msmformer``: the network built from its classes (UCN RGB-D backbone, 2-layer
+  decoder, a criterion), for the modelling tests, with ``random_input`` frames;
+- ``tiny_config`` / ``save_tiny_model``: the real-frames config (a TestTimeWrapper with an
+  input size and a table refiner) around a 1-layer one, saved as YAML + weights, with
+  ``box_frame`` to run it on.
+"""
 from pathlib import Path
 from typing import Tuple
 
@@ -8,10 +14,45 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[2]
 REAL_CONFIG = ROOT / "configs" / "synthetic" / "msmformer_rgbd_real.py"
-TINY = ["backbone.width=4", "backbone.embedding_dim=8", "pixel_decoder.in_channels=8", "pixel_decoder.mask_dim=16",
-        "transformer_decoder.in_channels=8", "transformer_decoder.hidden_dim=16", "transformer_decoder.mask_dim=16",
-        "transformer_decoder.nheads=2", "transformer_decoder.dim_feedforward=16", "transformer_decoder.num_layers=1",
-        "topk=4", "score_threshold=0.0"]
+# the sizes every tiny MSMFormer here has: part -> argument -> value
+TINY_SIZES = {
+    "backbone": {"width": 4, "embedding_dim": 8},
+    "pixel_decoder": {"in_channels": 8, "mask_dim": 16},
+    "transformer_decoder": {"in_channels": 8, "hidden_dim": 16, "mask_dim": 16, "nheads": 2},
+}
+NUM_QUERIES = 6  # tiny_msmformer's
+# tiny_config's overrides of the real-frames config's MSMFormer: the sizes, a 1-layer decoder,
+# and every query kept (topk 4, no score threshold)
+TINY = [f"{part}.{arg}={value}" for part, args in TINY_SIZES.items() for arg, value in args.items()] + [
+    "transformer_decoder.dim_feedforward=16", "transformer_decoder.num_layers=1", "topk=4", "score_threshold=0.0"]
+
+
+def tiny_msmformer(decoder: str = "MSDecoder", **kw):
+    """An MSMFormer of TINY_SIZES (seed 0): UCN RGB-D backbone, a 2-layer ``decoder`` of
+    NUM_QUERIES queries, a criterion of 128 points; ``kw`` for MSMFormer."""
+    from msm_plugin.modeling import HungarianMatcher, MSMFormer, SetCriterion
+    from msm_plugin.modeling.backbone import UCNRGBDBackbone
+    from msm_plugin.modeling.pixel_decoder import SimplePixelDecoder
+    from msm_plugin.registry import build_transformer_decoder
+
+    torch.manual_seed(0)
+    return MSMFormer(
+        backbone=UCNRGBDBackbone(fusion="add", **TINY_SIZES["backbone"]),
+        pixel_decoder=SimplePixelDecoder(**TINY_SIZES["pixel_decoder"]),
+        transformer_decoder=build_transformer_decoder(
+            name=decoder, num_queries=NUM_QUERIES, dim_feedforward=32, num_layers=2,
+            **TINY_SIZES["transformer_decoder"]),
+        criterion=SetCriterion(matcher=HungarianMatcher(num_points=128), num_points=128),
+        **kw,
+    )
+
+
+def random_input(h: int, w: int, seed: int = 0) -> dict:
+    """A model input of random pixels: {"image": (3, h, w) uint8, "xyz": (3, h, w) float in [0, 1)}."""
+    g = torch.Generator().manual_seed(seed)
+    image = torch.randint(0, 256, (3, h, w), dtype=torch.uint8, generator=g)
+    xyz = torch.rand(3, h, w, generator=g)
+    return {"image": image, "xyz": xyz}
 
 
 def tiny_config(input_size=(48, 64), *, edges: bool = False):

@@ -3,7 +3,7 @@ import torch
 from torch import nn
 
 from msm_plugin.utils.compile import CompiledForward
-from helpers.tiny_msmformer import frame, tiny_model
+from helpers.tiny_model import random_input, tiny_msmformer
 
 
 class _Affine(nn.Module):
@@ -72,9 +72,9 @@ def test_working_compile_is_used(monkeypatch):
 def test_msmformer_compile_backbone_keeps_keys_and_outputs(monkeypatch):
     fake, calls = _failing_compile(RuntimeError("compiler missing"))
     monkeypatch.setattr(torch, "compile", fake)
-    plain, compiled = tiny_model(), tiny_model(compile_backbone=True)
+    plain, compiled = tiny_msmformer(), tiny_msmformer(compile_backbone=True)
     assert list(plain.state_dict()) == list(compiled.state_dict())
-    inputs = [frame(32, 32)]
+    inputs = [random_input(32, 32)]
     plain.eval(), compiled.eval()
     with torch.no_grad():
         a, b = plain(inputs)[0], compiled(inputs)[0]

@@ -2,7 +2,7 @@
 import pytest
 import torch
 
-from helpers.tiny_msmformer import NUM_QUERIES, frame, tiny_model
+from helpers.tiny_model import NUM_QUERIES, random_input, tiny_msmformer
 from helpers.tolerance import assert_close_scaled
 
 
@@ -24,7 +24,7 @@ def synthetic_scene(seed):
 
 @pytest.mark.parametrize("decoder", ["MSDecoder", "MaskedDecoder"])
 def test_a_few_training_steps_reduce_the_loss(decoder):
-    model = tiny_model(decoder).train()
+    model = tiny_msmformer(decoder).train()
     batch = [synthetic_scene(0), synthetic_scene(1)]
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     history = []
@@ -42,8 +42,8 @@ def test_a_few_training_steps_reduce_the_loss(decoder):
 
 
 def test_training_with_an_image_without_objects():
-    model = tiny_model().train()
-    empty = dict(frame(32, 32), instances={"masks": torch.zeros(0, 32, 32, dtype=torch.bool),
+    model = tiny_msmformer().train()
+    empty = dict(random_input(32, 32), instances={"masks": torch.zeros(0, 32, 32, dtype=torch.bool),
                                            "classes": torch.zeros(0, dtype=torch.long)})
     losses = model([empty])
     sum(losses.values()).backward()
@@ -52,8 +52,8 @@ def test_training_with_an_image_without_objects():
 
 @pytest.mark.parametrize("size,out", [((97, 131), None), ((40, 36), (80, 72))])
 def test_inference_output_is_well_formed_at_any_size(size, out):
-    model = tiny_model(score_threshold=0.0).eval()
-    inp = frame(*size)
+    model = tiny_msmformer(score_threshold=0.0).eval()
+    inp = random_input(*size)
     if out is not None:
         inp.update(height=out[0], width=out[1])
     with torch.no_grad():
@@ -72,22 +72,22 @@ def test_inference_output_is_well_formed_at_any_size(size, out):
 
 
 def test_raw_outputs_are_at_the_padded_resolution():
-    model = tiny_model().eval()
+    model = tiny_msmformer().eval()
     with torch.no_grad():
-        out = model.raw_outputs([frame(97, 131)])
+        out = model.raw_outputs([random_input(97, 131)])
     assert out["pred_logits"].shape == (1, NUM_QUERIES, 3)
     assert out["pred_masks"].shape == (1, NUM_QUERIES, 128, 160)
 
 
 def test_inference_is_deterministic():
-    model = tiny_model(score_threshold=0.0).eval()
+    model = tiny_msmformer(score_threshold=0.0).eval()
     with torch.no_grad():
-        a, b = model([frame(33, 35)])[0], model([frame(33, 35)])[0]
+        a, b = model([random_input(33, 35)])[0], model([random_input(33, 35)])[0]
     assert torch.equal(a["label_map"], b["label_map"])
 
 
 def test_most_confident_mask_wins_and_confidence_is_normalised():
-    model = tiny_model(score_threshold=0.0, topk=4).eval()
+    model = tiny_msmformer(score_threshold=0.0, topk=4).eval()
     logits = torch.tensor([[-9.0, 5.0, -9.0], [-9.0, 1.0, 0.0], [-9.0, -9.0, 9.0]])
     mask_logits = torch.full((3, 4, 4), -5.0)
     mask_logits[0, :2, :] = 4.0  # most confident, top half
@@ -104,7 +104,7 @@ def test_most_confident_mask_wins_and_confidence_is_normalised():
 
 @pytest.mark.parametrize("threshold,kept", [(0.0, 3), (0.3, 3), (0.5, 2), (1.0, 2)])
 def test_overlap_threshold_drops_masks_mostly_covered_by_more_confident_ones(threshold, kept):
-    model = tiny_model(score_threshold=0.0, topk=3, overlap_threshold=threshold).eval()
+    model = tiny_msmformer(score_threshold=0.0, topk=3, overlap_threshold=threshold).eval()
     logits = torch.tensor([[-9.0, 5.0, -9.0], [-9.0, 3.0, 0.0], [-9.0, 1.0, 0.0], [-9.0, -9.0, 9.0]])
     mask_logits = torch.full((4, 4, 8), -5.0)
     mask_logits[0, :, :4] = 4.0  # most confident: the left half (16 pixels)
@@ -119,20 +119,20 @@ def test_overlap_threshold_drops_masks_mostly_covered_by_more_confident_ones(thr
     assert torch.all(lm[:, 4] == (3 if kept == 3 else 0))  # the dropped mask's free column
     assert torch.all((res["confidence"] > 0) == (lm > 0))
     with pytest.raises(ValueError, match="overlap_threshold must be in"):
-        tiny_model(overlap_threshold=1.5)
+        tiny_msmformer(overlap_threshold=1.5)
 
 
 def test_score_threshold_filters_instances():
-    model = tiny_model(score_threshold=1.0).eval()
+    model = tiny_msmformer(score_threshold=1.0).eval()
     with torch.no_grad():
-        (res,) = model([frame(32, 32)])
+        (res,) = model([random_input(32, 32)])
     assert res["instances"]["masks"].shape == (0, 32, 32)
     assert torch.all(res["label_map"] == 0) and torch.all(res["confidence"] == 0)
 
 
 def test_nan_and_inf_in_xyz_count_as_missing_depth():
-    model = tiny_model().eval()
-    inp = frame(32, 32)
+    model = tiny_msmformer().eval()
+    inp = random_input(32, 32)
     bad = dict(inp, xyz=inp["xyz"].clone())
     bad["xyz"][:, :5, :5] = float("nan")
     bad["xyz"][0, 10, 10] = float("inf")
@@ -158,31 +158,31 @@ def test_nan_and_inf_in_xyz_count_as_missing_depth():
     ],
 )
 def test_bad_inputs_get_clear_errors(change, error, match):
-    model = tiny_model().eval()
-    inp = frame(32, 32)
+    model = tiny_msmformer().eval()
+    inp = random_input(32, 32)
     change(inp)
     with pytest.raises(error, match=match):
         model([inp])
 
 
 def test_the_query_count_is_the_decoders():
-    assert tiny_model().num_queries == NUM_QUERIES
+    assert tiny_msmformer().num_queries == NUM_QUERIES
     # configs that still list model.num_queries load when it agrees with the decoder's
-    assert tiny_model(num_queries=NUM_QUERIES).num_queries == NUM_QUERIES
+    assert tiny_msmformer(num_queries=NUM_QUERIES).num_queries == NUM_QUERIES
     with pytest.raises(ValueError, match="transformer_decoder.num_queries"):
-        tiny_model(num_queries=NUM_QUERIES + 1)
+        tiny_msmformer(num_queries=NUM_QUERIES + 1)
 
 
 def test_bad_constructor_arguments():
     with pytest.raises(ValueError, match="input_format"):
-        tiny_model(input_format="depth")
-    model = tiny_model().train()
+        tiny_msmformer(input_format="depth")
+    model = tiny_msmformer().train()
     with pytest.raises(ValueError, match="instances"):
-        model([frame(32, 32)])
+        model([random_input(32, 32)])
 
 
 def test_training_step_under_cpu_bfloat16_autocast():
-    model = tiny_model().train()
+    model = tiny_msmformer().train()
     with torch.autocast("cpu", dtype=torch.bfloat16):
         losses = model([synthetic_scene(0)])
     total = sum(losses.values())
@@ -193,20 +193,20 @@ def test_training_step_under_cpu_bfloat16_autocast():
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_training_step_and_inference_under_autocast():
-    model = tiny_model(score_threshold=0.0).cuda().train()
+    model = tiny_msmformer(score_threshold=0.0).cuda().train()
     with torch.autocast("cuda", dtype=torch.float16):
         losses = model([synthetic_scene(0), synthetic_scene(1)])
     sum(losses.values()).backward()
     assert all(torch.isfinite(v) for v in losses.values())
     model.eval()
     with torch.no_grad(), torch.autocast("cuda", dtype=torch.float16):
-        (res,) = model([frame(45, 61)])
+        (res,) = model([random_input(45, 61)])
     assert res["label_map"].shape == (45, 61) and res["label_map"].is_cuda
     assert res["confidence"].max() <= 1
 
 
 def test_a_pooled_memory_trains_and_predicts_at_full_resolution():
-    model = tiny_model()
+    model = tiny_msmformer()
     model.sem_seg_head.pixel_decoder.memory_stride = 2
     model.train()
     losses = model([synthetic_scene(0), synthetic_scene(1)])
@@ -214,12 +214,12 @@ def test_a_pooled_memory_trains_and_predicts_at_full_resolution():
     assert model.sem_seg_head.predictor.query_feat.weight.grad.abs().sum() > 0
     model.eval()
     with torch.no_grad():
-        out = model([frame(32, 32)])[0]
+        out = model([random_input(32, 32)])[0]
     assert tuple(out["label_map"].shape) == (32, 32)
 
 
 def test_a_frozen_backbone_gets_no_gradients_and_keeps_its_statistics():
-    model = tiny_model(freeze_backbone=True).train()
+    model = tiny_msmformer(freeze_backbone=True).train()
     assert not model.backbone.training and model.sem_seg_head.training
     bn = model.backbone.fcn.resnet34_8s.bn1
     before = bn.running_mean.clone()

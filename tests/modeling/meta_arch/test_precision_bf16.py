@@ -15,7 +15,7 @@ from msm_plugin.modeling.transformer_decoder.sparse_attention import (
 )
 from msm_plugin.utils import precision as P
 from msm_plugin.utils.errors import UserInputError
-from tests.helpers.tiny_msmformer import frame, tiny_model
+from helpers.tiny_model import random_input, tiny_msmformer
 from tests.helpers.tolerance import assert_close_scaled, scaled_error
 
 # bfloat16 keeps 8 significant bits (resolution 2^-8 = 3.9e-3); the tiny models' outputs
@@ -38,8 +38,8 @@ def no_native_bf16(monkeypatch):
 
 @pytest.mark.parametrize("impl", ["sparse", "sdpa"])
 def test_bf16_inference_runs_and_agrees_with_fp32(impl, no_native_bf16):
-    model = _impl(tiny_model(), impl).eval()
-    inputs = [frame(64, 96, seed=s) for s in range(2)]
+    model = _impl(tiny_msmformer(), impl).eval()
+    inputs = [random_input(64, 96, seed=s) for s in range(2)]
     with torch.no_grad():
         fp32 = model.raw_outputs(inputs)
         model.precision = "bf16"
@@ -56,8 +56,8 @@ def test_bf16_inference_runs_and_agrees_with_fp32(impl, no_native_bf16):
 
 
 def test_precision_fp32_and_auto_without_native_bf16_are_the_fp32_model(no_native_bf16):
-    model = tiny_model().eval()
-    inputs = [frame(48, 64)]
+    model = tiny_msmformer().eval()
+    inputs = [random_input(48, 64)]
     with torch.no_grad():
         before = model.raw_outputs(inputs)
         model.precision = "auto"
@@ -69,7 +69,7 @@ def test_precision_fp32_and_auto_without_native_bf16_are_the_fp32_model(no_nativ
 
 def test_a_bad_precision_is_a_clear_error():
     with pytest.raises(UserInputError, match="MSMFormer: precision='half'"):
-        tiny_model(precision="half")
+        tiny_msmformer(precision="half")
 
 
 def _cross_attention_inputs(seed=0, h=24, w=40, heads=2, d=8, c_in=6, nq=5):
@@ -114,7 +114,7 @@ def test_mask_product_equals_einsum_in_either_memory_format(channels_last):
 def _batch(n=2, h=48, w=64):
     out = []
     for s in range(n):
-        d = frame(h, w, seed=s)
+        d = random_input(h, w, seed=s)
         masks = torch.zeros(2, h, w, dtype=torch.bool)
         masks[0, 5:20, 5:25], masks[1, 25:40, 30:60] = True, True
         d["instances"] = {"masks": masks, "classes": torch.ones(2, dtype=torch.int64)}
@@ -127,7 +127,7 @@ def test_bf16_training_step_keeps_losses_matcher_and_optimizer_in_fp32(no_native
     seen = []
     losses = {}
     for amp in (False, True):
-        model = tiny_model().train()
+        model = tiny_msmformer().train()
         model.criterion.register_forward_pre_hook(
             lambda m, args: seen.append((args[0]["pred_masks"].dtype, args[0]["aux_outputs"][0]["pred_masks"].dtype))
         )
