@@ -39,6 +39,7 @@ import json
 import math
 import threading
 import time
+import warnings as warnings_module  # "warnings" names check_frame's list below
 from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any, Deque, Optional, Sequence
@@ -58,7 +59,7 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
 from msm_plugin.data.camera import check_intrinsics
-from msm_plugin.data.frame_check import check_frame, new_warnings
+from msm_plugin.data.frame_check import FrameWarning, check_frame, new_warnings
 from msm_plugin.data.io import MAX_PIXELS_ENV, max_image_pixels
 from msm_plugin.utils.errors import UserFacingError, UserInputError, report_user_errors, sigterm_as_interrupt
 from msm_plugin.utils.precision import PRECISIONS
@@ -430,7 +431,12 @@ class SegmentationNode(Node):
                 bgr, xyz, warnings = self._decode(job)
                 for text in new_warnings(warnings, self._warned):
                     self.get_logger().warning(f"{text} (logged once)")
-                pred = self.predictor.predict(bgr, xyz)
+                with warnings_module.catch_warnings():
+                    warnings_module.simplefilter("ignore", FrameWarning)  # the Predictor's copies of the lines above
+                    pred = self.predictor.predict(bgr, xyz)
+                for note in getattr(pred, "notes", None) or ():  # a stage found no plane, or dropped most objects
+                    if new_warnings([f"note {note['stage']} {note['reason']}"], self._warned):
+                        self.get_logger().warning(f"{note['message']} (logged once per cause)")
                 text = self._publish(job, bgr, xyz, pred)
             except (BadInput, _ShuttingDown):
                 raise

@@ -581,3 +581,24 @@ def test_sigint_or_sigterm_with_a_frame_in_flight_exits_cleanly(tmp_path):
     for sig, run in runs.items():
         out, err = run.communicate(timeout=30)
         assert run.returncode == 0 and "context is invalid" not in err and "Traceback" not in err, (sig, err)
+
+
+def test_a_stage_that_dropped_most_objects_is_logged_once_per_cause(capfd):
+    """Prediction.notes (a stage found no plane, or dropped most of the network's objects) reach
+    the node's log, once per stage and reason however many frames carry them."""
+    note = {"stage": "table", "reason": "no_plane", "message": "the table refiner found no table plane"}
+
+    class Noted(FixedPredictor):
+        def predict(self, bgr, xyz):
+            out = super().predict(bgr, xyz)
+            out.notes = [note]
+            return out
+
+    bgr, depth = small_frame()
+    with RosGraph(Noted(boxes_label()), namespace="/t_notes") as g:
+        g.publish_camera_info(SMALL_CAMERA, SH, SW)
+        for k in (1, 2, 3):
+            g.publish_pair(bgr, depth, k * SEC)
+            g.wait_until(lambda: g.label_at(k * SEC) is not None, timeout=10, what=f"label {k}")
+    err = capfd.readouterr().err
+    assert err.count(note["message"]) == 1, err[-2000:]
