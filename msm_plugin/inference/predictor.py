@@ -258,7 +258,8 @@ def _with_model(wrapper, model):
     from msm_plugin.modeling.test_time import TestTimeWrapper
 
     return TestTimeWrapper(model=model, input_size=wrapper.input_size, table_refiner=wrapper.table_refiner,
-                           edge_refiner=wrapper.edge_refiner, final_edge_refiner=wrapper.final_edge_refiner)
+                           edge_refiner=wrapper.edge_refiner, final_edge_refiner=wrapper.final_edge_refiner,
+                           keep_aspect=wrapper.keep_aspect)
 
 
 class Predictor:

@@ -6,7 +6,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["ImageBatch", "batch_inputs", "check_inputs", "clean_xyz", "model_input", "pad_to", "padded_size"]
+__all__ = ["ImageBatch", "batch_inputs", "check_inputs", "clean_xyz", "content_size", "model_input", "pad_to",
+           "padded_size"]
 
 ArrayT = TypeVar("ArrayT", Tensor, np.ndarray)
 
@@ -84,6 +85,8 @@ def check_inputs(batched_inputs: Sequence[dict], *, use_xyz: Optional[bool] = Tr
             raise TypeError(f"{where}: input {i} 'image' must be uint8 BGR, got {image.dtype}")
         if image.dim() != 3 or image.shape[0] != 3:
             raise ValueError(f"{where}: input {i} 'image' must be (3, H, W), got shape {tuple(image.shape)}")
+        if d.get("image_size") is not None:
+            _check_image_size(d["image_size"], tuple(image.shape[-2:]), f"{where}: input {i}")
     if use_xyz is False:
         return False
     has_xyz = [d.get("xyz") is not None for d in batched_inputs]
@@ -108,6 +111,20 @@ def check_inputs(batched_inputs: Sequence[dict], *, use_xyz: Optional[bool] = Tr
                 f"{tuple(xyz.shape[-2:])} differ in size"
             )
     return True
+
+
+def _check_image_size(value, shape: Tuple[int, int], where: str) -> None:
+    ok = isinstance(value, (tuple, list)) and len(value) == 2
+    ok = ok and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in value)
+    if not ok or not (1 <= value[0] <= shape[0] and 1 <= value[1] <= shape[1]):
+        raise ValueError(f"{where} 'image_size' must be (h, w) integers within the image's {shape}, got {value!r}")
+
+
+def content_size(d: dict) -> Tuple[int, int]:
+    """(h, w) of an input's content: its optional "image_size" (the top-left region that holds
+    the frame; the rest is padding, e.g. a TestTimeWrapper's letterbox), else its image's (H, W)."""
+    size = d.get("image_size")
+    return tuple(d["image"].shape[-2:]) if size is None else (int(size[0]), int(size[1]))
 
 
 def padded_size(sizes: Sequence[Tuple[int, int]], size_divisibility: int = 1) -> Tuple[int, int]:
@@ -147,8 +164,11 @@ def batch_inputs(
     """Check (:func:`check_inputs`), normalise and zero-pad a batch of input dicts.
 
     images[i] = (image - pixel_mean) / pixel_std in float32; xyz[i] = :func:`clean_xyz` of the
-    input's XYZ; both zero-padded at the bottom/right to :func:`padded_size`. The result is
-    on ``pixel_mean``'s device.
+    input's XYZ; both zero-padded at the bottom/right to :func:`padded_size` of the images'
+    sizes. An input with "image_size" (h, w) keeps only that top-left region: the rest is
+    padding too (0 after normalisation, i.e. the mean colour, and no depth), and
+    ``image_sizes[i]`` is (h, w), so the models crop their outputs to it
+    (:func:`content_size`). The result is on ``pixel_mean``'s device.
 
     Args:
         pixel_mean, pixel_std: (3, 1, 1) float32 per-channel statistics, 0..255 units, in
@@ -158,12 +178,15 @@ def batch_inputs(
     """
     has_xyz = check_inputs(batched_inputs, use_xyz=use_xyz, where=where)
     device = pixel_mean.device
-    sizes = [tuple(d["image"].shape[-2:]) for d in batched_inputs]
-    size = padded_size(sizes, size_divisibility)
+    sizes = [content_size(d) for d in batched_inputs]
+    size = padded_size([tuple(d["image"].shape[-2:]) for d in batched_inputs], size_divisibility)
+    # [..., :h, :w] is the whole image unless "image_size" marks padding (then padded again, with zeros)
     images = torch.stack([
-        pad_to((d["image"].to(device, torch.float32) - pixel_mean) / pixel_std, size) for d in batched_inputs
+        pad_to((d["image"][..., :h, :w].to(device, torch.float32) - pixel_mean) / pixel_std, size)
+        for d, (h, w) in zip(batched_inputs, sizes)
     ])
     xyz = None
     if has_xyz:
-        xyz = torch.stack([pad_to(clean_xyz(d["xyz"].to(device, torch.float32)), size) for d in batched_inputs])
+        xyz = torch.stack([pad_to(clean_xyz(d["xyz"][..., :h, :w].to(device, torch.float32)), size)
+                           for d, (h, w) in zip(batched_inputs, sizes)])
     return ImageBatch(images, xyz, sizes)

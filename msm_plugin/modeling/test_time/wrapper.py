@@ -7,7 +7,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from msm_plugin.data.transforms import resize_rgbd
+from msm_plugin.data.transforms import letterbox_rgbd, resize_rgbd
 from msm_plugin.registry import META_ARCH_REGISTRY
 from msm_plugin.structures import check_inputs, model_input
 from msm_plugin.utils.arrays import as_numpy
@@ -44,8 +44,13 @@ class TestTimeWrapper(nn.Module):
     ``model`` is any model of the inference contract of docs/CONTRACTS.md (MSMFormer, UCN, a
     ZoomInRefiner of two of them, an ONNX runner). Per input dict (image and XYZ at the
     frame's size): image and XYZ are resized to ``input_size`` (bilinear / nearest, as the
-    data mapper resizes training samples), the model runs with outputs at the input's
-    "height" x "width", and with a ``table_refiner`` the model's final label map (its
+    data mapper resizes training samples): with ``keep_aspect`` (the default) scaled by one
+    factor to fit inside it and padded at the bottom/right to it (zeros: no depth; the
+    model input's "image_size" is the frame's (h', w') there, so the model normalises the
+    padding to 0 as it does its own size_divisibility padding, finds no object in it and
+    crops it off its outputs before resizing them; a ZoomInRefiner cuts its crops from that
+    region), else squeezed to it. The model runs with outputs at the input's "height" x
+    "width", and with a ``table_refiner`` the model's final label map (its
     ``refined_label_map`` when it has one, else ``label_map``) is refined with the input's
     full-resolution XYZ (:class:`TableRefiner`). With an ``edge_refiner`` the outlines of that
     label map are snapped to the full-resolution frame's colour and depth edges
@@ -68,9 +73,17 @@ class TestTimeWrapper(nn.Module):
     checkpoint of the model loads into it and vice versa. In training mode it is the model
     (tools/train_net.py trains :func:`trained_model` of it).
 
+    Padding goes at the bottom and right, not centred: the frame keeps its origin, so one
+    "image_size" (h', w') describes it and the models reuse the crop they make for their
+    size_divisibility padding, which is at the bottom/right too (the network saw such zero
+    rows in training: 240 rows pad to 256). A frame of ``input_size``'s aspect (640 x 480 at
+    240 x 320) is not padded: its input is exactly the squeezed one.
+
     Args:
         model: the segmenter.
         input_size: (h, w) the model runs at, or None for the input's own size.
+        keep_aspect: fit the frame inside ``input_size`` and pad it (True), or squeeze it
+            to ``input_size`` (False: the behaviour before padding, for comparison).
         table_refiner: a TableRefiner, or None to keep the model's masks.
         edge_refiner: an EdgeRefiner for the model's label map (before the table refiner), or
             None to keep the model's outlines.
@@ -79,12 +92,15 @@ class TestTimeWrapper(nn.Module):
     """
 
     def __init__(self, *, model: nn.Module, input_size: Optional[Sequence[int]] = None, table_refiner=None,
-                 edge_refiner=None, final_edge_refiner=None):
+                 edge_refiner=None, final_edge_refiner=None, keep_aspect: bool = True):
         super().__init__()
         if input_size is not None and (len(input_size) != 2 or min(int(s) for s in input_size) < 1):
             raise ValueError(f"TestTimeWrapper: input_size must be (h, w) >= 1, got {input_size}")
         self.model = model
         self.input_size = None if input_size is None else tuple(int(s) for s in input_size)
+        if not isinstance(keep_aspect, (bool, np.bool_)):
+            raise ValueError(f"TestTimeWrapper: keep_aspect must be True or False, got {keep_aspect!r}")
+        self.keep_aspect = bool(keep_aspect)
         self.table_refiner = table_refiner
         self.edge_refiner = edge_refiner
         self.final_edge_refiner = final_edge_refiner
@@ -93,8 +109,8 @@ class TestTimeWrapper(nn.Module):
 
     def with_stages(self, **changes) -> "TestTimeWrapper":
         """A wrapper of the same model with the same test-time stages, except those in
-        ``changes`` (any of input_size, table_refiner, edge_refiner, final_edge_refiner)."""
-        stages = dict(input_size=self.input_size, table_refiner=self.table_refiner,
+        ``changes`` (any of input_size, keep_aspect, table_refiner, edge_refiner, final_edge_refiner)."""
+        stages = dict(input_size=self.input_size, keep_aspect=self.keep_aspect, table_refiner=self.table_refiner,
                       edge_refiner=self.edge_refiner, final_edge_refiner=self.final_edge_refiner)
         unknown = sorted(set(changes) - set(stages))
         if unknown:
@@ -115,16 +131,25 @@ class TestTimeWrapper(nn.Module):
             return [self._refine(x, out) for x, out in zip(batched_inputs, outputs)]
 
     def _resized(self, x: Dict[str, Any]) -> Dict[str, Any]:
-        """The model's input: ``x`` at ``input_size``, outputs asked at x's height x width."""
+        """The model's input: ``x`` at ``input_size`` (fitted and padded with ``keep_aspect``,
+        its "image_size" the frame's region then), outputs asked at x's height x width."""
         size = tuple(x["image"].shape[-2:])
         if self.input_size is None or self.input_size == size:
             return x
         device = x["image"].device
         bgr = _hwc(x["image"])
-        xyz = x.get("xyz")
-        bgr, xyz = resize_rgbd(bgr, None if xyz is None else _hwc(xyz), self.input_size)
-        return {**x, **model_input(bgr, xyz, height=x.get("height", size[0]), width=x.get("width", size[1]),
-                                   device=device)}
+        xyz = None if x.get("xyz") is None else _hwc(x["xyz"])
+        content = self.input_size
+        if self.keep_aspect:
+            bgr, xyz, content = letterbox_rgbd(bgr, xyz, self.input_size)
+        else:
+            bgr, xyz = resize_rgbd(bgr, xyz, self.input_size)
+        out = {k: v for k, v in x.items() if k != "image_size"}  # the frame's own, if any, is replaced
+        out.update(model_input(bgr, xyz, height=x.get("height", size[0]), width=x.get("width", size[1]),
+                               device=device))
+        if content != self.input_size:
+            out["image_size"] = content
+        return out
 
     def _refine(self, x: Dict[str, Any], out: Dict[str, Any]) -> Dict[str, Any]:
         if out.get("refined_label_map") is not None:  # a ZoomInRefiner's: refine the final masks

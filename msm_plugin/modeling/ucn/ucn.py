@@ -40,7 +40,8 @@ class UCN(nn.Module):
     ones}, "label_map": (H, W) int64, "confidence": (H, W)}: the mean shift clusters, the
     largest one background; objects failing the depth filter dropped, ids 1..N by decreasing
     size. ``confidence`` is max(0, cos) between a pixel's embedding and its cluster's centre,
-    0 on background. Outputs are resized to the input's "height"/"width" when given.
+    0 on background. Only an input's "image_size" region is clustered (the rest is padding);
+    outputs are resized to the input's "height"/"width" when given.
 
     Args:
         backbone: module with forward(image (B, 3, H, W), xyz (B, 3, H, W) or None) ->
@@ -167,8 +168,9 @@ class UCN(nn.Module):
         cos = (x.float() * result.centers[labels]).sum(dim=1).clamp(min=0, max=1)
         label_map = labels.view(h, w)
         if self.depth_filter_threshold is not None and "xyz" in item:
+            # the input's content region (its "image_size"; the embedding is cropped to it)
             label_map = filter_labels_by_depth(
-                label_map, item["xyz"].to(label_map.device), self.depth_filter_threshold
+                label_map, item["xyz"][:, :h, :w].to(label_map.device), self.depth_filter_threshold
             )
         label_map = renumber_labels(label_map)
         confidence = torch.where(label_map > 0, cos.view(h, w), torch.zeros_like(cos.view(h, w)))

@@ -9,6 +9,7 @@ from msm_plugin.registry import META_ARCH_REGISTRY
 from msm_plugin.structures import (
     check_inputs,
     clean_xyz,
+    content_size,
     filter_labels_by_depth,
     label_map_to_masks,
     renumber_labels,
@@ -32,9 +33,11 @@ class ZoomInRefiner(nn.Module):
     ``msm_plugin.structures.check_inputs`` (XYZ optional, for all inputs or none) and XYZ is
     cleaned by ``clean_xyz`` (missing depth as 0) before cropping.
 
-    Per image: the first-stage label map goes through the depth filter (when XYZ is given and
-    ``depth_filter_threshold`` is set); each remaining object gets its tight box padded by
-    ``padding`` x the box width in x and x its height in y, clipped to the image; RGB and XYZ
+    Per image (its "image_size" region when the input has one: the rest is padding, which the
+    first stage's outputs leave out and no crop reaches): the first-stage label map goes
+    through the depth filter (when XYZ is given and ``depth_filter_threshold`` is set); each
+    remaining object gets its tight box padded by ``padding`` x the box width in x and x its
+    height in y, clipped to the image (that region); RGB and XYZ
     are cropped and resized to ``crop_size`` (bilinear), the object's mask too (nearest); all
     crops of a batch run through the second stage together (``max_crops_per_batch`` at a
     time). A crop instance is kept if >= ``overlap_threshold`` of its pixels fall inside the
@@ -135,10 +138,12 @@ class ZoomInRefiner(nn.Module):
             raise KeyError("ZoomInRefiner: the first stage's output has no 'label_map'")
         label_map = output["label_map"]
         device = label_map.device
-        image = inputs["image"].to(device)  # (3, H, W) uint8, checked in forward
+        # the frame the first stage saw, without its padding (an "image_size" region): the first
+        # stage's label map covers that region only, and no crop reaches into the padding
+        height, width = content_size(inputs)
+        image = inputs["image"][:, :height, :width].to(device)  # (3, H, W) uint8, checked in forward
         xyz = inputs.get("xyz")
-        xyz = clean_xyz(xyz.to(device).float()) if xyz is not None else None
-        height, width = image.shape[-2:]
+        xyz = clean_xyz(xyz[:, :height, :width].to(device).float()) if xyz is not None else None
         out_size = tuple(label_map.shape[-2:])
         if out_size != (height, width):
             label_map = resize_nearest(label_map, height=height, width=width)
