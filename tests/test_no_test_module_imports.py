@@ -28,11 +28,11 @@ def test_no_test_module_imports_another():
 
 def test_test_files_mirror_the_package():
     """Each folder of tests/ (but helpers/ and configs/) names a subpackage of msm_plugin (or
-    bench/ for the benchmark scripts), and test file names are unique (pytest imports them by
-    their base name)."""
+    bench/ and tools/ for the repository's benchmark and tool scripts, msm-segment among the
+    command lines), and test file names are unique (pytest imports them by their base name)."""
     folders = {p.parent.relative_to(TESTS) for p in TESTS.rglob("test_*.py")} - {Path(".")}
     strays = [str(f) for f in folders
-              if f.parts[0] != "bench" and not (PACKAGE / f).is_dir() and not (PACKAGE / f).with_suffix(".py").is_file()]
+              if f.parts[0] not in ("bench", "tools") and not (PACKAGE / f).is_dir() and not (PACKAGE / f).with_suffix(".py").is_file()]
     assert not strays, f"test folders that match no part of msm_plugin: {strays}"
     names = [p.name for p in TESTS.rglob("test_*.py")]
     assert len(names) == len(set(names)), "two test files share a name"

@@ -373,8 +373,9 @@ def test_the_predictor_resizes_as_the_mapper_does(synthetic_pair):
         return [{"label_map": torch.zeros(60, 80, dtype=torch.long),
                  "instances": {"scores": torch.zeros(0)}, "confidence": torch.zeros(h, w)}]
 
-    out = Predictor.from_model(model, input_size=(32, 48))(frame)  # sides within INPUT_SIZE_RANGE
-    bgr, xyz = resize_rgbd(frame.bgr, frame.xyz, (32, 48))
+    # sides within INPUT_SIZE_RANGE, the frame's 4:3 (another aspect is padded: tests/modeling/test_time)
+    out = Predictor.from_model(model, input_size=(48, 64))(frame)
+    bgr, xyz = resize_rgbd(frame.bgr, frame.xyz, (48, 64))
     np.testing.assert_array_equal(seen["image"].numpy().transpose(1, 2, 0), bgr)
     np.testing.assert_array_equal(seen["xyz"].numpy().transpose(1, 2, 0), xyz)
     assert (seen["height"], seen["width"]) == (60, 80) and out.confidence.shape == (60, 80)
