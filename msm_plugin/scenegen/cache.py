@@ -20,12 +20,13 @@ from typing import Optional, Tuple
 from ..data.datasets.builtin import datasets_root
 from ..utils.errors import UserFacingError, UserInputError
 from .cameras import tabletop_camera
-from .physics.depth_cameras import CAMERA_CHOICES
-from .physics.source import DEFAULT_OBJECTS
+from .physics.depth_cameras import CAMERA_CHOICES, MIXED
+from .physics.sensor import SensorOptions
+from .physics.source import DEFAULT_OBJECTS, SceneOptions
 from .source import GENERATORS, check_objects
 from .writers import generate_dataset
 
-__all__ = ["SyntheticSetSpec", "ensure_cached", "CACHE_FOLDER", "GENERATOR_VERSION", "SIM_VERSION"]
+__all__ = ["SyntheticSetSpec", "ensure_cached", "CACHE_FOLDER", "GENERATOR_VERSION", "SIM_VERSION", "EXTRAS_VERSION"]
 
 logger = logging.getLogger(__name__)
 
@@ -34,6 +35,11 @@ CACHE_FOLDER = "synthetic_tabletop"
 GENERATOR_VERSION = 1
 # Bump when the physics generator's output changes (only its caches carry it).
 SIM_VERSION = 4
+# Bump when the output of what only some physics sets use changes: SceneOptions (arrangements
+# "tower" and "large", distractors, view ranges), the artefact switches of SensorOptions, and
+# the camera models beyond "mixed", "realsense" and "kinect" (only those sets carry it, so the
+# others keep their caches).
+EXTRAS_VERSION = 1
 _DONE = "COMPLETE.json"
 
 
@@ -58,7 +64,14 @@ class SyntheticSetSpec:
         generator: "raycast" (primitives, ray cast) or "pybullet" (physics with YCB meshes, real
             cameras, a sensor model; needs the "sim" extra).
         objects: pybullet: (min, max) objects dropped per scene.
-        camera: pybullet: "mixed" (RealSense or Kinect v1 per scene), "realsense" or "kinect".
+        camera: pybullet: "mixed" (RealSense or Kinect v1 per scene) or a camera model of
+            physics.CAMERAS ("realsense", "kinect", "realsense_hd", "xtion", "azure_kinect");
+            give height and width in the model's own aspect (16:9 for realsense_hd and
+            azure_kinect, physics.WIDE_CAMERAS).
+        scene: pybullet: physics.SceneOptions (arrangements, distractors, view ranges);
+            None: the defaults.
+        sensor: pybullet: physics.SensorOptions (the sensor model's rates and artefact
+            switches: 8-bit depth, a range cut-off, missing bands, holes); None: the defaults.
     """
 
     num_scenes: int
@@ -71,6 +84,8 @@ class SyntheticSetSpec:
     generator: str = "raycast"
     objects: Tuple[int, int] = DEFAULT_OBJECTS
     camera: str = "mixed"
+    scene: Optional[SceneOptions] = None
+    sensor: Optional[SensorOptions] = None
 
     def __post_init__(self):
         if self.split not in ("train", "test"):
@@ -91,12 +106,18 @@ class SyntheticSetSpec:
             except UserInputError as e:
                 _fail(str(e))
             if self.camera not in CAMERA_CHOICES:
-                _fail(f"camera must be mixed, realsense or kinect, got {self.camera!r}")
+                _fail(f"camera must be one of {', '.join(CAMERA_CHOICES)}, got {self.camera!r}")
+            for name, kind in (("scene", SceneOptions), ("sensor", SensorOptions)):
+                value = getattr(self, name)
+                if value is not None and not isinstance(value, kind):
+                    _fail(f"{name} must be a msm_plugin.scenegen.physics.{kind.__name__} or None, got {value!r}")
         else:  # the ray caster draws 1-20 objects with the Tabletop camera: these would be ignored
             lo, hi = (int(x) for x in self.objects)
             if (lo, hi) != tuple(DEFAULT_OBJECTS) or self.camera != "mixed":
                 _fail(f"objects={self.objects!r} and camera={self.camera!r} are options of the pybullet generator; "
                       "the raycast generator draws 1-20 objects per scene with the Tabletop camera")
+            if self.scene is not None or self.sensor is not None:
+                _fail("scene and sensor are options of the pybullet generator; the raycast generator has neither")
         degrade = self.generator == "pybullet" if self.degrade is None else bool(self.degrade)
         for name, value in (("num_scenes", int(self.num_scenes)), ("seed", int(self.seed)),
                             ("height", int(self.height)), ("width", int(self.width)), ("degrade", degrade),
@@ -117,6 +138,14 @@ class SyntheticSetSpec:
                 params["objects"] = list(self.objects)
             if self.camera != "mixed":
                 params["camera"] = self.camera
+            scene = self.scene.changed() if self.scene is not None else {}
+            sensor = self.sensor.changed() if self.sensor is not None else {}
+            if scene:
+                params["scene"] = scene
+            if sensor:
+                params["sensor"] = sensor
+            if scene or sensor or self.camera not in ("mixed", *MIXED):
+                params["extras_version"] = EXTRAS_VERSION
         return params
 
     def cache_dir(self, root: Optional[str] = None) -> str:
@@ -130,6 +159,10 @@ class SyntheticSetSpec:
             kw = dict(intrinsics=tabletop_camera(height=self.height, width=self.width).zoomed(self.focal_scale))
         else:  # the depth camera of each scene, at height x width
             options = {"objects": self.objects, "camera": self.camera, "focal_scale": self.focal_scale}
+            if self.scene is not None:
+                options["scene_options"] = self.scene
+            if self.sensor is not None:
+                options["sensor_options"] = self.sensor
             kw = dict(height=self.height, width=self.width, generator=self.generator, generator_options=options)
         return generate_dataset(out, fmt="tod", num_scenes=self.num_scenes, seed=self.seed, degrade=self.degrade,
                                 split=self.split, progress=progress, num_workers=num_workers, **kw)

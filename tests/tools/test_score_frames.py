@@ -284,3 +284,70 @@ def _camera_file(folder: Path) -> Path:
     path = folder / "camera_params.json"
     path.write_text(json.dumps({"fx": CAMERA["fx"], "fy": CAMERA["fy"], "x_offset": 40.0, "y_offset": 30.0}))
     return path
+
+
+def _tiny_suite():
+    """Two raycast sets of one scene at 48 x 64 (the suite's plumbing, without pybullet)."""
+    from msm_plugin.scenegen import SyntheticSetSpec
+    from msm_plugin.scenegen.suite import SuiteSet
+
+    return [SuiteSet("tiny_a", "one scene, two views", SyntheticSetSpec(num_scenes=1, split="test", seed=5, height=48,
+                                                                       width=64), views=(2, 3)),
+            SuiteSet("tiny_b", "one scene, one view", SyntheticSetSpec(num_scenes=1, split="test", seed=6, height=48,
+                                                                      width=64), views=(4,))]
+
+
+def test_the_suite_is_scored_per_set_and_stage_with_the_frames(sf, folder, tmp_path, monkeypatch, capsys):
+    """--suite: every set's views and the --input-dir folder, a table per set and the summary
+    (JSON + markdown), per-view scores per set, and an overlay of each set's worst view."""
+    from msm_plugin.scenegen.suite import select_sets
+
+    tiny = _tiny_suite()
+    monkeypatch.setattr(sf, "select_sets", lambda names=None: select_sets(names, suite=tiny))
+    out = tmp_path / "out"
+    argv = ["--suite", "--input-dir", str(folder), "--output", str(out), "--methods", "baseline",
+            "--root", str(tmp_path / "datasets"), "--overlay-width", "40"]
+    assert sf.main(argv) == 0
+    printed = capsys.readouterr().out
+    report = json.loads((out / "suite.json").read_text())
+    assert [e["name"] for e in report["sets"]] == ["tiny_a", "tiny_b", "frames"]
+    per_set = {e["name"]: e for e in report["sets"]}
+    assert [per_set[n]["n_views"] for n in ("tiny_a", "tiny_b", "frames")] == [2, 1, 3]
+    assert per_set["frames"]["n_labelled"] == 2  # 000002 has no label
+    for name, e in per_set.items():
+        views = json.loads((out / name / "scores.json").read_text())
+        assert len(views["frames"]) == e["n_views"] and (out / name / "scores.csv").is_file()
+        # the set's mean is the mean over its labelled views; the worst view is the lowest
+        fs = [f["scores"]["baseline"]["overlap_f"] for f in views["frames"] if f["labelled"]]
+        assert e["mean"]["baseline"]["overlap_f"] == pytest.approx(np.mean(fs))
+        assert e["worst"]["overlap_f"] == pytest.approx(min(fs))
+        assert cv2.imread(str(out / "worst" / f"{name}.png")).shape[1] == 3 * 40 + 2 * 2  # image | truth | baseline
+    # the mean over the suite's sets leaves the frames folder out, each set counting once
+    expected = np.mean([per_set[n]["mean"]["baseline"]["boundary_f"] for n in ("tiny_a", "tiny_b")])
+    assert report["mean_over_sets"]["baseline"]["boundary_f"] == pytest.approx(expected)
+    md = (out / "suite.md").read_text()
+    for name in ("tiny_a", "tiny_b", "frames"):
+        assert f"| {name} |" in md and f"### {name}" in md and f"| {name} |" in printed
+    assert "mean over the 2 suite sets" in md and "| baseline |" in md
+    # a second run reuses the cached sets: the same scores
+    assert sf.main(argv + ["--sets", "tiny_b"]) == 0
+    again = json.loads((out / "suite.json").read_text())
+    assert [e["name"] for e in again["sets"]] == ["tiny_b", "frames"]
+    assert again["sets"][0]["mean"] == per_set["tiny_b"]["mean"]
+
+
+def test_suite_errors_are_one_line_and_exit_2(sf, folder, tmp_path, monkeypatch, capsys):
+    from msm_plugin.scenegen.suite import select_sets
+
+    tiny = _tiny_suite()
+    monkeypatch.setattr(sf, "select_sets", lambda names=None: select_sets(names, suite=tiny))
+    out = str(tmp_path / "out")
+    assert sf.main(["--suite", "--sets", "tiny_a,nope", "--output", out, "--root", str(tmp_path)]) == 2
+    assert "unknown suite set 'nope'; the sets are tiny_a, tiny_b" in capsys.readouterr().err
+    for argv, message in ((["--suite", "--tabletop", str(tmp_path)], "not --tabletop"),
+                          (["--sets", "tiny_a", "--input-dir", str(folder)], "--sets is an option of --suite"),
+                          ([], "one of the arguments --input-dir --tabletop --suite is required"),
+                          (["--suite", "--workers", "0"], "--workers must be >= 1")):
+        with pytest.raises(SystemExit) as e:
+            sf.main(argv + ["--output", out])
+        assert e.value.code == 2 and message in capsys.readouterr().err

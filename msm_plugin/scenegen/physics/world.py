@@ -7,16 +7,19 @@ One pybullet client per process (DIRECT mode, no GUI), reset for every scene.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import List, Optional, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..appearance import Appearance
 from . import assets
+from .distractors import add_arm, add_table_distractors, add_wall, check_distractors
 from .textures import random_appearance
 
 _FAR_AWAY = (0.0, 0.0, -100.0)  # where hidden bodies wait (under the floor, out of every view)
+# the yaw range of the views of a scene whose table stands against a wall (they stay in front of it)
+WALL_AZIMUTH_RANGE_DEG = 60.0
 
 
 def _pybullet():
@@ -70,6 +73,7 @@ class PhysicsScene:
             "objects_removed": self.removed,
             "arrangement": self.info.get("arrangement"),
             "camera_model": getattr(self.camera, "name", None),
+            **({"distractors": self.info["distractors"]} if self.info.get("distractors") else {}),
             "object_descriptions": [{"shape": b.mesh.name, "position": b.position.round(5).tolist(),
                                      "rotation": b.rotation.round(6).tolist(),
                                      "half_extents": b.mesh.half_extents.round(5).tolist(),
@@ -126,6 +130,16 @@ class World:
         return p.createMultiBody(baseMass=mass, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
                                  basePosition=list(position), baseOrientation=list(orientation), physicsClientId=c)
 
+    def static_body(self, mesh: assets.Mesh, *, label: int, position, rotation: np.ndarray,
+                    appearance: Appearance, collide: bool = True) -> Body:
+        """A fixed body (mass 0) at ``position`` turned by ``rotation`` (3, 3); ``collide``
+        False: seen by the cameras, never touched by the objects."""
+        q = Rotation.from_matrix(np.asarray(rotation, dtype=np.float64)).as_quat().tolist()
+        uid = self._add(mesh, mass=0.0, position=[float(x) for x in position], orientation=q, collide=collide)
+        b = Body(uid, label, mesh, appearance)
+        b.position, b.rotation = self.pose_of(uid)
+        return b
+
     def pose_of(self, uid: int) -> Tuple[np.ndarray, np.ndarray]:
         pos, orn = self.p.getBasePositionAndOrientation(uid, physicsClientId=self.client)
         rot = np.asarray(self.p.getMatrixFromQuaternion(orn), dtype=np.float64).reshape(3, 3)
@@ -144,12 +158,21 @@ class World:
     def build(self, rng: np.random.Generator, *, num_objects: int, on_floor: bool = False,
               max_steps: int = 1200, rest_speed: float = 0.01, ycb_p: float = 0.5,
               primitive_p: float = 0.35, flat_p: float = 0.12,
-              arrangement: Optional[str] = None) -> PhysicsScene:
+              arrangement: Optional[str] = None, distractors: Sequence[str] = (),
+              flat_kinds: Optional[Sequence[str]] = None) -> PhysicsScene:
         """Build and settle a scene with ``num_objects`` objects (those that fall off the
         support or are still moving after ``max_steps`` steps of 1/240 s are removed): the
-        first few arranged as ``arrangement`` (one of ``ARRANGEMENTS``; None: drawn with their
-        probabilities), the others dropped over the cluster, ``flat_p`` of them flat objects
-        (paper, books, markers)."""
+        first few arranged as ``arrangement`` (one of ``ALL_ARRANGEMENTS``; None: drawn with
+        the probabilities of ``ARRANGEMENTS``), the others dropped over the cluster, ``flat_p``
+        of them flat objects (``flat_kinds`` of FLAT_KINDS; None: all). ``distractors``: kinds
+        of distractors.DISTRACTORS, in view and labelled background (0)."""
+        distractors = check_distractors(distractors)
+        if flat_kinds is not None:
+            flat_kinds = tuple(flat_kinds)
+            if any(k not in FLAT_KINDS for k in flat_kinds):
+                raise ValueError(f"unknown flat kind in {flat_kinds}; expected some of {FLAT_KINDS}")
+            if not flat_kinds:
+                flat_p = 0.0
         p, c = self.p, self.client
         p.resetSimulation(physicsClientId=c)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
@@ -232,13 +255,22 @@ class World:
         if rng.uniform() < 0.2:  # sometimes the objects crowd an edge of the table
             side = int(rng.integers(2))
             focus_xy[side] = np.sign(rng.uniform(-1, 1)) * max(limit[side] - spread * 0.5, 0.0)
+        info = {}
+        table_aabbs = []
+        if "wall" in distractors and not on_floor:  # a wall at the table's far edge, with fixtures
+            background.extend(add_wall(self, rng, half=half, floor_z=floor_z, azimuth=float(azimuth)))
+            info["azimuth_range_deg"] = WALL_AZIMUTH_RANGE_DEG
+        if any(k in distractors for k in ("keyboard", "board", "paper")):
+            flat, table_aabbs = add_table_distractors(self, rng, distractors, limit=limit, focus_xy=focus_xy,
+                                                      spread=spread)
+            background.extend(flat)
         keep: List[Body] = []
         steps = removed = 0
         if arrangement is None:
             arrangement = _pick_arrangement(rng) if num_objects >= 2 else "scatter"
         for _attempt in range(3):  # drop again in the rare case that everything fell off
             dropped: List[Body] = []
-            aabbs = []
+            aabbs = list(table_aabbs)  # dropped objects start above the distractors lying on the table
             placed = _arrange(rng, arrangement, num_objects, focus_xy, limit) if _attempt == 0 else []
             items = [(m, q, np.asarray(pos)) for m, q, pos in placed]
             for mesh, q, pos in items:  # the arrangement's objects, placed just above their rest
@@ -246,7 +278,7 @@ class World:
                 ext = np.abs(rot) @ mesh.half_extents
                 aabbs.append((pos - ext, pos + ext))
             for _ in range(num_objects - len(items)):  # the others dropped over the cluster
-                mesh = _random_object(rng, ycb_p=ycb_p, primitive_p=primitive_p, flat_p=flat_p)
+                mesh = _random_object(rng, ycb_p=ycb_p, primitive_p=primitive_p, flat_p=flat_p, flat_kinds=flat_kinds)
                 he = mesh.half_extents
                 if mesh.name == "marker" or rng.uniform() < 0.5:
                     q = p.getQuaternionFromEuler([0, 0, rng.uniform(0, 2 * np.pi)])  # as it stands
@@ -301,9 +333,14 @@ class World:
         light = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
         centre = np.mean([b.position for b in keep], 0) if keep else np.r_[focus_xy, 0.0]
         focus = np.array([centre[0], centre[1], 0.0])
-        return PhysicsScene(c, keep, background, table, focus, float(azimuth), light,
-                            float(rng.uniform(0.2, 0.5)), steps=steps, removed=removed,
-                            info={"spread": float(spread), "arrangement": arrangement})
+        ambient = float(rng.uniform(0.2, 0.5))
+        if "arm" in distractors and not on_floor:  # after the objects rest: it reaches over them
+            top = max([float((b.mesh.vertices @ b.rotation.T)[:, 2].max() + b.position[2]) for b in keep] or [0.0])
+            background.extend(add_arm(self, rng, limit=limit, focus_xy=focus[:2], azimuth=float(azimuth), top=top))
+        if distractors:
+            info["distractors"] = list(distractors)
+        return PhysicsScene(c, keep, background, table, focus, float(azimuth), light, ambient, steps=steps,
+                            removed=removed, info={"spread": float(spread), "arrangement": arrangement, **info})
 
     def _speed(self, uid: int) -> float:
         lin, ang = self.p.getBaseVelocity(uid, physicsClientId=self.client)
@@ -314,6 +351,11 @@ class World:
 # ---------------------------------------------------------------- arrangements
 # what a scene's first objects are arranged as (the others are dropped over the cluster)
 ARRANGEMENTS = {"scatter": 0.35, "row": 0.2, "cluster": 0.15, "stack": 0.15, "lean": 0.15}
+# arrangements only drawn when asked for (SceneOptions.arrangements), so that the random draw
+# of ARRANGEMENTS, and the sets made with it, stay as they were
+EXTRA_ARRANGEMENTS = ("tower", "large")
+ALL_ARRANGEMENTS = tuple(ARRANGEMENTS) + EXTRA_ARRANGEMENTS
+FLAT_KINDS = ("paper", "book", "marker")  # the generator's own flat objects (labelled)
 _LIFT = 0.002  # arranged objects start this far above where they rest
 
 
@@ -337,7 +379,8 @@ def _arrange(rng: np.random.Generator, arrangement: str, num_objects: int, focus
     "row": 3-6 objects side by side along a line, 0-1 cm apart (mostly boxes and cans);
     "cluster": 3-6 boxes and cans pushed together (0-3 mm apart); "stack": 2-3 boxes and
     books on top of each other; "lean": a board, book or can tilted 12-35 degrees against a box;
-    "scatter": none."""
+    "tower": a tin on a can on a bowl; "large": a large box with 2-3 bottles lying flat beside
+    it; "scatter": none."""
     if arrangement == "scatter":
         return []
     theta = rng.uniform(0, np.pi)
@@ -350,8 +393,12 @@ def _arrange(rng: np.random.Generator, arrangement: str, num_objects: int, focus
         local = _stack(rng, min(num_objects, int(rng.integers(2, 4))))
     elif arrangement == "lean":
         local = _lean(rng)
+    elif arrangement == "tower":
+        local = _tower(rng)[:num_objects]
+    elif arrangement == "large":
+        local = _large(rng, min(num_objects, int(rng.integers(3, 5))))
     else:
-        raise ValueError(f"unknown arrangement {arrangement!r}; expected one of {tuple(ARRANGEMENTS)}")
+        raise ValueError(f"unknown arrangement {arrangement!r}; expected one of {ALL_ARRANGEMENTS}")
     centre = np.mean([pos[:2] for _, _, pos in local], 0)
     out = []
     for mesh, rot, pos in local:  # the group's frame: centred, turned by theta, moved to the focus
@@ -462,9 +509,66 @@ def _lean(rng: np.random.Generator) -> list:
             (leaner, rot, np.array([x, y, _LIFT - lo[2]]))]
 
 
-def _flat_object(rng: np.random.Generator) -> assets.Mesh:
-    """A sheet of paper or card (1-5 mm), a book, or a marker (a thin cylinder lying down)."""
-    u = rng.uniform()
+def _ycb_or(name: str, fallback: assets.Mesh, rng: np.random.Generator, p: float) -> assets.Mesh:
+    """YCB mesh ``name`` with probability ``p`` (when the package has it), else ``fallback``."""
+    if rng.uniform() < p and name in assets.ycb_names():
+        return assets.ycb_mesh(name)
+    return fallback
+
+
+def _tower(rng: np.random.Generator) -> list:
+    """A tin on a can on a bowl, centred on one axis: the bowl upright with the can standing
+    inside it on its floor, or upside down with the can on its foot; YCB's bowl, soup can and
+    tuna tin half of the time each, else procedural ones of similar sizes."""
+    r = rng.uniform(0.065, 0.09)
+    bowl = _ycb_or("024_bowl", assets.bowl(r, r * rng.uniform(0.4, 0.6), max(0.003, r * 0.06)), rng, 0.5)
+    can = _ycb_or("005_tomato_soup_can", assets.cylinder(rng.uniform(0.026, 0.034), rng.uniform(0.08, 0.12)), rng, 0.5)
+    tin = _ycb_or("007_tuna_fish_can", assets.cylinder(rng.uniform(0.035, 0.045), rng.uniform(0.02, 0.035)), rng, 0.5)
+    upside_down = rng.uniform() < 0.5
+    rot_bowl = Rotation.from_euler("x", np.pi).as_matrix() if upside_down else np.eye(3)
+    lo, hi = _resting(bowl, rot_bowl)
+    out = [(bowl, rot_bowl, np.array([0.0, 0.0, _LIFT - lo[2]]))]
+    # the can's bottom: on the bowl's foot (upside down), or 1.2 cm above the table inside it
+    # (just above the bowl's floor; it drops onto it)
+    floor = _LIFT + (hi[2] - lo[2] if upside_down else 0.012)
+    rot = _yaw(rng.uniform(0, 2 * np.pi))
+    lo_c, hi_c = _resting(can, rot)
+    out.append((can, rot, np.array([0.0, 0.0, floor - lo_c[2]])))
+    top = floor + hi_c[2] - lo_c[2] + _LIFT
+    lo_t, _ = _resting(tin, rot)
+    out.append((tin, rot, np.array([0.0, 0.0, top - lo_t[2]])))
+    return out
+
+
+def _large(rng: np.random.Generator, k: int) -> list:
+    """A large box (18-32 cm long, 6-16 cm high) lying flat, and k - 1 bottles lying flat
+    beside its long sides (YCB's mustard, bleach and glass-cleaner bottles, or cylinders 18-28
+    cm long), 0-3 cm apart: close up, they cover much of the view."""
+    box = assets.box(rng.uniform(0.09, 0.16), rng.uniform(0.06, 0.11), rng.uniform(0.03, 0.08), "large_box")
+    he = box.half_extents
+    out = [(box, np.eye(3), np.array([0.0, 0.0, _LIFT + he[2]]))]
+    offset = {1: he[1], -1: he[1]}  # how far out each long side is taken
+    for i in range(k - 1):
+        name = ("006_mustard_bottle", "021_bleach_cleanser", "022_windex_bottle")[int(rng.integers(3))]
+        bottle = _ycb_or(name, assets.cylinder(rng.uniform(0.03, 0.045), rng.uniform(0.18, 0.28)), rng, 0.5)
+        bottle = assets.lying(bottle)  # its axis along x, parallel to the box
+        rot = _yaw(rng.normal(0.0, 0.1))
+        lo, hi = _resting(bottle, rot)
+        side = 1 if i % 2 == 0 else -1
+        y = offset[side] + rng.uniform(0.0, 0.03) + (hi[1] - lo[1]) / 2
+        offset[side] = y + (hi[1] - lo[1]) / 2
+        x = rng.uniform(-1, 1) * max(he[0] - (hi[0] - lo[0]) / 2, 0.0) * 0.5
+        out.append((bottle, rot, np.array([x, side * y, _LIFT - lo[2]])))
+    return out
+
+
+def _flat_object(rng: np.random.Generator, kinds: Optional[Sequence[str]] = None) -> assets.Mesh:
+    """A sheet of paper or card (1-5 mm), a book, or a marker (a thin cylinder lying down);
+    ``kinds``: only these of FLAT_KINDS (drawn uniformly)."""
+    if kinds is not None:
+        u = {"paper": 0.0, "book": 0.5, "marker": 1.0}[kinds[int(rng.integers(len(kinds)))]]
+    else:
+        u = rng.uniform()
     if u < 0.35:
         return assets.box(rng.uniform(0.05, 0.15), rng.uniform(0.04, 0.11), rng.uniform(0.0005, 0.0025), "paper")
     if u < 0.65:
@@ -474,11 +578,11 @@ def _flat_object(rng: np.random.Generator) -> assets.Mesh:
 
 
 def _random_object(rng: np.random.Generator, *, ycb_p: float, primitive_p: float,
-                   flat_p: float = 0.0) -> assets.Mesh:
-    """A flat object (``flat_p``), a YCB mesh, a primitive or a random mesh, scaled to a
-    tabletop size (longest side 3-30 cm)."""
+                   flat_p: float = 0.0, flat_kinds: Optional[Sequence[str]] = None) -> assets.Mesh:
+    """A flat object (``flat_p``; of ``flat_kinds``, None: any), a YCB mesh, a primitive or a
+    random mesh, scaled to a tabletop size (longest side 3-30 cm)."""
     if flat_p > 0 and rng.uniform() < flat_p:
-        return _flat_object(rng)
+        return _flat_object(rng, flat_kinds)
     u = rng.uniform()
     if u < ycb_p:
         names = assets.ycb_names()
