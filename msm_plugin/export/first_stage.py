@@ -6,6 +6,7 @@ part of it: they stay in Python (``msm_plugin.structures.batch_inputs``,
 """
 import copy
 import os
+import warnings
 from typing import Any, List, Optional, Sequence, Tuple, Union
 
 import torch
@@ -213,6 +214,9 @@ def load_export_model(config_file: str, weights: Optional[str] = None, *, overri
             check_finite_weights(net, weights or config_file)
     if wrapper is not None:
         size, stages = wrapper.input_size, {n: getattr(wrapper, n) for n in STAGES}
+        if not wrapper.keep_aspect:
+            warnings.warn(f"{config_file}: its model.keep_aspect=False (squeeze frames to the input size) is not "
+                          "exported: the exported pipeline keeps each frame's aspect and pads it", stacklevel=2)
     elif "demo" in cfg:  # an older export: a bare MSMFormer and its test-time settings
         spec = cfg.demo.get("table_refine", None)
         if spec is not None and spec.get("_target_", None) in _LEGACY_TARGETS:

@@ -11,6 +11,7 @@ from msm_plugin.data.transforms import letterbox_rgbd, resize_rgbd
 from msm_plugin.registry import META_ARCH_REGISTRY
 from msm_plugin.structures import check_inputs, model_input
 from msm_plugin.utils.arrays import as_numpy
+from msm_plugin.utils.errors import UserInputError
 
 from .notes import dropped_ids_note
 
@@ -99,7 +100,8 @@ class TestTimeWrapper(nn.Module):
         self.model = model
         self.input_size = None if input_size is None else tuple(int(s) for s in input_size)
         if not isinstance(keep_aspect, (bool, np.bool_)):
-            raise ValueError(f"TestTimeWrapper: keep_aspect must be True or False, got {keep_aspect!r}")
+            raise UserInputError(f"TestTimeWrapper: keep_aspect (model.keep_aspect in a config) must be true or "
+                                 f"false, got {keep_aspect!r}")
         self.keep_aspect = bool(keep_aspect)
         self.table_refiner = table_refiner
         self.edge_refiner = edge_refiner

@@ -5,6 +5,8 @@ masks come back at the frame's own size where the objects are; a 4:3 frame is ru
 The network here is MSMFormer's own pre- and post-processing around a painted stand-in for its
 decoder (each query's mask logit read off the object colours of ``paint_labels``), so the
 crop of the padding and the upsampling are the real code's."""
+import importlib.util
+
 import numpy as np
 import pytest
 import torch
@@ -18,6 +20,7 @@ from msm_plugin.modeling import test_time
 from msm_plugin.modeling.ucn import UCN
 from msm_plugin.modeling.zoom_in import ZoomInRefiner
 from msm_plugin.structures import batch_inputs, check_inputs, model_input
+from msm_plugin.utils.errors import UserInputError
 
 INPUT = (48, 64)
 # (H, W) of a 16:9, a 4:3 and a portrait frame; their fitted sizes: 36 x 64, 48 x 64, 48 x 36
@@ -182,7 +185,7 @@ def test_a_4_3_frame_gives_exactly_the_squeezed_result_and_keep_aspect_false_squ
     assert tuple(seen["image"].shape[-2:]) == INPUT and "image_size" not in seen
     assert pad.with_stages(input_size=(24, 32)).keep_aspect is True
     assert squeeze.with_stages(input_size=(24, 32)).keep_aspect is False
-    with pytest.raises(ValueError, match="keep_aspect must be True or False"):
+    with pytest.raises(UserInputError, match=r"keep_aspect \(model.keep_aspect in a config\) must be true or false"):
         test_time.TestTimeWrapper(model=model, keep_aspect="no")
 
 
@@ -255,3 +258,8 @@ def test_keep_aspect_false_is_reachable_from_the_config(tmp_path):
     LazyConfig.save(squeezed, str(tmp_path / "squeeze.yaml"))
     predictor = Predictor(str(tmp_path / "squeeze.yaml"), weights, input_size=(36, 64))
     assert predictor.model.keep_aspect is False and predictor.input_size == (36, 64)
+    if importlib.util.find_spec("onnx") is not None:  # the export does not carry it: it says so
+        from msm_plugin.export import load_first_stage
+
+        with pytest.warns(UserWarning, match="squeeze.yaml: its model.keep_aspect=False .* is not exported"):
+            load_first_stage(str(tmp_path / "squeeze.yaml"), weights)
