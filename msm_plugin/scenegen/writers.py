@@ -38,7 +38,8 @@ MAX_FRAMES_PER_SEQUENCE = 3600
 
 def make_source(generator: str = "raycast", **options) -> SceneSource:
     """A scene source by name: "raycast" (no options) or "pybullet" (options of
-    physics.PhysicsSource: objects, camera, focal_scale, intrinsics)."""
+    physics.PhysicsSource: objects, camera, focal_scale, intrinsics, sensor_options,
+    scene_options)."""
     if generator == "raycast":
         if options:
             raise UserInputError(f"the raycast generator takes no options, got {sorted(options)}")
@@ -227,7 +228,8 @@ def generate_dataset(
         frames_per_sequence: OCID: frames per sequence (1 to MAX_FRAMES_PER_SEQUENCE), objects
             added one group at a time (more frames than objects repeat a view, new noise).
         generator: "raycast" or "pybullet"; generator_options: the pybullet generator's
-            options (objects=(min, max), camera="mixed"|"realsense"|"kinect", focal_scale).
+            options (objects=(min, max), camera="mixed" or a name of physics.CAMERAS,
+            focal_scale, scene_options=physics.SceneOptions, sensor_options=physics.SensorOptions).
         num_workers: > 1: scenes are written by a pool of processes (same output).
     Returns the number of images written.
     """
