@@ -18,8 +18,8 @@ import numpy as np
 
 from msm_plugin.utils.arrays import as_numpy
 
-__all__ = ["TablePlane", "check_xyz", "fit_table_plane", "objects_standing", "table_plane_candidates",
-           "valid_points"]
+__all__ = ["TOLERANCE_SIGMAS", "TablePlane", "check_xyz", "fit_table_plane", "objects_standing", "refit_tolerance",
+           "residual_scale", "table_plane_candidates", "valid_points"]
 
 
 def valid_points(xyz: np.ndarray) -> np.ndarray:
@@ -49,6 +49,8 @@ class TablePlane:
         axes: (2, 3) orthonormal in-plane directions; plane coordinates are ``(p - origin) @ axes.T``.
         hull: (V, 2) the convex hull of ``support`` in plane coordinates, counter-clockwise.
         rms: root-mean-square distance of the ``support`` points to the plane, metres.
+        tolerance: the inlier distance of ``inliers``, metres (the fit's ``distance_threshold``,
+            or the one :func:`refit_tolerance` estimated from the plane's residuals).
     """
 
     normal: np.ndarray
@@ -59,6 +61,7 @@ class TablePlane:
     axes: np.ndarray
     hull: np.ndarray
     rms: float
+    tolerance: float = 0.01
 
     def height(self, xyz: np.ndarray) -> np.ndarray:
         """(...,) signed distance of (..., 3) points to the plane, positive on the camera side."""
@@ -152,7 +155,8 @@ def _ransac_plane(points: np.ndarray, rng: np.random.Generator, *, distance_thre
     return normal, offset
 
 
-def _table(xyz: np.ndarray, normal: np.ndarray, offset: float, inliers: np.ndarray, support: np.ndarray) -> TablePlane:
+def _table(xyz: np.ndarray, normal: np.ndarray, offset: float, inliers: np.ndarray, support: np.ndarray,
+           tolerance: float) -> TablePlane:
     """The TablePlane of a plane and its table-top patch ``support`` (H, W) bool of ``xyz``."""
     top = xyz[support].astype(np.float64)
     centroid = top.mean(axis=0)
@@ -171,7 +175,80 @@ def _table(xyz: np.ndarray, normal: np.ndarray, offset: float, inliers: np.ndarr
             hull = hull[::-1].copy()
     rms = float(np.sqrt(np.mean((top @ normal + offset) ** 2)))
     return TablePlane(normal=normal, offset=offset, inliers=inliers, support=support, origin=origin,
-                      axes=axes, hull=hull, rms=rms)
+                      axes=axes, hull=hull, rms=rms, tolerance=float(tolerance))
+
+
+# The inlier tolerance of refit_tolerance: this many robust standard deviations of the plane's
+# residuals (a Gaussian's 3 sigma hold 99.7 % of it; a uniform quantisation error of +-a, whose
+# robust sigma is 0.74 a, lies inside 2.2 a).
+TOLERANCE_SIGMAS = 3.0
+_SCALE_SAMPLE = 50000  # points of refit_tolerance's scale estimate
+
+
+def residual_scale(distances: np.ndarray) -> float:
+    """A robust standard deviation of (N,) distances: 1.4826 times their median absolute
+    deviation (the standard deviation of Gaussian noise; outliers up to half leave it near)."""
+    d = np.asarray(distances, dtype=np.float64).ravel()
+    if d.size == 0:
+        return 0.0
+    return 1.4826 * float(np.median(np.abs(d - np.median(d))))
+
+
+def refit_tolerance(plane: TablePlane, xyz: np.ndarray, *, min_tolerance: float = 0.005,
+                    max_tolerance: float = 0.03, exclude: Optional[np.ndarray] = None,
+                    steps: int = 3) -> TablePlane:
+    """``plane`` with an inlier tolerance that fits the sensor: estimated from the plane's own
+    residuals instead of a fixed distance.
+
+    Each step takes the valid points within the current tolerance of the plane (at first the
+    plane's own, the fit's ``distance_threshold``) and sets the tolerance to
+    :data:`TOLERANCE_SIGMAS` times their robust scale (:func:`residual_scale`), clipped to
+    [``min_tolerance``, ``max_tolerance``]: it narrows on a clean frame and widens, step by
+    step, on coarse depth (8-bit, 5 mm steps) or a far structured-light camera's noise. The
+    plane itself stays (a refit to a wider band could pull a box's top onto the table below it),
+    and so does its tolerance when the estimate reaches ``max_tolerance``: residuals that do not
+    settle under it are no flat surface's (a candidate through clutter), not a noisier sensor.
+
+    Args:
+        plane: a candidate plane (:func:`table_plane_candidates`).
+        xyz: (H, W, 3) points in metres.
+        exclude: optional (H, W) bool of points left out of the estimate (the objects' masks:
+            their lowest centimetres are no table); the inliers are counted over all points.
+    Returns a new :class:`TablePlane` (its ``tolerance`` the estimate; inliers, table-top patch
+    and hull recomputed), or ``plane`` when too few points lie near it.
+    """
+    xyz = check_xyz(xyz)
+    if not 0 < min_tolerance <= max_tolerance:
+        raise ValueError(f"refit_tolerance: need 0 < min_tolerance <= max_tolerance, got {min_tolerance}, "
+                         f"{max_tolerance}")
+    usable = valid_points(xyz)
+    used = usable if exclude is None else usable & ~np.asarray(exclude, dtype=bool)
+    sample = xyz[used]
+    if len(sample) > _SCALE_SAMPLE:  # the scale from an even sample of the points (a few ms)
+        sample = sample[np.linspace(0, len(sample) - 1, _SCALE_SAMPLE).astype(np.int64)]
+    d = np.abs(plane.height(sample))
+    start = tolerance = float(np.clip(plane.tolerance, min_tolerance, max_tolerance))
+    for _ in range(steps):
+        near = d[d < tolerance]
+        if len(near) < 3:
+            return plane
+        # the scale of the signed distances is that of the absolute ones mirrored: use both signs
+        new = float(np.clip(TOLERANCE_SIGMAS * residual_scale(np.r_[near, -near]), min_tolerance, max_tolerance))
+        if new >= max_tolerance:
+            return plane  # residuals that do not settle under the cap: no flat surface, the fit's own stays
+        if new == tolerance:
+            break
+        tolerance = new
+    if tolerance == start == plane.tolerance:
+        return plane
+    distance = np.full(usable.shape, np.inf)
+    distance[usable] = np.abs(plane.height(xyz[usable]))
+    inliers = distance < tolerance
+    support = _largest_component(inliers)
+    if not support.any():
+        return plane
+    return _table(xyz, np.asarray(plane.normal, np.float64), float(plane.offset), inliers, support,
+                  tolerance=tolerance)
 
 
 def objects_standing(plane: TablePlane, xyz: np.ndarray, objects: np.ndarray, *, min_height: float = 0.01,
@@ -267,7 +344,7 @@ def table_plane_candidates(
     eligible = [abs(float(c[0] @ largest[0])) >= cos_tilt and c[3].sum() >= min_relative_support * largest[3].sum()
                 for c in candidates]
     order = sorted(range(len(candidates)), key=lambda k: (not eligible[k], candidates[k][1]))
-    return [_table(xyz, *candidates[k]) for k in order]
+    return [_table(xyz, *candidates[k], tolerance=distance_threshold) for k in order]
 
 
 def fit_table_plane(

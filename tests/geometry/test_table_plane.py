@@ -1,5 +1,7 @@
 """The table plane fit (RANSAC), the table's extent, the plane + 3-D components baseline and the
 filter of predicted masks off the table, on hand-made scenes."""
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -181,3 +183,66 @@ def test_boxes_touching_in_the_image_but_apart_in_depth_stay_two():
         assert ids[np.argmax(counts)] > 0 and counts.max() > 0.8 * (scene.label == k).sum()
     assert len({int(np.bincount(labels[scene.label == k]).argmax()) for k in (1, 2)}) == 2
     assert PlaneComponents(neighbour_gap=100 * 0.015)(scene.xyz).max() == 1  # what the gap prevents
+
+
+# ------------------------------------------------------------------ issue 30: the tolerance and the table's choice
+def test_the_tolerance_fits_the_planes_own_residuals():
+    """refit_tolerance: three robust standard deviations of the plane's residuals, clipped. Noise
+    of 12 mm (a far structured-light camera): the fixed 1 cm holds three quarters of the plane,
+    the refitted tolerance all but a few points; clean depth narrows it to the floor, 8-bit depth
+    (5 mm steps) keeps every plane point an inlier; a candidate through clutter (residuals that
+    reach the cap) keeps the fit's own."""
+    from msm_plugin.geometry import refit_tolerance, residual_scale
+
+    assert residual_scale(np.random.default_rng(0).normal(0, 0.004, 20000)) == pytest.approx(0.004, rel=0.05)
+    assert residual_scale(np.zeros(0)) == 0.0
+    xyz, truth, _, _ = _noisy_plane_cloud(noise=0.012, outlier_fraction=0.2)
+    plane = fit_table_plane(xyz, seed=0)
+    assert plane.tolerance == 0.01 and (plane.inliers & truth).sum() < 0.8 * truth.sum()
+    fitted = refit_tolerance(plane, xyz, min_tolerance=0.005, max_tolerance=0.03)
+    assert 0.015 < fitted.tolerance < 0.03 and (fitted.inliers & truth).sum() > 0.99 * truth.sum()
+    assert np.array_equal(fitted.normal, plane.normal) and fitted.offset == plane.offset  # the plane stays
+    clean, truth, _, _ = _noisy_plane_cloud(noise=0.0005)
+    assert refit_tolerance(fit_table_plane(clean, seed=0), clean, min_tolerance=0.005).tolerance == 0.005
+    z = clean[..., 2]
+    steps = (clean * np.divide(np.round(z / 0.005) * 0.005, z, out=np.zeros_like(z), where=z > 0)[..., None])
+    coarse = refit_tolerance(fit_table_plane(steps, seed=0), steps, min_tolerance=0.005)
+    assert coarse.tolerance < 0.01 and coarse.inliers[truth].all()
+    junk = np.random.default_rng(0).uniform([-0.5, -0.5, 0.5], [0.5, 0.5, 1.5], (40, 50, 3)).astype(np.float32)
+    wide = fit_table_plane(junk, seed=0)
+    assert refit_tolerance(wide, junk) is wide
+    with pytest.raises(ValueError, match="min_tolerance"):
+        refit_tolerance(plane, xyz, min_tolerance=0.02, max_tolerance=0.01)
+
+
+def test_plane_evidence_lies_on_and_explained_objects():
+    """The evidence of the table's choice on the floor scene: both boxes stand on the table and
+    lie above it, none under it; over the floor they float 0.7 m up (above within max_height
+    only with a larger one). The table lies on the floor from much higher than an object's size,
+    so neither lies on the other. explained_objects: the boxes stand on the table, a mask on the
+    bare table top is explained too; the same plane with the objects under it explains none."""
+    from msm_plugin.geometry import choose_table, explained_objects, plane_evidence
+    from msm_plugin.geometry.table_choice import lies_on
+
+    scene = make_scene(floor_drop=0.7, noise=0.001)
+    table, floor = (min(table_plane_candidates(scene.xyz, seed=0, num_candidates=3),
+                        key=lambda c: abs(c.offset - off)) for off in (scene.offset, scene.offset + 0.7))
+    ev = plane_evidence(table, scene.xyz, scene.label)
+    assert (ev.standing, ev.above, ev.below) == (2, 2, 0) and ev.outside > 0.9 * table.support.sum()
+    low = plane_evidence(floor, scene.xyz, scene.label)
+    assert (low.standing, low.above) == (0, 0) and low.clutter > 0.5 * (scene.surface == 1).sum()
+    assert plane_evidence(floor, scene.xyz, scene.label, max_height=1.0).above == 2
+    assert ev.key() > low.key()
+    assert not lies_on(table, floor, scene.xyz) and not lies_on(floor, table, scene.xyz)
+    assert choose_table([floor, table], scene.xyz, scene.label) == 1
+    # no objects: the last key decides, the floor has the table high above it (clutter)
+    assert choose_table([floor, table], scene.xyz, np.zeros_like(scene.label)) == 1
+    assert explained_objects(table, scene.xyz, scene.label) == 2
+    under = dataclasses.replace(table, normal=-table.normal, offset=-table.offset)  # the objects under it
+    assert explained_objects(under, scene.xyz, scene.label) == 0
+    bare = scene.label.copy()
+    ys, xs = np.nonzero(scene.surface == 1)
+    bare[ys.max() - 6: ys.max() - 1, xs.min() + 2: xs.min() + 12] = 3
+    assert explained_objects(table, scene.xyz, bare) == 3
+    with pytest.raises(ValueError, match="no candidate planes"):
+        choose_table([], scene.xyz, scene.label)

@@ -21,6 +21,8 @@ REASONS = {
     "plane_explains_few_objects": "at most half of the objects stand on the plane taken for the table "
                                   "(a box face, a wall, a table that is not flat)",
     "dropped_most_objects": "the stage dropped more than half of the objects it received",
+    "kept_learned_masks": "the table refiner would have dropped more than half of the objects it received "
+                          "(the depth explains few of them): it kept the learned stages' masks unrefined",
 }
 
 

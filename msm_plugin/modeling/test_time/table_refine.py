@@ -59,8 +59,9 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from msm_plugin.geometry import (TablePlane, above_table, components_3d, fit_table_plane, min_pixels, objects_standing,
-                                table_plane_candidates, valid_points)
+from msm_plugin.geometry import (TablePlane, above_table, choose_table, components_3d, explained_objects,
+                                fit_table_plane, min_pixels, objects_standing, refit_tolerance, table_plane_candidates,
+                                valid_points)
 
 from .notes import MOST_DROPPED, drops_most, make_note
 
@@ -83,7 +84,13 @@ class TableReport:
     ``added`` count the output's further objects (parts of a merged instance, objects from
     depth alone). ``standing``: of the instances not scored out, those standing on the plane
     (:func:`msm_plugin.geometry.objects_standing`), counted only when most were dropped
-    (else None).
+    (else None). ``explained``: of the same, those the plane explains as a table would
+    (:func:`msm_plugin.geometry.explained_objects`: standing on it, or masks on its bare top),
+    counted only when most were dropped (else None). ``refused``: support components no instance
+    covers that were not added, being no object on the table (``strict_additions``).
+    ``kept_learned``: the refiner would have dropped most of the instances it weighed, of which
+    the plane explains at most half, and returned its input's masks instead
+    (``keep_learned_masks``); the counts say what it would have done.
     """
 
     received: int
@@ -101,6 +108,9 @@ class TableReport:
     standing: Optional[int] = None
     min_support: float = 0.3
     min_pixels: int = 1
+    refused: int = 0
+    explained: Optional[int] = None
+    kept_learned: bool = False
 
     @property
     def dropped(self) -> int:
@@ -114,8 +124,9 @@ class TableReport:
 
     def notes(self) -> List[Dict[str, str]]:
         """The stage's notes (msm_plugin.modeling.test_time.notes): "no_plane" when the frame has
-        no plane; when more than half the instances weighed were dropped, "plane_explains_few_objects"
-        (at most half of them stand on the plane) or "dropped_most_objects"; else none."""
+        no plane; when more than half the instances weighed were dropped, "kept_learned_masks"
+        when the refiner kept its input's masks instead, else "plane_explains_few_objects" (at
+        most half of them stand on the plane) or "dropped_most_objects"; else none."""
         if not self.plane:
             return [make_note("table", "no_plane", f"the table refiner found no table plane in the depth "
                               f"({self.valid_points} valid points): the {self.received} object(s) are left unrefined")]
@@ -123,6 +134,12 @@ class TableReport:
         if not drops_most(n, dropped):
             return []
         added = f"; it added {self.added} object(s) from depth alone" if self.added else ""
+        if self.kept_learned:
+            return [make_note("table", "kept_learned_masks",
+                              f"the table refiner would have dropped {dropped} of the {n} objects it received, and "
+                              f"the plane it took for the table explains only {self.explained} of them (standing "
+                              f"on it or lying on its bare top; the rest lie beside, beyond or under it): it kept "
+                              f"the learned stages' masks unrefined instead")]
         if self.standing is not None and not self.standing > MOST_DROPPED * n:
             return [make_note("table", "plane_explains_few_objects",
                               f"the table refiner dropped {dropped} of the {n} objects it received: only "
@@ -212,6 +229,47 @@ def _creases(split: np.ndarray, xyz: np.ndarray, base: int, *, offset: int, max_
     return out
 
 
+class _Standalone:
+    """Whether a support component that no instance covers is an object of its own: it lies
+    inside the table's hull (what the hull cut off it, the points above the plane beyond the
+    hull that are one 3-D component with it, is no larger than it: not a wall or a fixture on
+    it), it is object-sized (at most ``max_object_size`` along the table's axes and in height,
+    together with what the hull cut off it: an object at the table's edge hangs over it by its
+    own size, a wall runs on far beyond) and, with ``added_rest_height``, it stands on the table
+    (its lowest points within that height). Made once per frame; the components of all the
+    points above the plane are found on first use."""
+
+    def __init__(self, refiner: "TableRefiner", xyz: np.ndarray, plane: TablePlane, above: np.ndarray, lift: float):
+        self.refiner, self.xyz, self.plane, self.above, self.lift = refiner, xyz, plane, above, lift
+        self._high: Optional[np.ndarray] = None
+
+    def _components(self) -> np.ndarray:
+        """(H, W) int64: the 3-D components of all the valid points higher than ``lift``."""
+        if self._high is None:
+            valid = valid_points(self.xyz)
+            high = np.zeros(valid.shape, dtype=bool)
+            high[valid] = self.plane.height(self.xyz[valid]) > self.lift
+            self._high = components_3d(self.xyz, high, neighbour_gap=self.refiner.neighbour_gap)
+        return self._high
+
+    def is_object(self, box, comp: np.ndarray) -> bool:
+        pts = self.xyz[box][comp].astype(np.float64)
+        rest = self.refiner.added_rest_height
+        if rest is not None and np.percentile(self.plane.height(pts), 5) > rest:
+            return False  # floating: a shelf, an arm (and a stacked object whose support has no depth)
+        high = self._components()
+        main = int(np.bincount(high[box][comp]).argmax())
+        cut = (high == main) & ~self.above  # what the table's hull cut off it
+        if cut.sum() > comp.sum():
+            return False  # mostly beyond the table: part of a wall, a fixture on it
+        if cut.any():
+            pts = np.concatenate([pts, self.xyz[cut].astype(np.float64)])
+        uv = (pts - self.plane.origin) @ self.plane.axes.T
+        lo, hi = np.percentile(uv, [2, 98], axis=0)
+        size = max(float(np.max(hi - lo)), float(np.percentile(self.plane.height(pts), 98)))
+        return size <= self.refiner.max_object_size  # larger: a wall patch, the table's own far part
+
+
 class TableRefiner:
     """Refine a predicted label map with the table plane of the frame's depth (see the module).
 
@@ -253,6 +311,39 @@ class TableRefiner:
             at least this share of the largest candidate's pixels (the rule's own minimum).
         rest_height: metres; an instance stands on a plane when it has support there and its
             lowest points lie within this height of it.
+        robust_choice: with ``plane_from_objects``, the table is the candidate that the
+            evidence favours (:func:`msm_plugin.geometry.choose_table`): of those that lie on no
+            other candidate within ``max_object_size`` with more instances above it (a box's top
+            or face), the one with the
+            most instances standing on it less those under it, then the most above it (within
+            ``max_object_size``: not a wall or the floor) less those under it, then the most of
+            its top outside the masks less the unmasked points high above it; False: the
+            candidate the most instances stand on, ties to the highest large plane (the rule
+            before, which a plane through the tops of large objects close to the camera fools).
+        adaptive_tolerance: each candidate's inlier tolerance is estimated from its own
+            residuals (:func:`msm_plugin.geometry.refit_tolerance`: three robust standard
+            deviations, clipped to [``min_tolerance``, ``max_tolerance``] metres) instead of
+            ``plane_threshold``; a point is support when it lies higher than ``min_height`` or
+            that tolerance, whichever is larger (8-bit depth in 5 mm steps, a far Kinect's
+            noise). False: ``plane_threshold`` and ``min_height`` as given.
+        keep_learned_masks: the self-check: when the refiner would drop most of the instances
+            it weighed (the report's "plane_explains_few_objects" and "dropped_most_objects"
+            cases) and the plane explains at most half of them
+            (:func:`msm_plugin.geometry.explained_objects`: most of them lie beside, beyond or
+            under it, not on or above its top: a wrong plane, or a table whose visible top does
+            not reach under the objects), it returns the learned stages' masks (its input, less
+            the instances scored out) instead, and its note says so ("kept_learned_masks").
+            Masks on the bare table top are explained: they are dropped as before.
+        strict_additions: with ``add_missed``, a support component no kept instance covers
+            becomes an object only when it lies inside the table's hull and is object-sized: the
+            points above the plane beyond the hull that are one 3-D component with it (what the
+            hull cut off it) are no more than it, and together with them it spans at most
+            ``max_object_size`` metres along the table's axes and in height (a wall patch or a
+            fixture on the wall that the hull cuts runs on beyond it). False: every such
+            component is added.
+        added_rest_height: None, or metres: with ``strict_additions``, such a component must
+            also stand on the table, its lowest points within this height of it (not a shelf or
+            an arm over the table; but a stacked object whose support has no depth floats too).
     """
 
     def __init__(self, *, min_support: float = 0.3, min_share: float = 0.2, split_share: float = 0.2,
@@ -263,7 +354,10 @@ class TableRefiner:
                  plane_threshold: float = 0.01, seed: int = 0, score_threshold: Optional[float] = None,
                  plane_from_objects: bool = True, num_planes: int = 4, min_plane_share: float = 0.25,
                  rest_height: float = 0.05, min_colour_similarity: Optional[float] = 0.8,
-                 min_shared_border: float = 0.1):
+                 min_shared_border: float = 0.1, robust_choice: bool = True,
+                 adaptive_tolerance: bool = True, min_tolerance: float = 0.01, max_tolerance: float = 0.03,
+                 keep_learned_masks: bool = True, strict_additions: bool = True, max_object_size: float = 0.5,
+                 added_rest_height: Optional[float] = None):
         if not 0.0 <= min_support <= 1.0 or not 0.0 < min_share <= 1.0:
             raise ValueError(f"TableRefiner: need 0 <= min_support <= 1 and 0 < min_share <= 1, got "
                              f"{min_support}, {min_share}")
@@ -305,6 +399,21 @@ class TableRefiner:
             raise ValueError(f"TableRefiner: need 0 <= min_shared_border <= 1, got {min_shared_border}")
         self.min_colour_similarity = None if min_colour_similarity is None else float(min_colour_similarity)
         self.min_shared_border = float(min_shared_border)
+        if not 0.0 < min_tolerance <= max_tolerance:
+            raise ValueError(f"TableRefiner: need 0 < min_tolerance <= max_tolerance (metres), got {min_tolerance}, "
+                             f"{max_tolerance}")
+        if not max_object_size > 0:
+            raise ValueError(f"TableRefiner: need max_object_size > 0 (metres), got {max_object_size}")
+        self.robust_choice = bool(robust_choice)
+        self.adaptive_tolerance = bool(adaptive_tolerance)
+        self.min_tolerance = float(min_tolerance)
+        self.max_tolerance = float(max_tolerance)
+        self.keep_learned_masks = bool(keep_learned_masks)
+        self.strict_additions = bool(strict_additions)
+        self.max_object_size = float(max_object_size)
+        if added_rest_height is not None and not added_rest_height >= 0:
+            raise ValueError(f"TableRefiner: need added_rest_height None or >= 0 (metres), got {added_rest_height}")
+        self.added_rest_height = None if added_rest_height is None else float(added_rest_height)
 
     def _scored_out(self, score: float) -> bool:
         return self.score_threshold is not None and not score > self.score_threshold
@@ -372,24 +481,48 @@ class TableRefiner:
         """The table plane of (H, W, 3) ``xyz`` with this refiner's RANSAC settings, or None
         when the frame has none (too few valid points). With ``objects``, the (H, W) label map
         to refine, and ``plane_from_objects``: of ``num_planes`` candidate planes, the one the
+        evidence favours (``robust_choice``, :func:`msm_plugin.geometry.choose_table`) or the
         most of its instances stand on (:func:`msm_plugin.geometry.objects_standing`), ties
-        going to the baseline's rule (the highest large plane)."""
+        going to the baseline's rule (the highest large plane). With ``adaptive_tolerance``
+        each plane's tolerance is refitted to its residuals (the masks left out)."""
         try:
             if objects is None or not self.plane_from_objects:
-                return fit_table_plane(xyz, distance_threshold=self.plane_threshold, num_iterations=256,
-                                       seed=self.seed)
+                return self._fitted(fit_table_plane(xyz, distance_threshold=self.plane_threshold, num_iterations=256,
+                                                    seed=self.seed), xyz, None)
             candidates = table_plane_candidates(xyz, distance_threshold=self.plane_threshold, num_iterations=256,
                                                 seed=self.seed, num_candidates=self.num_planes)
         except ValueError:
             return None
+        objects = np.asarray(objects)
+        candidates = [self._fitted(c, xyz, objects > 0) for c in candidates]
         # a table is a large plane: a candidate with a small top (a box's face that one stray mask
         # stands on) cannot replace the rule's
         largest = max(int(c.support.sum()) for c in candidates)
+        large = [k == 0 or c.support.sum() >= self.min_plane_share * largest for k, c in enumerate(candidates)]
+        if self.robust_choice:
+            if not (objects > 0).any():
+                return candidates[0]  # no evidence: the rule's
+            return candidates[choose_table(candidates, xyz, objects, min_height=self.min_height,
+                                           min_support=self.min_support, rest_height=self.rest_height,
+                                           max_height=self.max_object_size, eligible=large,
+                                           use_tolerance=self.adaptive_tolerance)]
         standing = [objects_standing(c, xyz, objects, min_height=self.min_height, min_support=self.min_support,
-                                     rest_height=self.rest_height)
-                    if k == 0 or c.support.sum() >= self.min_plane_share * largest else -1
+                                     rest_height=self.rest_height) if large[k] else -1
                     for k, c in enumerate(candidates)]
         return candidates[int(np.argmax(standing))]  # the first of the most: the rule's order breaks ties
+
+    def _fitted(self, plane: TablePlane, xyz: np.ndarray, exclude: Optional[np.ndarray]) -> TablePlane:
+        """``plane`` with its tolerance refitted to its residuals (``adaptive_tolerance``), else as it is."""
+        if not self.adaptive_tolerance:
+            return plane
+        return refit_tolerance(plane, xyz, min_tolerance=self.min_tolerance, max_tolerance=self.max_tolerance,
+                               exclude=exclude)
+
+    def _support_height(self, plane: TablePlane) -> float:
+        """Metres: a point higher than this above ``plane`` is support (not table)."""
+        if not self.adaptive_tolerance:
+            return self.min_height
+        return max(self.min_height, float(plane.tolerance))
 
     def __call__(self, label_map: np.ndarray, xyz: np.ndarray, scores: Optional[Dict[int, float]] = None, *,
                  plane: Optional[TablePlane] = None, bgr: Optional[np.ndarray] = None
@@ -425,7 +558,8 @@ class TableRefiner:
         if bgr is not None and self.min_colour_similarity is not None:
             lab = cv2.cvtColor(np.ascontiguousarray(bgr, dtype=np.uint8), cv2.COLOR_BGR2LAB)
         smallest = min_pixels(self.min_area, h, w)
-        above = above_table(xyz, plane, min_height=self.min_height)
+        lift = self._support_height(plane)
+        above = above_table(xyz, plane, min_height=lift)
         comps = components_3d(xyz, above, neighbour_gap=self.neighbour_gap, min_size=smallest)
         support = comps > 0  # components under the minimum area are no support either
         label_map = label_map.astype(np.int64)
@@ -448,6 +582,8 @@ class TableRefiner:
         own_support = np.bincount(owner[support], minlength=max(ids, default=0) + 1)
         boxes = ndimage.find_objects(comps)  # per component: its bounding-box slices
         added, taken = [], {i: [] for i in kept}  # taken: instance -> the components it got
+        alone = _Standalone(self, xyz, plane, above, lift) if self.strict_additions else None
+        refused = 0  # uncovered components that are no object standing on the table
         for c, box in enumerate(boxes, start=1):
             comp = comps[box] == c
             size = int(comp.sum())
@@ -457,7 +593,10 @@ class TableRefiner:
                       if counts[i] >= self.min_share * size or counts[i] >= 0.5 * own_support[i]]
             if not takers:
                 if self.add_missed and not self._scored_out(0.0):
-                    added.append(((box, comp), 0.0, None))
+                    if alone is None or alone.is_object(box, comp):
+                        added.append(((box, comp), 0.0, None))
+                    else:
+                        refused += 1
                 continue
             for i in takers:
                 taken[i].append(c)
@@ -509,16 +648,25 @@ class TableRefiner:
         n_kept = int(lookup[kept].astype(bool).sum()) if kept else 0
         untaken = sum(1 for i in kept if not taken[i])
         dropped = len(weighed) - len(kept) + untaken
-        standing = None
+        standing = explained = None
         if drops_most(len(weighed), dropped):  # why: does the plane explain the model's objects?
-            standing = objects_standing(plane, xyz, np.where(np.isin(label_map, weighed), label_map, 0),
-                                        min_height=self.min_height, min_support=self.min_support,
+            mine = np.where(np.isin(label_map, weighed), label_map, 0)
+            standing = objects_standing(plane, xyz, mine, min_height=lift, min_support=self.min_support,
                                         rest_height=self.rest_height)
+            explained = explained_objects(plane, xyz, mine, min_height=lift)
         n_split = sum(1 for _, _, src in added if src is not None)
         report = TableReport(received=len(ids), plane=True, valid_points=int(valid.sum()),
                              scored_out=len(ids) - len(weighed), no_depth=no_depth, too_small=small,
                              min_pixels=smallest, unsupported=len(weighed) - len(kept) - no_depth - small,
                              untaken=untaken,
                              merged=len(kept) - untaken - n_kept, kept=n_kept, split_off=n_split,
-                             added=len(added) - n_split, standing=standing, min_support=self.min_support)
+                             added=len(added) - n_split, standing=standing, min_support=self.min_support,
+                             refused=refused, explained=explained,
+                             kept_learned=bool(self.keep_learned_masks and explained is not None
+                                               and not explained > MOST_DROPPED * len(weighed)))
+        if report.kept_learned:  # the self-check: the depth explains few of the learned objects
+            lookup = np.zeros(max(ids, default=0) + 1, dtype=np.int64)
+            lookup[weighed] = np.arange(1, len(weighed) + 1)
+            return TableResult(label_map=lookup[label_map], plane=plane, report=report,
+                               scores={k: float(scores.get(i, 0.0)) for k, i in enumerate(weighed, start=1)})
         return TableResult(label_map=refined, scores=new_scores, plane=plane, report=report)

@@ -105,7 +105,7 @@ def test_the_objects_the_user_scored_out_are_not_counted_as_dropped():
 @pytest.mark.parametrize("scene, found", [(ramp_table_scene, 4), (face_scene, 1)])
 def test_the_issues_frames_say_why_the_refiner_drops_their_objects(scene, found):
     """Four boxes on a tilted table drawn with numpy (a depth ramp: no plane in 3-D), and a box
-    face filling the frame. Today the refiner drops every object of both; whatever it keeps,
+    face filling the frame. The refiner before dropped every object of both; whatever it keeps,
     a note says so exactly when it drops more than half, and without the refiner (msm-segment
     --no-table-refine) every object stays, without a note."""
     xyz, label = scene()
@@ -125,12 +125,33 @@ def test_the_issues_frames_say_why_the_refiner_drops_their_objects(scene, found)
     assert _objects(off.label_map) == found and off.notes == []
 
 
-def test_todays_refiner_drops_all_four_boxes_of_the_ramp_table():
-    """The issue's case, as it stands (the real-frames issue makes the refiner robust: then this
-    test goes and the one above covers the frame)."""
-    xyz, label = ramp_table_scene()
-    (note,) = _wrapped(label, xyz, table_refiner=TableRefiner())["notes"]
-    assert note["reason"] == "plane_explains_few_objects" and "dropped 4 of the 4 objects" in note["message"]
+def _dark_table():
+    """xyz and a label map: three boxes on a table whose depth is missing but for its 12 rows
+    nearest the camera (a black table top): the plane found lies under none of them."""
+    s = make_scene(camera=RAMP_CAMERA, boxes=((-0.12, 0.0, 0.05, 0.04, 0.08), (0.12, 0.05, 0.04, 0.06, 0.05),
+                                              (0.0, 0.15, 0.04, 0.04, 0.06)))
+    xyz = s.xyz.copy()
+    ys, _ = np.nonzero(s.surface == 1)
+    xyz[(s.surface == 1) & (np.arange(xyz.shape[0])[:, None] < ys.max() - 12)] = 0.0
+    return xyz, s.label
+
+
+def test_a_plane_that_explains_few_objects_keeps_the_learned_masks_and_says_so():
+    """The self-check through the wrapper and the Predictor: the plane of a table seen only near
+    the camera explains none of the three boxes, so the refiner keeps the masks it received
+    (the refined label map is the model's) and its note says so; the rule before dropped all
+    three. Without the self-check they are dropped, with the plane as the reason."""
+    xyz, label = _dark_table()
+    out = _wrapped(label, xyz, table_refiner=TableRefiner())
+    assert np.array_equal(out["refined_label_map"].numpy(), label)
+    (note,) = out["notes"]
+    assert note["stage"] == "table" and note["reason"] == "kept_learned_masks"
+    assert "would have dropped 3 of the 3 objects" in note["message"] and "explains only 0" in note["message"]
+    pred = Predictor.from_model(PaintedLabelModel(), table_refine=True).predict(paint_labels(label), xyz)
+    assert pred.notes == out["notes"] and _objects(pred.label_map) == 3
+    off = _wrapped(label, xyz, table_refiner=TableRefiner(keep_learned_masks=False))
+    assert _objects(off["refined_label_map"].numpy()) == 0
+    assert [n["reason"] for n in off["notes"]] == ["plane_explains_few_objects"]
 
 
 _DRIVER = r"""
@@ -152,7 +173,8 @@ print(json.dumps(codes))
 def test_msm_segment_writes_the_notes_and_prints_one_warning_line_each(tmp_path):
     frames = tmp_path / "frames"
     frames.mkdir()
-    cases = {"000001": ramp_table_scene(), "000002": face_scene(), "000003": _bare_table_masks()}
+    cases = {"000001": ramp_table_scene(), "000002": face_scene(), "000003": _bare_table_masks(),
+             "000004": _dark_table()}
     for stem, (xyz, label) in cases.items():
         cv2.imwrite(str(frames / f"{stem}-color.png"), paint_labels(label))
         cv2.imwrite(str(frames / f"{stem}-depth.png"), np.round(xyz[..., 2] * 1000).astype(np.uint16))
@@ -171,6 +193,9 @@ def test_msm_segment_writes_the_notes_and_prints_one_warning_line_each(tmp_path)
         assert printed == [note["message"] for note in record["notes"]]  # one line per note
         if stem == "000003":  # masks on the bare table: dropped by design, noted for sure
             assert [n["reason"] for n in record["notes"]] == ["plane_explains_few_objects"] and printed
+        if stem == "000004":  # a plane that explains none of them: the learned masks kept, and said
+            assert [n["reason"] for n in record["notes"]] == ["kept_learned_masks"] and printed
+            assert len(record["instances"]) == _objects(label)
         # --no-table-refine: every object the network found, and nothing to say
         kept = json.loads((tmp_path / "out-off" / f"{stem}-instances.json").read_text())
         assert kept["notes"] == [] and len(kept["instances"]) == _objects(label)

@@ -171,6 +171,7 @@ def test_min_support_decides_whether_a_partly_supported_mask_is_kept():
     label = mask.astype(np.int64)
     kept, scores = TableRefiner(min_support=0.25, add_missed=False)(label, s.xyz, {1: 0.9})
     assert _is_box(kept, s, 1) and scores == {1: 0.9}
+    # (the plane explains the mask, standing on it: the self-check lets the drop stand)
     dropped, scores = TableRefiner(min_support=0.75, add_missed=False)(label, s.xyz, {1: 0.9})
     assert dropped.max() == 0 and scores == {}
 
@@ -203,8 +204,10 @@ def test_the_plane_is_the_one_the_models_objects_stand_on_not_a_books_top():
     assert ref.fit_plane(s.xyz, objects=np.zeros_like(s.label)).offset == pytest.approx(rule.offset)  # a tie
     off = TableRefiner(plane_from_objects=False).fit_plane(s.xyz, objects=s.label)
     assert off.offset == pytest.approx(rule.offset)
-    # refined with the book's top, the boxes beside it are dropped; with the chosen plane all three stay
-    out, _ = ref(s.label, s.xyz, {1: 0.9, 2: 0.8, 3: 0.7}, plane=rule)
+    # refined with the book's top, the boxes beside it are dropped (without the self-check: with
+    # it, the learned masks stay, test_a_plane_that_explains_few_objects_keeps_the_learned_masks);
+    # with the chosen plane all three stay
+    out, _ = TableRefiner(keep_learned_masks=False)(s.label, s.xyz, {1: 0.9, 2: 0.8, 3: 0.7}, plane=rule)
     assert out.max() < 3
     out, _ = ref(s.label, s.xyz, {1: 0.9, 2: 0.8, 3: 0.7})
     assert sorted(np.unique(out)) == [0, 1, 2, 3]
@@ -354,3 +357,115 @@ def test_the_books_table_is_found_with_masks_missing_their_bottom_centimetres(tr
     assert all(((trimmed == k) & (s.label == k)).sum() > 0.3 * (s.label == k).sum() for k in (1, 2, 3))
     plane = _refiner().fit_plane(s.xyz, objects=trimmed)
     assert abs(plane.offset - s.offset) < 0.005 and abs(float(plane.normal @ s.normal)) > 0.999
+
+
+# ------------------------------------------------------------------ a refiner that cannot fail outright (issue 30)
+def _heights(s):
+    return s.xyz @ s.normal + s.offset
+
+
+def _quantised(xyz, step):
+    """``xyz`` with its depth kept in steps of ``step`` metres (8-bit depth: 5 mm), along each ray."""
+    z = xyz[..., 2]
+    q = np.where(z > 0, np.round(z / step) * step, 0.0)
+    return (xyz * np.divide(q, z, out=np.zeros_like(z), where=z > 0)[..., None]).astype(np.float32)
+
+
+def _is_table(plane, s):
+    return abs(plane.offset - s.offset) < 0.005 and abs(float(plane.normal @ s.normal)) > 0.999
+
+
+def _best_iou(out, s, k):
+    return max([_iou(out == j, s.label == k) for j in range(1, int(out.max()) + 1)] or [0.0])
+
+
+# close range at 45 degrees: a large box in the middle of the view and four objects round it,
+# most of the view objects (the table is seen round them)
+CLOSE = ((0.0, 0.0, 0.12, 0.08, 0.12), (-0.2, 0.12, 0.035, 0.08, 0.1), (0.2, 0.12, 0.035, 0.08, 0.1),
+         (-0.19, -0.1, 0.03, 0.03, 0.1), (0.19, -0.1, 0.03, 0.03, 0.1))
+
+
+@pytest.mark.parametrize("step", [None, 0.005])
+def test_close_to_a_large_box_its_faces_are_not_taken_for_the_table(step):
+    """The network's masks hold the objects' upper parts (their lowest 6 cm missing, as seen from
+    close above), so no object stands on the table by its masks: the rule before took the box's
+    front face (two objects in front of it "stand" on it) and kept two objects. The table is the
+    surface they lie above and that the box's faces lie on; all five stay, given back their
+    lower parts, with depth as it is and kept in 8 bits (5 mm steps)."""
+    s = make_scene(boxes=CLOSE, distance=0.5, tilt_deg=45)
+    assert (s.label > 0).mean() > 0.4
+    xyz = s.xyz if step is None else _quantised(s.xyz, step)
+    pred = np.where(_heights(s) > 0.06, s.label, 0)
+    ref = _refiner()
+    assert _is_table(ref.fit_plane(xyz, objects=pred), s)
+    result = ref.refine(pred, xyz, {k: 0.9 for k in range(1, 6)})
+    assert _objects(result.label_map) == 5 and result.report.notes() == []
+    assert min(_best_iou(result.label_map, s, k) for k in range(1, 6)) > 0.85
+
+
+def test_a_stacks_tray_top_is_not_taken_for_the_table():
+    """A can on a tray, a tin on the can: the tray stands on the table, the can on the tray, one
+    object each, and the rule before broke the tie with the highest large plane, the tray's top,
+    and dropped the tray. The tray's top lies on the table: all three stay."""
+    s = make_scene(boxes=((0.0, 0.0, 0.18, 0.14, 0.06), (0.0, 0.0, 0.04, 0.04, 0.18), (0.0, 0.0, 0.025, 0.025, 0.23)),
+                   height=160, width=200)
+    ref = _refiner()
+    assert _is_table(ref.fit_plane(s.xyz, objects=s.label), s)
+    out, scores = ref(s.label, s.xyz, {1: 0.9, 2: 0.8, 3: 0.7})
+    assert sorted(np.unique(out)) == [0, 1, 2, 3] and scores == {1: 0.9, 2: 0.8, 3: 0.7}
+    assert min(_best_iou(out, s, k) for k in (1, 2, 3)) > 0.9
+    # the rule before, for the record of what it did
+    old = TableRefiner(robust_choice=False, adaptive_tolerance=False)
+    assert not _is_table(old.fit_plane(s.xyz, objects=s.label), s)
+
+
+def test_a_wall_patch_over_the_table_is_not_added_but_a_missed_box_is():
+    """A wall 60 cm wide and tall standing across the back of the table (the table seen past its
+    ends, so that the table's hull reaches under it), covered by no mask: no object-sized thing
+    standing on the table, so it is not added (the rule before added it); box 2, which the
+    network missed too, is."""
+    s = make_scene(boxes=APART + ((0.0, 0.2, 0.3, 0.015, 0.6),))
+    wall = s.label == 3
+    pred = np.where(s.label == 1, 1, 0)
+    out, scores = _refiner()(pred, s.xyz, {1: 0.9})
+    assert not (out[wall] > 0).any()
+    assert _objects(out) == 2 and _is_box(out, s, 1) and _iou(out == 2, s.label == 2) > 0.9 and scores == {1: 0.9, 2: 0.0}
+    everything = TableRefiner(strict_additions=False)(pred, s.xyz, {1: 0.9})[0]
+    assert (everything[wall] > 0).mean() > 0.9
+    with pytest.raises(ValueError, match="max_object_size"):
+        TableRefiner(max_object_size=0.0)
+
+
+def test_a_plane_that_explains_few_objects_keeps_the_learned_masks():
+    """The self-check: refined with the book's top, the boxes lie beside it, off its hull, and
+    the book's mask lies flat on it: the plane explains one of three and the refiner would drop
+    all three, so it keeps its input's masks and says so (reason kept_learned_masks), where the
+    rule before dropped them. Masks on the bare table top are explained (they lie on it): those
+    are dropped as before."""
+    s = make_scene(boxes=BOOK, height=160, width=200)
+    ref = _refiner()
+    rule = ref.fit_plane(s.xyz)
+    assert abs(rule.offset - s.offset) > 0.015  # the book's top
+    result = ref.refine(s.label, s.xyz, {1: 0.9, 2: 0.8, 3: 0.7}, plane=rule)
+    assert np.array_equal(result.label_map, s.label) and result.scores == {1: 0.9, 2: 0.8, 3: 0.7}
+    assert result.report.kept_learned and result.report.explained == 1 and result.report.dropped == 3
+    (note,) = result.report.notes()
+    assert note["reason"] == "kept_learned_masks" and "would have dropped 3 of the 3" in note["message"]
+    # the instances the user scored out stay out of the kept masks, the rest renumbered in order
+    low = TableRefiner(score_threshold=0.5).refine(s.label, s.xyz, {1: 0.9, 2: 0.8, 3: 0.1}, plane=rule)
+    assert low.report.kept_learned and low.scores == {1: 0.9, 2: 0.8}
+    assert np.array_equal(low.label_map, np.where(s.label == 3, 0, s.label))
+    off = TableRefiner(keep_learned_masks=False).refine(s.label, s.xyz, {1: 0.9, 2: 0.8, 3: 0.7}, plane=rule)
+    assert not off.report.kept_learned and off.report.notes()[0]["reason"] == "plane_explains_few_objects"
+    # masks on the bare table: the plane explains them, the refiner drops them
+    table = (s.surface == 1)
+    ys, xs = np.nonzero(table)
+    bare = np.zeros_like(s.label)
+    for k, x in enumerate((xs.min() + 4, xs.min() + 30, xs.max() - 30), start=1):
+        patch = np.zeros_like(table)
+        patch[ys.max() - 10: ys.max() - 2, x: x + 16] = True
+        bare[patch & table] = k
+    bare[s.label == 2] = 4
+    dropped = TableRefiner(add_missed=False).refine(bare, s.xyz, {k: 0.9 for k in range(1, 5)})
+    assert not dropped.report.kept_learned and dropped.report.explained == 4
+    assert _objects(dropped.label_map) == 1
