@@ -7,6 +7,7 @@ from .table_choice import PlaneEvidence, choose_table, explained_objects, plane_
 from .table_plane import (TablePlane, check_xyz, fit_table_plane, objects_standing, refit_tolerance, residual_scale,
                           table_plane_candidates, valid_points)
 
-__all__ = ["PlaneEvidence", "TablePlane", "above_table", "check_xyz", "choose_table", "components_3d", "explained_objects",
-           "fit_table_plane", "filter_instances_off_table", "filter_label_map_off_table", "min_pixels", "objects_standing", "plane_evidence",
-           "refit_tolerance", "residual_scale", "table_plane_candidates", "valid_points"]
+__all__ = ["PlaneEvidence", "TablePlane", "above_table", "check_xyz", "choose_table", "components_3d",
+           "explained_objects", "fit_table_plane", "filter_instances_off_table", "filter_label_map_off_table",
+           "min_pixels", "objects_standing", "plane_evidence", "refit_tolerance", "residual_scale",
+           "table_plane_candidates", "valid_points"]

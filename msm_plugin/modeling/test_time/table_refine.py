@@ -8,23 +8,29 @@ training data (missing depth at the border, walls, the table's edge). The depth 
 frame, on the other hand, marks an object's extent sharply wherever it stands on the table.
 :class:`TableRefiner` combines the two:
 
-1. fit the table plane (RANSAC, :func:`fit_table_plane`): of a few candidate planes, the one
-   the most of the model's instances stand on (:meth:`TableRefiner.fit_plane`; depth alone
+1. fit the table plane (RANSAC, :func:`fit_table_plane`): of a few candidate planes, each with
+   an inlier tolerance from its own residuals (:func:`msm_plugin.geometry.refit_tolerance`),
+   the one the evidence of the model's instances favours (:meth:`TableRefiner.fit_plane`,
+   :func:`msm_plugin.geometry.choose_table`: not a face of something standing on another
+   candidate, the most instances standing on it and above it, the fewest under it; depth alone
    takes a large book's top, a close-up's box face or a wall for the table, and every object
    then lies beside, under or in front of it); without a plane the label map is returned as
    it is;
-2. the *support* of the frame: valid points higher than ``min_height`` above the plane and
-   over the table, split into 3-D connected components (msm_plugin.geometry, as the classical
-   baseline msm_plugin.baselines.PlaneComponents does: an object's lowest ``min_height``
-   counts as table);
+2. the *support* of the frame: valid points higher than ``min_height`` (or the plane's
+   tolerance, if larger) above the plane and over the table, split into 3-D connected
+   components (msm_plugin.geometry, as the classical baseline
+   msm_plugin.baselines.PlaneComponents does: an object's lowest ``min_height`` counts as
+   table);
 3. a model instance with too little support among its valid pixels (on the table top, the
    floor, a wall, the missing-depth border) is dropped;
 4. every support component goes to the kept instances that cover it: to one instance whole,
    split between several by their masks (touching objects that depth alone merges; a pixel
    no mask covers goes to the nearest covered one), or, covered by none, it becomes an object
-   of its own (one the model missed). A split the model made is kept: objects side by side
-   at one depth meet without a depth step, so its absence is no evidence of one object. Two
-   masks of a component are joined only on positive evidence that a print cut one surface:
+   of its own (one the model missed) when it lies inside the table's hull and is object-sized
+   (``strict_additions``: not a wall patch or a fixture that the hull cuts). A split the model
+   made is kept: objects side by side at one depth meet without a depth step, so its absence
+   is no evidence of one object. Two masks of a component are joined only on positive
+   evidence that a print cut one surface:
    the smaller is largely enclosed by the larger (at least ``min_enclosure`` of its outline's
    pixel pairs lie on their common border) or, given the frame's colours, the two share a
    stretch of border (``min_shared_border`` of the smaller's outline) and the same colours
@@ -43,9 +49,12 @@ frame, on the other hand, marks an object's extent sharply wherever it stands on
    is missing). This comes after step 5: the hull of an instance that merged two objects
    would span the table between them (and give one object the inside of the other).
 
-:meth:`TableRefiner.refine` also returns a :class:`TableReport`: how many instances it kept,
-dropped (and why) or joined, and the notes (msm_plugin.modeling.test_time.notes) that say so when
-it found no plane or dropped most of the instances.
+The self-check (``keep_learned_masks``): when the refiner would drop most of the instances and
+the plane explains at most half of them (most lie beside, beyond or under it: a wrong plane, or
+a table whose visible top does not reach under them), the learned stages' masks come back
+unrefined. :meth:`TableRefiner.refine` also returns a :class:`TableReport`: how many instances
+it kept, dropped (and why) or joined, and the notes (msm_plugin.modeling.test_time.notes) that
+say so when it found no plane, dropped most of the instances or kept the learned masks.
 """
 from __future__ import annotations
 

@@ -429,7 +429,8 @@ def test_a_wall_patch_over_the_table_is_not_added_but_a_missed_box_is():
     pred = np.where(s.label == 1, 1, 0)
     out, scores = _refiner()(pred, s.xyz, {1: 0.9})
     assert not (out[wall] > 0).any()
-    assert _objects(out) == 2 and _is_box(out, s, 1) and _iou(out == 2, s.label == 2) > 0.9 and scores == {1: 0.9, 2: 0.0}
+    assert _objects(out) == 2 and _is_box(out, s, 1) and _iou(out == 2, s.label == 2) > 0.9
+    assert scores == {1: 0.9, 2: 0.0}
     everything = TableRefiner(strict_additions=False)(pred, s.xyz, {1: 0.9})[0]
     assert (everything[wall] > 0).mean() > 0.9
     with pytest.raises(ValueError, match="max_object_size"):
