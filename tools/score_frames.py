@@ -254,8 +254,6 @@ class Scorer:
         self.predictor = self.refiner = self.wrapper = None
         self.zoomed = self.edged = False
         if "model" in self.methods:
-            if args.config_file and not args.weights:
-                raise UserInputError("--config-file needs --weights")
             self.predictor = Predictor(args.config_file, args.weights, device=args.device,
                                        score_threshold=args.score_threshold, input_size=args.input_size,
                                        table_refine=False if args.no_table_refine else None,
@@ -499,7 +497,8 @@ def argument_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", help="camera JSON (default: INPUT_DIR/camera_params.json)")
     g = p.add_argument_group("model")
     g.add_argument("--config-file", help="model config (.py or .yaml); default: the shipped model")
-    g.add_argument("--weights", help="checkpoint (.pth)")
+    g.add_argument("--weights", help="checkpoint (.pth) of --config-file's model; not needed for a config whose "
+                   "networks name their own weights (an exported pipeline YAML)")
     g.add_argument("--input-size", type=int, nargs=2, metavar=("H", "W"),
                    help="resize frames to this size for the model (default: the config's input size)")
     g.add_argument("--score-threshold", type=float, help="keep instances scoring above it (config default)")

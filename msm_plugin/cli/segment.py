@@ -243,7 +243,8 @@ def argument_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="msm-segment", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
     p.add_argument("--config-file", help="model config (.py or .yaml); default: the shipped model for real frames")
-    p.add_argument("--weights", help="checkpoint (.pth)")
+    p.add_argument("--weights", help="checkpoint (.pth) of --config-file's model; not needed for a config whose "
+                   "networks name their own weights (an exported pipeline YAML)")
     src = p.add_argument_group("input (one of)")
     src.add_argument("--color", help="colour PNG (with --depth)")
     src.add_argument("--depth", help="depth image: uint16 millimetres (PNG) or float32 metres (TIFF)")
@@ -341,8 +342,8 @@ def _predictor(args: argparse.Namespace) -> Predictor:
         return _onnx_predictor(args)
     if args.onnx or args.zoom_in_onnx:
         raise UserInputError(f"{'--onnx' if args.onnx else '--zoom-in-onnx'} needs --backend onnxruntime")
-    if args.config_file and not args.weights:
-        raise UserInputError("--config-file needs --weights")
+    # --config-file alone: a config whose networks name their weights (an exported pipeline);
+    # build_model says so when they do not
     if args.weights and not args.config_file:
         raise UserInputError("--weights needs its --config-file")
     if args.refine and not (args.refine_config_file and args.refine_weights):

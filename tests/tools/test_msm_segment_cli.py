@@ -15,6 +15,7 @@ import torch
 
 from helpers.cli_batch import one_line, run_batch
 from helpers.cli_env import cli_env
+from helpers.hard_kill import write_killed_after_renames
 from helpers.tiny_model import save_tiny_model
 
 from msm_plugin.data import write_pcd
@@ -40,6 +41,22 @@ def _frame_folder(folder: Path, stems=("000001",)) -> Path:
         cv2.imwrite(str(folder / f"{stem}-depth.png"), _depth_mm(k))
     (folder / "camera_params.json").write_text(json.dumps(CAM))
     return folder
+
+
+def _own_weights_config(cfg: str, weights: str, work: Path) -> Path:
+    """The tiny config with its MSMFormer wrapped in ``with_weights`` naming a checkpoint of its
+    own (the layout of the shipped pipeline's YAML)."""
+    from msm_plugin.config import LazyConfig
+
+    state = torch.load(weights, weights_only=True)["model"]
+    if all(k.startswith("model.") for k in state):  # the wrapper's names: the network's are below "model."
+        state = {k[len("model."):]: v for k, v in state.items()}
+    torch.save({"model": state}, work / "inner.pth")
+    own = LazyConfig.load(cfg)
+    own.model.model = {"_target_": "msm_plugin.checkpoint.pretrained.with_weights", "model": own.model.model,
+                       "weights": str(work / "inner.pth")}
+    LazyConfig.save(own, str(work / "own.yaml"))
+    return work / "own.yaml"
 
 
 @pytest.fixture(scope="module")
@@ -72,6 +89,7 @@ def results(tmp_path_factory):
     state["model"][key] = torch.full_like(state["model"][key], float("nan"))
     torch.save(state, work / "diverged.pth")
     (work / "a_file").write_text("x")
+    own = _own_weights_config(cfg, weights, work)
 
     out = ["--output", work / "out"]
     pair = ["--color", color, "--depth", depth]
@@ -96,6 +114,11 @@ def results(tmp_path_factory):
                           "--methods", "baseline"],
         "score_output_file": [SCORE, "--input-dir", frames, "--output", work / "a_file", "--methods", "baseline"],
         "score_size": [SCORE, "--input-dir", frames, "--output", work / "scores", "--input-size", "1", "1"],
+        "no_weights": [SEGMENT, "--config-file", cfg, *pair, *out],
+        # a config whose network names its weights (as an exported pipeline does) needs no --weights
+        "own_weights": [SEGMENT, "--config-file", own, *pair, "--output", work / "out_own"],
+        "score_own": [SCORE, "--input-dir", frames, "--output", work / "scores_own", "--config-file", own,
+                      "--methods", "model"],
     }
     found = run_batch([{"argv": a} for a in cases.values()], work)
     return dict(zip(cases, found)), work
@@ -117,6 +140,7 @@ def results(tmp_path_factory):
         ("pcd_and_camera", r"--camera: --pcd .*cloud\.pcd holds its own XYZ; drop the intrinsics"),
         ("camera_and_fx", r"give the intrinsics once: --camera .*cam_broken\.json or --fx/--fy/--cx/--cy, not both"),
         ("collide", r"collide: rgb/scene\.png, rgb/scene_rgb\.png would both be written as scene-\*: rename one"),
+        ("no_weights", r"the config file '.*cfg\.yaml' needs its weights"),
         ("nan_weights", r"diverged\.pth: 1 tensor\(s\) hold NaN or inf \(e\.g\. .*\): the run that wrote it diverged"),
     ],
 )
@@ -128,6 +152,14 @@ def test_msm_segment_refuses_in_one_line(results, case, expected):
 
     assert re.search(expected, line), line
     assert not (work / "out").exists() or not list((work / "out").iterdir())  # nothing written
+
+
+def test_a_config_naming_its_own_weights_runs_without_weights(results):
+    found, work = results
+    for case in ("own_weights", "score_own"):
+        assert found[case]["rc"] == 0, found[case]["stderr"][-2000:]
+    assert (work / "out_own" / "000001-label.png").is_file()
+    assert json.loads((work / "scores_own" / "scores.json").read_text())
 
 
 def test_msm_segment_refuses_a_truncated_jpeg(results):
@@ -274,18 +306,7 @@ def test_a_frame_left_half_renamed_by_a_hard_kill_is_completed_at_the_next_start
                           masks=label[None] == 1, model_label_map=label)
 
     segment_cli.write_outputs(str(tmp_path), frame, prediction(0.2))
-    real_replace, calls = os.replace, []
-
-    def die_after_two(src, dst):
-        if len(calls) == 3:  # the journal and two renames done: the process dies here
-            raise SystemExit("killed")
-        calls.append(dst)
-        real_replace(src, dst)
-
-    monkeypatch.setattr(os, "replace", die_after_two)
-    with pytest.raises(SystemExit):
-        segment_cli.write_outputs(str(tmp_path), frame, prediction(0.9))
-    monkeypatch.undo()
+    write_killed_after_renames(monkeypatch, lambda: segment_cli.write_outputs(str(tmp_path), frame, prediction(0.9)))
     (tmp_path / ".000002-overlay.png.abcd1234.tmp").write_bytes(b"cut short")  # a kill while staging
     with caplog.at_level("WARNING", logger="msm_plugin.segment"):
         assert segment_cli.finish_interrupted_writes(str(tmp_path)) == ["000001"]

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+from helpers.hard_kill import write_killed_after_renames
+
 from msm_plugin.utils.file_io import OutputWriteError, atomic_write_group, finish_group_write
 
 NAMES = ("a-label.png", "a-overlay.png", "a-confidence.png", "a-instances.json")
@@ -141,18 +143,7 @@ def test_a_hard_kill_between_renames_is_repaired_whatever_the_frame_is_called(tm
     from msm_plugin.cli import segment
 
     segment.write_outputs(str(tmp_path), *_frame_and_prediction(name, 0.2))
-    real_replace, calls = os.replace, []
-
-    def die_after_two(src, dst):
-        if len(calls) == 3:  # the journal and two renames done: the process dies here
-            raise SystemExit("killed")
-        calls.append(dst)
-        real_replace(src, dst)
-
-    monkeypatch.setattr(os, "replace", die_after_two)
-    with pytest.raises(SystemExit):
-        segment.write_outputs(str(tmp_path), *_frame_and_prediction(name, 0.9))
-    monkeypatch.undo()
+    write_killed_after_renames(monkeypatch, lambda: segment.write_outputs(str(tmp_path), *_frame_and_prediction(name, 0.9)))
     assert segment.finish_interrupted_writes(str(tmp_path)) == [name]
     outputs = sorted(os.path.basename(p) for p in segment.output_paths(str(tmp_path), name).values())
     assert sorted(os.listdir(tmp_path)) == outputs  # no journal, no temporary left
