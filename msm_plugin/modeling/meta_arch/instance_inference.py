@@ -53,13 +53,21 @@ def instance_inference(
     k = min(topk, probs.numel())
     top_scores, top_idx = probs.flatten().topk(k, sorted=True)
     query_idx = torch.div(top_idx, num_cls, rounding_mode="floor")
-    # resizing is per channel, so the K chosen queries can be resized alone
-    m = mask_logits[query_idx][None].float()
-    m = F.interpolate(m, size=padded, mode="bilinear", align_corners=False)
-    m = m[:, :, : size[0], : size[1]]
-    if tuple(out_size) != tuple(size):
-        m = F.interpolate(m, size=out_size, mode="bilinear", align_corners=False)
-    m = m[0]
+    # a score is the class probability times a mean sigmoid (< 1), so a candidate whose class
+    # probability is not above the threshold cannot be kept: leave it out before its mask is
+    # resized to the output size (most of the time at a large frame's size); the rest keep
+    # their top-K order, so the instances are the same (scores up to float rounding)
+    hopeful = top_scores > score_threshold
+    top_scores, query_idx = top_scores[hopeful], query_idx[hopeful]
+    if query_idx.numel() == 0:
+        m = torch.zeros((0, *out_size), dtype=torch.float32, device=mask_logits.device)
+    else:  # resizing is per channel, so the chosen queries can be resized alone
+        m = mask_logits[query_idx][None].float()
+        m = F.interpolate(m, size=padded, mode="bilinear", align_corners=False)
+        m = m[:, :, : size[0], : size[1]]
+        if tuple(out_size) != tuple(size):
+            m = F.interpolate(m, size=out_size, mode="bilinear", align_corners=False)
+        m = m[0]
     masks = m > 0
     maskf = masks.flatten(1).float()
     mask_scores = (m.sigmoid().flatten(1) * maskf).sum(1) / (maskf.sum(1) + 1e-6)
