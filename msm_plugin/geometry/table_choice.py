@@ -169,3 +169,21 @@ def explained_objects(plane: TablePlane, xyz: np.ndarray, objects: np.ndarray, *
     n = np.bincount(labels, minlength=int(ids.max(initial=0)) + 1)
     hits = np.bincount(labels, weights=good.astype(np.float64), minlength=len(n))
     return int(sum(1 for i in ids.tolist() if n[i] == 0 or hits[i] > 0.5 * n[i]))
+
+
+def beyond_hull_ids(plane: TablePlane, xyz: np.ndarray, objects: np.ndarray, *, min_height: float = 0.01) -> list:
+    """The ids of ``objects`` (an (H, W) int label map of (H, W, 3) ``xyz``) that stand above
+    ``plane`` beyond the table's hull: most of their valid points lie outside the hull and
+    above the plane by more than ``min_height`` (an object on a large box or a shelf whose top
+    hides the table under it; also a patch of a wall)."""
+    xyz = check_xyz(xyz)
+    objects = np.asarray(objects)
+    valid = valid_points(xyz) & (objects > 0)
+    if not valid.any():
+        return []
+    labels = objects[valid].astype(np.int64)
+    points = xyz[valid].astype(np.float64)
+    far = ~plane.over_table(points) & (plane.height(points) > min_height)
+    n = np.bincount(labels)
+    hits = np.bincount(labels, weights=far.astype(np.float64), minlength=len(n))
+    return [int(i) for i in np.flatnonzero((n > 0) & (hits > 0.5 * n)) if i > 0]

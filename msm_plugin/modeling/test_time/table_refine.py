@@ -58,6 +58,7 @@ say so when it found no plane, dropped most of the instances or kept the learned
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Dict, List, Optional, Tuple
 
@@ -68,7 +69,7 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from msm_plugin.geometry import (TablePlane, above_table, choose_table, components_3d, explained_objects,
+from msm_plugin.geometry import (TablePlane, above_table, beyond_hull_ids, choose_table, components_3d, explained_objects,
                                 fit_table_plane, min_pixels, objects_standing, refit_tolerance, table_plane_candidates,
                                 valid_points)
 
@@ -97,6 +98,8 @@ class TableReport:
     (:func:`msm_plugin.geometry.explained_objects`: standing on it, or masks on its bare top),
     counted only when most were dropped (else None). ``refused``: support components no instance
     covers that were not added, being no object on the table (``strict_additions``).
+    ``kept_beyond_hull``: of the unsupported ones, those that kept their learned mask standing
+    above the plane beyond the table's hull (``keep_beyond_hull``; they are not dropped).
     ``kept_learned``: the refiner would have dropped most of the instances it weighed, of which
     the plane explains at most half, and returned its input's masks instead
     (``keep_learned_masks``); the counts say what it would have done.
@@ -119,12 +122,13 @@ class TableReport:
     min_pixels: int = 1
     refused: int = 0
     explained: Optional[int] = None
+    kept_beyond_hull: int = 0
     kept_learned: bool = False
 
     @property
     def dropped(self) -> int:
         """The instances (not scored out) that are no object of the output, nor joined to one."""
-        return self.no_depth + self.too_small + self.unsupported + self.untaken
+        return self.no_depth + self.too_small + self.unsupported + self.untaken - self.kept_beyond_hull
 
     @property
     def considered(self) -> int:
@@ -335,6 +339,13 @@ class TableRefiner:
             ``plane_threshold``; a point is support when it lies higher than ``min_height`` or
             that tolerance, whichever is larger (8-bit depth in 5 mm steps, a far Kinect's
             noise). False: ``plane_threshold`` and ``min_height`` as given.
+        keep_beyond_hull: an instance the refiner would drop that stands above the plane beyond
+            the table's hull (most of its valid points outside the hull and higher than the
+            support height: :func:`msm_plugin.geometry.beyond_hull_ids`) keeps its learned mask
+            where no other object took the pixels: the table's visible top ends before it (an
+            object on a large box or a shelf that hides the table under it), which is no
+            evidence against it. Measured with the shipped network on the validation suite
+            (docs/RESULTS.md, "Stage 2").
         keep_learned_masks: the self-check: when the refiner would drop most of the instances
             it weighed (the report's "plane_explains_few_objects" and "dropped_most_objects"
             cases) and the plane explains at most half of them
@@ -365,7 +376,8 @@ class TableRefiner:
                  rest_height: float = 0.05, min_colour_similarity: Optional[float] = 0.8,
                  min_shared_border: float = 0.1, robust_choice: bool = True,
                  adaptive_tolerance: bool = True, min_tolerance: float = 0.01, max_tolerance: float = 0.03,
-                 keep_learned_masks: bool = True, strict_additions: bool = True, max_object_size: float = 0.5,
+                 keep_learned_masks: bool = True, keep_beyond_hull: bool = True, strict_additions: bool = True,
+                 max_object_size: float = 0.5,
                  added_rest_height: Optional[float] = None):
         if not 0.0 <= min_support <= 1.0 or not 0.0 < min_share <= 1.0:
             raise ValueError(f"TableRefiner: need 0 <= min_support <= 1 and 0 < min_share <= 1, got "
@@ -418,6 +430,7 @@ class TableRefiner:
         self.min_tolerance = float(min_tolerance)
         self.max_tolerance = float(max_tolerance)
         self.keep_learned_masks = bool(keep_learned_masks)
+        self.keep_beyond_hull = bool(keep_beyond_hull)
         self.strict_additions = bool(strict_additions)
         self.max_object_size = float(max_object_size)
         if added_rest_height is not None and not added_rest_height >= 0:
@@ -673,6 +686,21 @@ class TableRefiner:
                              refused=refused, explained=explained,
                              kept_learned=bool(self.keep_learned_masks and explained is not None
                                                and not explained > MOST_DROPPED * len(weighed)))
+        if self.keep_beyond_hull and not report.kept_learned:
+            # an instance it drops that stands above the plane beyond the table's hull keeps its
+            # learned mask where nothing else took the pixels: the table's visible top ends
+            # before it (an object on a large box or a shelf), which is no evidence against it
+            dropped_ids = [i for i in weighed if i not in kept]
+            back = 0
+            if dropped_ids:
+                mine = np.where(np.isin(label_map, dropped_ids), label_map, 0)
+                for i in beyond_hull_ids(plane, xyz, mine, min_height=lift):
+                    free = (label_map == i) & (refined == 0)
+                    if free.any():
+                        new_scores[len(new_scores) + 1] = float(scores.get(i, 0.0))
+                        refined[free] = len(new_scores)
+                        back += 1
+            report = dataclasses.replace(report, kept_beyond_hull=back)
         if report.kept_learned:  # the self-check: the depth explains few of the learned objects
             lookup = np.zeros(max(ids, default=0) + 1, dtype=np.int64)
             lookup[weighed] = np.arange(1, len(weighed) + 1)

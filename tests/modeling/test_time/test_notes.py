@@ -140,7 +140,8 @@ def test_a_plane_that_explains_few_objects_keeps_the_learned_masks_and_says_so()
     """The self-check through the wrapper and the Predictor: the plane of a table seen only near
     the camera explains none of the three boxes, so the refiner keeps the masks it received
     (the refined label map is the model's) and its note says so; the rule before dropped all
-    three. Without the self-check they are dropped, with the plane as the reason."""
+    three. Without the self-check (nor keep_beyond_hull) they are dropped, with the plane as the
+    reason."""
     xyz, label = _dark_table()
     out = _wrapped(label, xyz, table_refiner=TableRefiner())
     assert np.array_equal(out["refined_label_map"].numpy(), label)
@@ -149,7 +150,7 @@ def test_a_plane_that_explains_few_objects_keeps_the_learned_masks_and_says_so()
     assert "would have dropped 3 of the 3 objects" in note["message"] and "explains only 0" in note["message"]
     pred = Predictor.from_model(PaintedLabelModel(), table_refine=True).predict(paint_labels(label), xyz)
     assert pred.notes == out["notes"] and _objects(pred.label_map) == 3
-    off = _wrapped(label, xyz, table_refiner=TableRefiner(keep_learned_masks=False))
+    off = _wrapped(label, xyz, table_refiner=TableRefiner(keep_learned_masks=False, keep_beyond_hull=False))
     assert _objects(off["refined_label_map"].numpy()) == 0
     assert [n["reason"] for n in off["notes"]] == ["plane_explains_few_objects"]
 

@@ -456,7 +456,8 @@ def test_a_plane_that_explains_few_objects_keeps_the_learned_masks():
     low = TableRefiner(score_threshold=0.5).refine(s.label, s.xyz, {1: 0.9, 2: 0.8, 3: 0.1}, plane=rule)
     assert low.report.kept_learned and low.scores == {1: 0.9, 2: 0.8}
     assert np.array_equal(low.label_map, np.where(s.label == 3, 0, s.label))
-    off = TableRefiner(keep_learned_masks=False).refine(s.label, s.xyz, {1: 0.9, 2: 0.8, 3: 0.7}, plane=rule)
+    off = TableRefiner(keep_learned_masks=False, keep_beyond_hull=False).refine(s.label, s.xyz, {1: 0.9, 2: 0.8, 3: 0.7},
+                                                                            plane=rule)
     assert not off.report.kept_learned and off.report.notes()[0]["reason"] == "plane_explains_few_objects"
     # masks on the bare table: the plane explains them, the refiner drops them
     table = (s.surface == 1)
@@ -470,3 +471,36 @@ def test_a_plane_that_explains_few_objects_keeps_the_learned_masks():
     dropped = TableRefiner(add_missed=False).refine(bare, s.xyz, {k: 0.9 for k in range(1, 5)})
     assert not dropped.report.kept_learned and dropped.report.explained == 4
     assert _objects(dropped.label_map) == 1
+
+
+def test_a_mask_above_the_plane_beyond_the_tables_hull_keeps_its_learned_mask():
+    """keep_beyond_hull: the table's visible top ends before box 2 (it stands on the plane past
+    the table's edge, as an object on a large box stands where the box hides the table), so the
+    refiner drops its mask: no support over the table. With keep_beyond_hull it keeps the
+    learned mask (the default), counted in the report; a mask on the bare table is still dropped."""
+    s = make_scene(boxes=((0.0, 0.0, 0.05, 0.04, 0.08), (0.22, 0.0, 0.04, 0.04, 0.06)), table_half=(0.14, 0.12),
+                   height=160, width=200)
+    assert (s.label == 2).sum() > 100
+    pred = s.label.copy()
+    table = s.surface == 1
+    ys, xs = np.nonzero(table)
+    pred[ys.max() - 8: ys.max() - 2, xs.min() + 4: xs.min() + 20] = 3  # a mask on the bare table
+    pred[~table & (pred == 3)] = 0
+    scores = {1: 0.9, 2: 0.8, 3: 0.7}
+    plain = TableRefiner(add_missed=False, keep_beyond_hull=False).refine(pred, s.xyz, scores)
+    assert _objects(plain.label_map) == 1 and plain.report.kept_beyond_hull == 0
+    kept = TableRefiner(add_missed=False).refine(pred, s.xyz, scores)  # the default
+    assert _objects(kept.label_map) == 2 and kept.report.kept_beyond_hull == 1
+    assert _is_box(kept.label_map, s, 1) and np.array_equal(kept.label_map == 2, s.label == 2)
+    assert kept.scores == {1: 0.9, 2: 0.8}
+    assert not (kept.label_map[pred == 3] > 0).any()
+
+
+def test_beyond_hull_ids_are_the_objects_above_the_plane_past_the_tables_edge():
+    from msm_plugin.geometry import beyond_hull_ids
+
+    s = make_scene(boxes=((0.0, 0.0, 0.05, 0.04, 0.08), (0.22, 0.0, 0.04, 0.04, 0.06)), table_half=(0.14, 0.12),
+                   height=160, width=200)
+    plane = TableRefiner().fit_plane(s.xyz, objects=s.label)
+    assert beyond_hull_ids(plane, s.xyz, s.label) == [2]
+    assert beyond_hull_ids(plane, s.xyz, np.zeros_like(s.label)) == []
