@@ -17,7 +17,7 @@ object, the depth decides where an object ends. msm-segment writes the refined m
 `--eval-only` scores them as "uois+" (the MSMFormer's own as "uois"):
 
     python tools/train_net.py --config-file configs/synthetic/msmformer_rgbd_real.py --eval-only \
-        --weights msm_plugin/model_zoo/real_msmformer_rgbd.pth
+        --weights msm_plugin/model_zoo/real_msmformer_rgbd_stage1.pth
 
 Training trains the wrapped MSMFormer (its checkpoints have the MSMFormer's tensor names).
 """
@@ -61,7 +61,10 @@ optimizer.lr = 3e-4  # fine-tuning: 1e-3 is the main job's rate from random weig
 model = L(TestTimeWrapper)(
     model=_msmformer,
     input_size=[HEIGHT, WIDTH],
-    table_refiner=L(TableRefiner)(min_support=0.3, min_share=0.2),
+    # keep_beyond_hull: a mask the plane would drop that stands above it beyond the table's
+    # visible hull (on a large box, the table's top hidden under it) keeps its learned mask;
+    # chosen with the stage-2 network on the validation suite (docs/RESULTS.md)
+    table_refiner=L(TableRefiner)(min_support=0.3, min_share=0.2, keep_beyond_hull=True),
     edge_refiner=L(EdgeRefiner)(),
     final_edge_refiner=L(EdgeRefiner)(band=2, radius=9, step=3),
 )

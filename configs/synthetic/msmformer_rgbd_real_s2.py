@@ -7,7 +7,7 @@ docs/DATA.md), with the published depth augmentations, scale jitter and mirrorin
     python tools/train_net.py --config-file configs/synthetic/msmformer_rgbd_real_s2.py   # stage 2
 
 Stage 2 starts from stage 1's model_final.pth (``train.init_checkpoint``; ``--weights FILE``
-starts it from another checkpoint, e.g. the shipped msm_plugin/model_zoo/real_msmformer_rgbd.pth
+starts it from another checkpoint, e.g. the shipped stage-1 weights msm_plugin/model_zoo/real_msmformer_rgbd_stage1.pth
 to continue the shipped model). Same architecture and test-time pipeline as stage 1. Measured
 time and metrics: docs/RESULTS.md.
 """

@@ -26,7 +26,7 @@ runs it by default
 Measured time and metrics: docs/RESULTS.md.
 """
 from msm_plugin.config import LazyCall as L
-from msm_plugin.model_zoo import FIRST_STAGE_WEIGHTS
+from msm_plugin.model_zoo import STAGE1_WEIGHTS
 from msm_plugin.modeling.test_time import TestTimeWrapper
 
 from .msmformer_rgbd_real import dataloader, lr_multiplier, optimizer, train
@@ -49,6 +49,6 @@ for _mapper in (dataloader.train.mapper, dataloader.test.synthetic_test.mapper):
 dataloader.train.mapper.horizontal_flip = True
 
 train.output_dir = "./output/synthetic_msmformer_rgbd_real_zoomin"
-train.init_checkpoint = FIRST_STAGE_WEIGHTS
+train.init_checkpoint = STAGE1_WEIGHTS  # the first stage it was trained from: stage 1
 train.max_iter = ITERS
 optimizer.lr = 3e-4
