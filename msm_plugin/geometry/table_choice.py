@@ -148,6 +148,26 @@ def choose_table(candidates: Sequence[TablePlane], xyz: np.ndarray, objects: np.
     return max(pool, key=lambda k: (evidence[k].key(), -k))
 
 
+def _point_shares(plane: TablePlane, xyz: np.ndarray, objects: np.ndarray, test) -> tuple:
+    """(ids, n, hits) of ``objects`` (an (H, W) int label map of (H, W, 3) ``xyz``): its ids > 0,
+    and per id (indexed by id) its valid points and how many of them pass ``test(plane, points)``
+    ((P, 3) float64 metres -> (P,) bool)."""
+    xyz = check_xyz(xyz)
+    objects = np.asarray(objects)
+    if objects.shape != xyz.shape[:2]:
+        raise ValueError(f"objects: expected a label map of shape {xyz.shape[:2]} (that of xyz), got {objects.shape}")
+    ids = np.unique(objects[objects > 0])
+    n = np.zeros(int(ids.max(initial=0)) + 1)
+    hits = np.zeros(len(n))
+    valid = valid_points(xyz) & (objects > 0)
+    if valid.any():
+        labels = objects[valid].astype(np.int64)
+        passed = test(plane, xyz[valid].astype(np.float64))
+        n = np.bincount(labels, minlength=len(n)).astype(np.float64)
+        hits = np.bincount(labels, weights=passed.astype(np.float64), minlength=len(n))
+    return ids, n, hits
+
+
 def explained_objects(plane: TablePlane, xyz: np.ndarray, objects: np.ndarray, *, min_height: float = 0.01) -> int:
     """The number of instances of ``objects`` (an (H, W) int label map of (H, W, 3) ``xyz``)
     that ``plane`` explains as the table would: more than half of their valid points lie over
@@ -155,19 +175,8 @@ def explained_objects(plane: TablePlane, xyz: np.ndarray, objects: np.ndarray, *
     on it, or masks on its bare top. Instances without valid depth count as explained (the depth
     says nothing against them). A plane that is no table, or a table whose visible top does not
     reach under the objects, leaves most of them beside, beyond or under it: unexplained."""
-    xyz = check_xyz(xyz)
-    objects = np.asarray(objects)
-    if objects.shape != xyz.shape[:2]:
-        raise ValueError(f"objects: expected a label map of shape {xyz.shape[:2]} (that of xyz), got {objects.shape}")
-    ids = np.unique(objects[objects > 0])
-    valid = valid_points(xyz) & (objects > 0)
-    if not valid.any():
-        return int(len(ids))
-    labels = objects[valid].astype(np.int64)
-    points = xyz[valid].astype(np.float64)
-    good = plane.over_table(points) & (plane.height(points) >= -min_height)
-    n = np.bincount(labels, minlength=int(ids.max(initial=0)) + 1)
-    hits = np.bincount(labels, weights=good.astype(np.float64), minlength=len(n))
+    ids, n, hits = _point_shares(plane, xyz, objects,
+                                 lambda p, pts: p.over_table(pts) & (p.height(pts) >= -min_height))
     return int(sum(1 for i in ids.tolist() if n[i] == 0 or hits[i] > 0.5 * n[i]))
 
 
@@ -176,14 +185,6 @@ def beyond_hull_ids(plane: TablePlane, xyz: np.ndarray, objects: np.ndarray, *, 
     ``plane`` beyond the table's hull: most of their valid points lie outside the hull and
     above the plane by more than ``min_height`` (an object on a large box or a shelf whose top
     hides the table under it; also a patch of a wall)."""
-    xyz = check_xyz(xyz)
-    objects = np.asarray(objects)
-    valid = valid_points(xyz) & (objects > 0)
-    if not valid.any():
-        return []
-    labels = objects[valid].astype(np.int64)
-    points = xyz[valid].astype(np.float64)
-    far = ~plane.over_table(points) & (plane.height(points) > min_height)
-    n = np.bincount(labels)
-    hits = np.bincount(labels, weights=far.astype(np.float64), minlength=len(n))
-    return [int(i) for i in np.flatnonzero((n > 0) & (hits > 0.5 * n)) if i > 0]
+    ids, n, hits = _point_shares(plane, xyz, objects,
+                                 lambda p, pts: ~p.over_table(pts) & (p.height(pts) > min_height))
+    return [int(i) for i in ids.tolist() if n[i] > 0 and hits[i] > 0.5 * n[i]]

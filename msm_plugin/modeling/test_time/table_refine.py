@@ -58,8 +58,7 @@ say so when it found no plane, dropped most of the instances or kept the learned
 """
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Dict, List, Optional, Tuple
 
 import cv2
@@ -700,7 +699,7 @@ class TableRefiner:
                         new_scores[len(new_scores) + 1] = float(scores.get(i, 0.0))
                         refined[free] = len(new_scores)
                         back += 1
-            report = dataclasses.replace(report, kept_beyond_hull=back)
+            report = replace(report, kept_beyond_hull=back)
         if report.kept_learned:  # the self-check: the depth explains few of the learned objects
             lookup = np.zeros(max(ids, default=0) + 1, dtype=np.int64)
             lookup[weighed] = np.arange(1, len(weighed) + 1)
