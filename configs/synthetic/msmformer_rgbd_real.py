@@ -63,8 +63,10 @@ model = L(TestTimeWrapper)(
     input_size=[HEIGHT, WIDTH],
     # keep_beyond_hull: a mask the plane would drop that stands above it beyond the table's
     # visible hull (on a large box, the table's top hidden under it) keeps its learned mask;
-    # chosen with the stage-2 network on the validation suite (docs/RESULTS.md)
-    table_refiner=L(TableRefiner)(min_support=0.3, min_share=0.2, keep_beyond_hull=True),
+    # chosen with the stage-2 network on the validation suite (docs/RESULTS.md). depthless_fraction:
+    # a mask with valid depth on under half its pixels (nearer than the sensor's minimum range,
+    # black or glossy) keeps its learned mask, the depth being no evidence against it
+    table_refiner=L(TableRefiner)(min_support=0.3, min_share=0.2, keep_beyond_hull=True, depthless_fraction=0.5),
     edge_refiner=L(EdgeRefiner)(),
     final_edge_refiner=L(EdgeRefiner)(band=2, radius=9, step=3),
 )

@@ -40,6 +40,10 @@ model.model = L(ZoomInRefiner)(
     # a crop instance at least 30 % inside its object's mask and otherwise on uncovered pixels is
     # kept: the rest of an object the first stage joined, in part, to a neighbour's mask
     min_inside=0.3,
+    # an object the depth filter takes out (valid depth on under half its pixels: nearer than the
+    # sensor's minimum range, black or glossy) keeps its first-stage mask, uncropped, where no
+    # refined mask claims it; the table refiner's depthless_fraction then keeps it too
+    keep_without_depth=True,
 )
 train.output_dir = "./output/synthetic_msmformer_rgbd_real_pipeline"
 train.init_checkpoint = ""  # each network names its own weights above

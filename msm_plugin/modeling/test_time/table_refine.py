@@ -22,7 +22,8 @@ frame, on the other hand, marks an object's extent sharply wherever it stands on
    msm_plugin.baselines.PlaneComponents does: an object's lowest ``min_height`` counts as
    table);
 3. a model instance with too little support among its valid pixels (on the table top, the
-   floor, a wall, the missing-depth border) is dropped;
+   floor, a wall, the missing-depth border) is dropped (with ``depthless_fraction``, one with
+   valid depth on too few of its pixels to judge keeps its learned mask);
 4. every support component goes to the kept instances that cover it: to one instance whole,
    split between several by their masks (touching objects that depth alone merges; a pixel
    no mask covers goes to the nearest covered one), or, covered by none, it becomes an object
@@ -99,6 +100,8 @@ class TableReport:
     covers that were not added, being no object on the table (``strict_additions``).
     ``kept_beyond_hull``: of the unsupported ones, those that kept their learned mask standing
     above the plane beyond the table's hull (``keep_beyond_hull``; they are not dropped).
+    ``kept_without_depth``: of the instances it would drop, those with valid depth on under
+    ``depthless_fraction`` of their pixels that kept their learned mask (not dropped).
     ``kept_learned``: the refiner would have dropped most of the instances it weighed, of which
     the plane explains at most half, and returned its input's masks instead
     (``keep_learned_masks``); the counts say what it would have done.
@@ -122,12 +125,14 @@ class TableReport:
     refused: int = 0
     explained: Optional[int] = None
     kept_beyond_hull: int = 0
+    kept_without_depth: int = 0
     kept_learned: bool = False
 
     @property
     def dropped(self) -> int:
         """The instances (not scored out) that are no object of the output, nor joined to one."""
-        return self.no_depth + self.too_small + self.unsupported + self.untaken - self.kept_beyond_hull
+        return (self.no_depth + self.too_small + self.unsupported + self.untaken - self.kept_beyond_hull
+                - self.kept_without_depth)
 
     @property
     def considered(self) -> int:
@@ -360,6 +365,13 @@ class TableRefiner:
             ``max_object_size`` metres along the table's axes and in height (a wall patch or a
             fixture on the wall that the hull cuts runs on beyond it). False: every such
             component is added.
+        depthless_fraction: None, or a fraction: an instance the refiner would drop that has valid
+            depth on under this fraction of its pixels keeps its learned mask where no other
+            object took the pixels (``TableReport.kept_without_depth``): the depth cannot judge
+            it (an object nearer than the sensor's minimum range, black or glossy). None: it is
+            dropped like any other (the rule before; the missing-depth border's false masks go
+            too). 0.5, the zoom-in's depth filter threshold, was measured on the validation suite
+            (docs/RESULTS.md).
         added_rest_height: None, or metres: with ``strict_additions``, such a component must
             also stand on the table, its lowest points within this height of it (not a shelf or
             an arm over the table; but a stacked object whose support has no depth floats too).
@@ -377,7 +389,7 @@ class TableRefiner:
                  adaptive_tolerance: bool = True, min_tolerance: float = 0.01, max_tolerance: float = 0.03,
                  keep_learned_masks: bool = True, keep_beyond_hull: bool = True, strict_additions: bool = True,
                  max_object_size: float = 0.5,
-                 added_rest_height: Optional[float] = None):
+                 added_rest_height: Optional[float] = None, depthless_fraction: Optional[float] = 0.5):
         if not 0.0 <= min_support <= 1.0 or not 0.0 < min_share <= 1.0:
             raise ValueError(f"TableRefiner: need 0 <= min_support <= 1 and 0 < min_share <= 1, got "
                              f"{min_support}, {min_share}")
@@ -435,6 +447,9 @@ class TableRefiner:
         if added_rest_height is not None and not added_rest_height >= 0:
             raise ValueError(f"TableRefiner: need added_rest_height None or >= 0 (metres), got {added_rest_height}")
         self.added_rest_height = None if added_rest_height is None else float(added_rest_height)
+        if depthless_fraction is not None and not 0.0 <= depthless_fraction <= 1.0:
+            raise ValueError(f"TableRefiner: need depthless_fraction None or in [0, 1], got {depthless_fraction}")
+        self.depthless_fraction = None if depthless_fraction is None else float(depthless_fraction)
 
     def _scored_out(self, score: float) -> bool:
         return self.score_threshold is not None and not score > self.score_threshold
@@ -700,6 +715,21 @@ class TableRefiner:
                         refined[free] = len(new_scores)
                         back += 1
             report = replace(report, kept_beyond_hull=back)
+        if self.depthless_fraction is not None and not report.kept_learned:
+            # an instance it drops with valid depth on under depthless_fraction of its pixels keeps
+            # its learned mask where nothing else took the pixels: the depth cannot judge it (an
+            # object nearer than the sensor's minimum range, black or glossy)
+            back = 0
+            for i in weighed:
+                if i in kept:
+                    continue
+                m = label_map == i
+                free = m & (refined == 0)
+                if free.any() and (m & valid).sum() < self.depthless_fraction * m.sum():
+                    new_scores[len(new_scores) + 1] = float(scores.get(i, 0.0))
+                    refined[free] = len(new_scores)
+                    back += 1
+            report = replace(report, kept_without_depth=back)
         if report.kept_learned:  # the self-check: the depth explains few of the learned objects
             lookup = np.zeros(max(ids, default=0) + 1, dtype=np.int64)
             lookup[weighed] = np.arange(1, len(weighed) + 1)

@@ -75,6 +75,12 @@ class ZoomInRefiner(nn.Module):
         min_inside: None (the published rule) or the least fraction inside the crop's mask of
             an instance kept because the rest of it lies on uncovered pixels (msm-segment's
             Predictor: 0.3). ``keep_unrefined`` counts only the instances the published rule keeps.
+        keep_without_depth: an object the depth filter takes out is not cropped but keeps its
+            first-stage pixels that no refined mask claims, when they are at least
+            ``overlap_threshold`` of it (False: dropped, as published; msm-segment's Predictor:
+            True). At close range a RealSense sees no depth on what is nearer than its minimum
+            range, a large box filling the view; black and glossy objects lose depth too: the
+            missing depth is no evidence that the object is absent.
     """
 
     def __init__(
@@ -89,6 +95,7 @@ class ZoomInRefiner(nn.Module):
         max_crops_per_batch: Optional[int] = None,
         keep_unrefined: bool = False,
         min_inside: Optional[float] = None,
+        keep_without_depth: bool = False,
     ):
         super().__init__()
         if crop_size < 1:
@@ -108,6 +115,7 @@ class ZoomInRefiner(nn.Module):
         if min_inside is not None and not 0.0 <= min_inside <= 1.0:
             raise ValueError(f"min_inside must be None or in [0, 1], got {min_inside}")
         self.min_inside = min_inside
+        self.keep_without_depth = keep_without_depth
 
     def forward(self, batched_inputs: List[Dict[str, Any]]) -> List[Dict[str, Any]]:
         if self.training:
@@ -148,8 +156,11 @@ class ZoomInRefiner(nn.Module):
         if out_size != (height, width):
             label_map = resize_nearest(label_map, height=height, width=width)
         received = int(torch.unique(label_map[label_map > 0]).numel())  # the first stage's objects
+        no_depth = torch.zeros_like(label_map)
         if xyz is not None and self.depth_filter_threshold is not None:
-            label_map = filter_labels_by_depth(label_map, xyz, self.depth_filter_threshold)
+            filtered = filter_labels_by_depth(label_map, xyz, self.depth_filter_threshold)
+            no_depth = renumber_labels(torch.where(filtered > 0, torch.zeros_like(label_map), label_map))
+            label_map = filtered
         label_map = renumber_labels(label_map)
         masks = label_map_to_masks(label_map)
         boxes = pad_boxes(tight_boxes(masks), padding=self.padding, height=height, width=width)
@@ -162,6 +173,7 @@ class ZoomInRefiner(nn.Module):
             "free": crop_labels == 0,  # pixels no first-stage object covers
             "boxes": boxes,
             "label_map": label_map,
+            "no_depth": no_depth,  # (H, W) the objects the depth filter took out, ids 1..K
             "image_size": (height, width),
             "out_size": out_size,
             "received": received,
@@ -229,8 +241,16 @@ class ZoomInRefiner(nn.Module):
             back = torch.unique(crop["label_map"][(refined > 0) & ~claimed])  # objects given their own mask back
             back = back[back > 0] - 1
             found[back] = True
+        if self.keep_without_depth and int(crop["no_depth"].max()) > 0:
+            k = int(crop["no_depth"].max())
+            none_kept = torch.zeros((k, 1, 1), dtype=torch.long, device=refined.device)
+            before = int(refined.max())
+            refined = paste_unrefined(refined, crop["no_depth"], none_kept, threshold=self.overlap_threshold)
+            extra_found = int(refined.max()) - before
+        else:
+            extra_found = 0
         if crop["out_size"] != (height, width):
             refined = renumber_labels(
                 resize_nearest(refined, height=crop["out_size"][0], width=crop["out_size"][1])
             )
-        return refined, int(found.sum())
+        return refined, int(found.sum()) + extra_found

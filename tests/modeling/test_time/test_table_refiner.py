@@ -496,6 +496,34 @@ def test_a_mask_above_the_plane_beyond_the_tables_hull_keeps_its_learned_mask():
     assert not (kept.label_map[pred == 3] > 0).any()
 
 
+def test_a_mask_mostly_without_depth_keeps_its_learned_mask_with_depthless_fraction():
+    """depthless_fraction: an instance with valid depth on under that fraction of its pixels (an
+    object nearer than the sensor's range) is not judged by depth: it keeps its learned mask where
+    no other object took the pixels, counted in the report; a mask with depth on the bare table is
+    still dropped."""
+    s = make_scene(boxes=((0.0, 0.0, 0.05, 0.04, 0.08), (0.09, 0.0, 0.04, 0.04, 0.06)), height=160, width=200)
+    xyz = s.xyz.copy()
+    box2 = s.label == 2
+    table = s.surface == 1
+    xyz[box2] = 0.0  # box 2 has no depth but on a tenth of its pixels, which see the table behind it
+    seen = np.flatnonzero(box2)[::10]
+    xyz.reshape(-1, 3)[seen] = xyz[table & (s.label == 0)][: len(seen)]
+    pred = s.label.copy()
+    ty, tx = np.nonzero(table)
+    pred[ty.max() - 8: ty.max() - 2, tx.min() + 4: tx.min() + 20] = 3  # a mask on the bare table
+    pred[~table & (pred == 3)] = 0
+    scores = {1: 0.9, 2: 0.8, 3: 0.7}
+    plain = TableRefiner(add_missed=False, depthless_fraction=None).refine(pred, xyz, scores)
+    assert plain.report.kept_without_depth == 0 and not (plain.label_map[box2] > 0).any()
+    kept = TableRefiner(add_missed=False).refine(pred, xyz, scores)  # the default, 0.5
+    assert kept.report.kept_without_depth == 1 and kept.report.dropped == plain.report.dropped - 1
+    assert np.array_equal(kept.label_map == kept.label_map[box2][0], box2) and kept.label_map[box2][0] > 0
+    assert not (kept.label_map[pred == 3] > 0).any()
+    assert _is_box(kept.label_map, s, 1)
+    with pytest.raises(ValueError, match="depthless_fraction"):
+        TableRefiner(depthless_fraction=1.5)
+
+
 def test_beyond_hull_ids_are_the_objects_above_the_plane_past_the_tables_edge():
     from msm_plugin.geometry import beyond_hull_ids
 

@@ -59,6 +59,29 @@ def test_refiner_depth_filter_drops_object_without_depth():
     assert torch.equal(refined[:20], sample["label"][:20])
 
 
+def test_refiner_keep_without_depth_gives_back_the_filtered_objects_first_stage_mask():
+    """keep_without_depth: an object the depth filter takes out (nearer than the sensor's range,
+    black or glossy) is not cropped but keeps its first-stage pixels that no refined mask claims."""
+    sample = scene()
+    sample["xyz"][2, 22:31, 8:17] = 0.0  # object 3 has no depth
+    sample["xyz"][2, 22:24, 8:17] = 1.0  # but 2 of its 9 rows (22 %)
+    second = GreyLevelStage()
+    model = ZoomInRefiner(
+        first_stage=GroundTruthStage(), second_stage=second, crop_size=13,
+        depth_filter_threshold=0.5, keep_unrefined=True, keep_without_depth=True,
+    ).eval()
+    (out,) = model([sample])
+    assert second.calls == [2]  # objects 1 and 2 cropped, object 3 not
+    refined = out["refined_label_map"]
+    assert torch.equal(refined > 0, sample["label"] > 0)
+    assert torch.unique(refined[22:31, 8:17]).numel() == 1 and int(refined[25, 10]) == 3
+    assert out["notes"] == []  # the object is found, not dropped
+    # without it (the published rule) the object is dropped, and with it a filter of None changes nothing
+    off = ZoomInRefiner(first_stage=GroundTruthStage(), second_stage=GreyLevelStage(), crop_size=13,
+                        depth_filter_threshold=0.5, keep_unrefined=True).eval()
+    assert (off([sample])[0]["refined_label_map"][22:31, 8:17] == 0).all()
+
+
 def test_refiner_rejects_crop_instances_outside_the_mask():
     # The second stage sees the whole scene; a neighbour partly inside a crop must not be
     # pasted from that crop (overlap < 50%), so it is not duplicated or enlarged.
