@@ -65,8 +65,11 @@ model = L(TestTimeWrapper)(
     # visible hull (on a large box, the table's top hidden under it) keeps its learned mask;
     # chosen with the stage-2 network on the validation suite (docs/RESULTS.md). depthless_fraction:
     # a mask with valid depth on under half its pixels (nearer than the sensor's minimum range,
-    # black or glossy) keeps its learned mask, the depth being no evidence against it
-    table_refiner=L(TableRefiner)(min_support=0.3, min_share=0.2, keep_beyond_hull=True, depthless_fraction=0.5),
+    # black or glossy) keeps its learned mask, the depth being no evidence against it. facing_angle:
+    # the table's top leaves out the plane's inliers facing more than 60 degrees away (the band
+    # where a wall crosses the table's height, which stretched the hull over the wall)
+    table_refiner=L(TableRefiner)(min_support=0.3, min_share=0.2, keep_beyond_hull=True, depthless_fraction=0.5,
+                                  facing_angle=60.0),
     edge_refiner=L(EdgeRefiner)(),
     final_edge_refiner=L(EdgeRefiner)(band=2, radius=9, step=3),
 )

@@ -19,7 +19,7 @@ import numpy as np
 from msm_plugin.utils.arrays import as_numpy
 
 __all__ = ["TOLERANCE_SIGMAS", "TablePlane", "check_xyz", "fit_table_plane", "objects_standing", "refit_tolerance",
-           "residual_scale", "table_plane_candidates", "valid_points"]
+           "residual_scale", "table_plane_candidates", "table_top", "valid_points"]
 
 
 def valid_points(xyz: np.ndarray) -> np.ndarray:
@@ -249,6 +249,17 @@ def refit_tolerance(plane: TablePlane, xyz: np.ndarray, *, min_tolerance: float 
         return plane
     return _table(xyz, np.asarray(plane.normal, np.float64), float(plane.offset), inliers, support,
                   tolerance=tolerance)
+
+
+def table_top(plane: TablePlane, xyz: np.ndarray, support: np.ndarray) -> TablePlane:
+    """``plane`` with (H, W) bool ``support`` (a part of its inliers) as its table top, and the
+    origin, hull and rms that follow from it; the plane's own ``inliers`` stay. ``plane`` as it
+    is when ``support`` holds none."""
+    support = np.asarray(support, dtype=bool) & plane.inliers
+    if not support.any():
+        return plane
+    return _table(check_xyz(xyz), np.asarray(plane.normal, np.float64), float(plane.offset), plane.inliers, support,
+                  tolerance=plane.tolerance)
 
 
 def objects_standing(plane: TablePlane, xyz: np.ndarray, objects: np.ndarray, *, min_height: float = 0.01,

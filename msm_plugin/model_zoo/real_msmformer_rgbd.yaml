@@ -74,7 +74,7 @@ model:
     keep_without_depth: true
   input_size: [240, 320]
   table_refiner: {_target_: msm_plugin.modeling.test_time.table_refine.TableRefiner, min_support: 0.3,
-    min_share: 0.2, keep_beyond_hull: true, depthless_fraction: 0.5}
+    min_share: 0.2, keep_beyond_hull: true, depthless_fraction: 0.5, facing_angle: 60.0}
   edge_refiner: {_target_: msm_plugin.modeling.test_time.edge_refine.EdgeRefiner}
   final_edge_refiner: {_target_: msm_plugin.modeling.test_time.edge_refine.EdgeRefiner, band: 2, radius: 9,
     step: 3}

@@ -70,8 +70,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from msm_plugin.geometry import (TablePlane, above_table, beyond_hull_ids, choose_table, components_3d, explained_objects,
-                                fit_table_plane, min_pixels, objects_standing, refit_tolerance, table_plane_candidates,
-                                valid_points)
+                                facing_top, fit_table_plane, min_pixels, objects_standing, refit_tolerance,
+                                surface_normals, table_plane_candidates, valid_points)
 
 from .notes import MOST_DROPPED, drops_most, make_note
 
@@ -203,30 +203,13 @@ def _accumulate(table: Dict[int, Tuple[int, int]], keys: np.ndarray, hits: np.nd
         table[int(kval)] = (n0 + int(nk), e0 + int(ek))
 
 
-def _normals(xyz: np.ndarray, step: int = 2) -> Tuple[np.ndarray, np.ndarray]:
-    """(h, w, 3) unit surface normals of (h, w, 3) points from central differences ``step``
-    pixels wide, and (h, w) bool: where the four points they use and the point itself are valid."""
-    valid = xyz[..., 2] > 0
-    dx, dy = np.zeros_like(xyz), np.zeros_like(xyz)
-    ok = np.zeros(valid.shape, dtype=bool)
-    s = step
-    dx[:, s:-s] = xyz[:, 2 * s:] - xyz[:, :-2 * s]
-    dy[s:-s] = xyz[2 * s:] - xyz[:-2 * s]
-    ok[s:-s, s:-s] = (valid[s:-s, 2 * s:] & valid[s:-s, :-2 * s] & valid[2 * s:, s:-s] & valid[:-2 * s, s:-s]
-                      & valid[s:-s, s:-s])
-    n = np.cross(dx, dy)
-    length = np.linalg.norm(n, axis=-1)
-    ok &= length > 0
-    return n / np.maximum(length, 1e-12)[..., None], ok
-
-
 def _creases(split: np.ndarray, xyz: np.ndarray, base: int, *, offset: int, max_angle: float
              ) -> Dict[int, Tuple[int, int]]:
     """a * base + b -> (border pixel pairs of masks a < b of ``split`` sampled, those whose
     surface normals, ``offset`` pixels into either side, differ by more than ``max_angle``
     degrees: a crease where two objects meet, not one smooth surface). The normals come from
     central differences ``offset // 2`` pixels wide, so that a sample sees one side only."""
-    normals, ok = _normals(xyz, step=max(1, int(offset) // 2))
+    normals, ok = surface_normals(xyz, step=max(1, int(offset) // 2))
     cos_max = np.cos(np.radians(max_angle))
     out: Dict[int, Tuple[int, int]] = {}
     k = int(offset)
@@ -372,6 +355,12 @@ class TableRefiner:
             dropped like any other (the rule before; the missing-depth border's false masks go
             too). 0.5, the zoom-in's depth filter threshold, was measured on the validation suite
             (docs/RESULTS.md).
+        facing_angle: None, or degrees: the chosen plane's table top leaves out its inliers whose
+            surface faces more than this far from its normal, but for those next to the rest
+            (:func:`msm_plugin.geometry.facing_top`): the band where a wall or a fixture crosses
+            the table's height joins the top in the image and stretched its hull over the wall,
+            whose patches then passed for objects on the table. None: the largest image-connected
+            patch of inliers, as the baseline.
         added_rest_height: None, or metres: with ``strict_additions``, such a component must
             also stand on the table, its lowest points within this height of it (not a shelf or
             an arm over the table; but a stacked object whose support has no depth floats too).
@@ -389,7 +378,8 @@ class TableRefiner:
                  adaptive_tolerance: bool = True, min_tolerance: float = 0.01, max_tolerance: float = 0.03,
                  keep_learned_masks: bool = True, keep_beyond_hull: bool = True, strict_additions: bool = True,
                  max_object_size: float = 0.5,
-                 added_rest_height: Optional[float] = None, depthless_fraction: Optional[float] = 0.5):
+                 added_rest_height: Optional[float] = None, depthless_fraction: Optional[float] = 0.5,
+                 facing_angle: Optional[float] = 60.0):
         if not 0.0 <= min_support <= 1.0 or not 0.0 < min_share <= 1.0:
             raise ValueError(f"TableRefiner: need 0 <= min_support <= 1 and 0 < min_share <= 1, got "
                              f"{min_support}, {min_share}")
@@ -450,6 +440,9 @@ class TableRefiner:
         if depthless_fraction is not None and not 0.0 <= depthless_fraction <= 1.0:
             raise ValueError(f"TableRefiner: need depthless_fraction None or in [0, 1], got {depthless_fraction}")
         self.depthless_fraction = None if depthless_fraction is None else float(depthless_fraction)
+        if facing_angle is not None and not 0.0 < facing_angle <= 90.0:
+            raise ValueError(f"TableRefiner: need facing_angle None or in (0, 90] degrees, got {facing_angle}")
+        self.facing_angle = None if facing_angle is None else float(facing_angle)
 
     def _scored_out(self, score: float) -> bool:
         return self.score_threshold is not None and not score > self.score_threshold
@@ -523,8 +516,8 @@ class TableRefiner:
         each plane's tolerance is refitted to its residuals (the masks left out)."""
         try:
             if objects is None or not self.plane_from_objects:
-                return self._fitted(fit_table_plane(xyz, distance_threshold=self.plane_threshold, num_iterations=256,
-                                                    seed=self.seed), xyz, None)
+                return self._facing(self._fitted(fit_table_plane(xyz, distance_threshold=self.plane_threshold,
+                                                                 num_iterations=256, seed=self.seed), xyz, None), xyz)
             candidates = table_plane_candidates(xyz, distance_threshold=self.plane_threshold, num_iterations=256,
                                                 seed=self.seed, num_candidates=self.num_planes)
         except ValueError:
@@ -537,15 +530,15 @@ class TableRefiner:
         large = [k == 0 or c.support.sum() >= self.min_plane_share * largest for k, c in enumerate(candidates)]
         if self.robust_choice:
             if not (objects > 0).any():
-                return candidates[0]  # no evidence: the rule's
-            return candidates[choose_table(candidates, xyz, objects, min_height=self.min_height,
-                                           min_support=self.min_support, rest_height=self.rest_height,
-                                           max_height=self.max_object_size, eligible=large,
-                                           use_tolerance=self.adaptive_tolerance)]
+                return self._facing(candidates[0], xyz)  # no evidence: the rule's
+            return self._facing(candidates[choose_table(candidates, xyz, objects, min_height=self.min_height,
+                                                        min_support=self.min_support, rest_height=self.rest_height,
+                                                        max_height=self.max_object_size, eligible=large,
+                                                        use_tolerance=self.adaptive_tolerance)], xyz)
         standing = [objects_standing(c, xyz, objects, min_height=self.min_height, min_support=self.min_support,
                                      rest_height=self.rest_height) if large[k] else -1
                     for k, c in enumerate(candidates)]
-        return candidates[int(np.argmax(standing))]  # the first of the most: the rule's order breaks ties
+        return self._facing(candidates[int(np.argmax(standing))], xyz)  # the first of the most: the rule's order breaks ties
 
     def _fitted(self, plane: TablePlane, xyz: np.ndarray, exclude: Optional[np.ndarray]) -> TablePlane:
         """``plane`` with its tolerance refitted to its residuals (``adaptive_tolerance``), else as it is."""
@@ -553,6 +546,14 @@ class TableRefiner:
             return plane
         return refit_tolerance(plane, xyz, min_tolerance=self.min_tolerance, max_tolerance=self.max_tolerance,
                                exclude=exclude)
+
+    def _facing(self, plane: TablePlane, xyz: np.ndarray) -> TablePlane:
+        """The chosen ``plane`` with its top from the inliers facing its way (``facing_angle``:
+        :func:`msm_plugin.geometry.facing_top`), else as it is. Only the chosen one: the choice
+        weighs each candidate by its whole patch (a box face's patch reaches onto the table)."""
+        if self.facing_angle is None:
+            return plane
+        return facing_top(plane, xyz, max_angle=self.facing_angle)
 
     def _support_height(self, plane: TablePlane) -> float:
         """Metres: a point higher than this above ``plane`` is support (not table)."""
