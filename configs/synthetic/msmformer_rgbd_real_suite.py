@@ -40,43 +40,49 @@ def _part(seed, camera, size, objects, scene=None, sensor=None, scenes=SCENES):
                                        num_workers=2, **size)
 
 
-dataloader.train.dataset = L(concat_dataset_dicts)(parts=[
-    # stage 1's distribution: RealSense or Kinect v1, the generator's default scenes
-    _part(5000, "mixed", _VGA, DEFAULT_OBJECTS, scenes=2 * SCENES),
-    # close range over large objects, and close to straight down (a wrist camera)
-    _part(5001, "realsense", _VGA, (5, 9), dict(
-        arrangements=("large",), distance_range=(0.35, 0.7), elevation_deg=(35, 60), flat_kinds=_FLAT)),
-    _part(5002, "realsense", _VGA, (4, 10), dict(
-        arrangements=("row", "cluster", "scatter"), distance_range=(0.35, 0.7), elevation_deg=(30, 90),
-        top_down_p=1 / 3, flat_kinds=_FLAT)),
-    # far, every arrangement
-    _part(5003, "realsense", _VGA, (5, 15), dict(
-        distance_range=(0.7, 1.5), elevation_deg=(20, 70), flat_kinds=_FLAT)),
-    # 16:9 RealSense among a keyboard and paper
-    _part(5004, "realsense_hd", _HD, (5, 10), dict(
-        arrangements=("cluster", "row"), distractors=("keyboard", "paper"), distance_range=(0.5, 1.0),
-        elevation_deg=(30, 70), flat_kinds=_FLAT)),
-    # Kinect v1: stacks and towers; a wall with fixtures beside the table
-    _part(5005, "kinect", _VGA, (3, 8), dict(
-        arrangements=("tower", "stack"), distance_range=(0.8, 1.2), elevation_deg=(25, 60), flat_kinds=_FLAT)),
-    _part(5006, "kinect", _VGA, (4, 10), dict(
-        arrangements=("row", "cluster"), distractors=("wall",), distance_range=(0.8, 1.2), elevation_deg=(20, 50),
-        flat_kinds=_FLAT)),
-    # Asus Xtion with boards and paper on the table
-    _part(5007, "xtion", _VGA, (4, 10), dict(
-        arrangements=("row", "cluster"), distractors=("board", "paper"), distance_range=(0.8, 1.3),
-        elevation_deg=(25, 65), flat_kinds=_FLAT)),
-    # Azure Kinect (time of flight, 16:9) with a robot arm, a keyboard, a board and paper
-    _part(5008, "azure_kinect", _HD, (4, 10), dict(
-        arrangements=("cluster", "tower", "scatter"), distractors=("arm", "keyboard", "board", "paper"),
-        distance_range=(0.6, 1.2), elevation_deg=(30, 70), flat_kinds=_FLAT)),
-    # depth artefacts: 8-bit depth; missing bands, large holes and a range cut-off
-    _part(5009, "realsense", _VGA, (4, 12), dict(distance_range=(0.6, 1.1), flat_kinds=_FLAT),
-          dict(**EIGHT_BIT)),
-    _part(5010, "kinect", _VGA, (4, 12), dict(
-        distance_range=(0.8, 1.2), elevation_deg=(25, 65), flat_kinds=_FLAT),
-        dict(missing_bands=(1, 3), holes=(2, 6), max_range=1.4)),
-])
+def training_parts(first_seed=5000):
+    """The eleven parts, seeded first_seed (stage 1's distribution) to first_seed + 10 (one per
+    suite rig; the suite itself is seeded 3001-3010)."""
+    return [
+        # stage 1's distribution: RealSense or Kinect v1, the generator's default scenes
+        _part(first_seed, "mixed", _VGA, DEFAULT_OBJECTS, scenes=2 * SCENES),
+        # close range over large objects, and close to straight down (a wrist camera)
+        _part(first_seed + 1, "realsense", _VGA, (5, 9), dict(
+            arrangements=("large",), distance_range=(0.35, 0.7), elevation_deg=(35, 60), flat_kinds=_FLAT)),
+        _part(first_seed + 2, "realsense", _VGA, (4, 10), dict(
+            arrangements=("row", "cluster", "scatter"), distance_range=(0.35, 0.7), elevation_deg=(30, 90),
+            top_down_p=1 / 3, flat_kinds=_FLAT)),
+        # far, every arrangement
+        _part(first_seed + 3, "realsense", _VGA, (5, 15), dict(
+            distance_range=(0.7, 1.5), elevation_deg=(20, 70), flat_kinds=_FLAT)),
+        # 16:9 RealSense among a keyboard and paper
+        _part(first_seed + 4, "realsense_hd", _HD, (5, 10), dict(
+            arrangements=("cluster", "row"), distractors=("keyboard", "paper"), distance_range=(0.5, 1.0),
+            elevation_deg=(30, 70), flat_kinds=_FLAT)),
+        # Kinect v1: stacks and towers; a wall with fixtures beside the table
+        _part(first_seed + 5, "kinect", _VGA, (3, 8), dict(
+            arrangements=("tower", "stack"), distance_range=(0.8, 1.2), elevation_deg=(25, 60), flat_kinds=_FLAT)),
+        _part(first_seed + 6, "kinect", _VGA, (4, 10), dict(
+            arrangements=("row", "cluster"), distractors=("wall",), distance_range=(0.8, 1.2), elevation_deg=(20, 50),
+            flat_kinds=_FLAT)),
+        # Asus Xtion with boards and paper on the table
+        _part(first_seed + 7, "xtion", _VGA, (4, 10), dict(
+            arrangements=("row", "cluster"), distractors=("board", "paper"), distance_range=(0.8, 1.3),
+            elevation_deg=(25, 65), flat_kinds=_FLAT)),
+        # Azure Kinect (time of flight, 16:9) with a robot arm, a keyboard, a board and paper
+        _part(first_seed + 8, "azure_kinect", _HD, (4, 10), dict(
+            arrangements=("cluster", "tower", "scatter"), distractors=("arm", "keyboard", "board", "paper"),
+            distance_range=(0.6, 1.2), elevation_deg=(30, 70), flat_kinds=_FLAT)),
+        # depth artefacts: 8-bit depth; missing bands, large holes and a range cut-off
+        _part(first_seed + 9, "realsense", _VGA, (4, 12), dict(distance_range=(0.6, 1.1), flat_kinds=_FLAT),
+              dict(**EIGHT_BIT)),
+        _part(first_seed + 10, "kinect", _VGA, (4, 12), dict(
+            distance_range=(0.8, 1.2), elevation_deg=(25, 65), flat_kinds=_FLAT),
+            dict(missing_bands=(1, 3), holes=(2, 6), max_range=1.4)),
+    ]
+
+
+dataloader.train.dataset = L(concat_dataset_dicts)(parts=training_parts())
 
 train.output_dir = "./output/synthetic_msmformer_rgbd_real_suite"
 train.init_checkpoint = "model_zoo://real_msmformer_rgbd_stage1.pth"  # stage 1, as shipped
