@@ -129,10 +129,10 @@ class ZoomInRefiner(nn.Module):
             crop_labels = self._run_second_stage(crops)
             results = []
             for output, crop, labels in zip(outputs, crops, crop_labels):
-                refined, found = self._paste(crop, labels)
+                refined, found, back = self._paste(crop, labels)
                 result = dict(output)
                 result["refined_label_map"] = refined
-                result["notes"] = list(output.get("notes") or []) + self._notes(crop, found)
+                result["notes"] = list(output.get("notes") or []) + self._notes(crop, found, back)
                 masks = label_map_to_masks(refined)
                 result["refined_instances"] = {
                     "masks": masks,
@@ -206,24 +206,25 @@ class ZoomInRefiner(nn.Module):
             start += n
         return per_image
 
-    def _notes(self, crop: Dict[str, Any], found: int) -> List[Dict[str, str]]:
+    def _notes(self, crop: Dict[str, Any], found: int, back: int = 0) -> List[Dict[str, str]]:
         """[a "dropped_most_objects" note] when the zoom-in kept under half of the first
         stage's objects (the depth filter's and the empty crops' together), else []."""
         received, cropped = crop["received"], crop["masks"].shape[0]
         if not drops_most(received, received - found):
             return []
         causes = []
-        if received > cropped:  # only with a depth filter
-            causes.append(f"{received - cropped} with valid depth on under {self.depth_filter_threshold:.0%} of "
-                          "their pixels")
-        if cropped > found:
-            causes.append(f"{cropped - found} whose crops kept no instance")
+        if received - cropped > back:  # only with a depth filter
+            causes.append(f"{received - cropped - back} with valid depth on under {self.depth_filter_threshold:.0%} "
+                          "of their pixels")
+        if cropped + back > found:
+            causes.append(f"{cropped + back - found} whose crops kept no instance")
         return [make_note("zoom_in", "dropped_most_objects", f"the zoom-in dropped {received - found} of the first "
                           f"stage's {received} objects ({', '.join(causes)})")]
 
-    def _paste(self, crop: Dict[str, Any], crop_labels: Tensor) -> Tuple[Tensor, int]:
-        """The refined label map of one image, and how many of its crops' objects it holds (an
-        instance the published rule keeps, or the object's own first-stage mask given back)."""
+    def _paste(self, crop: Dict[str, Any], crop_labels: Tensor) -> Tuple[Tensor, int, int]:
+        """The refined label map of one image, how many of the first stage's objects it holds (an
+        instance the published rule keeps, or the object's own first-stage mask given back), and
+        how many of those are objects without depth given back (``keep_without_depth``)."""
         height, width = crop["image_size"]
         kept = filter_crop_labels(crop_labels, crop["masks"], threshold=self.overlap_threshold)
         pasted = kept
@@ -253,4 +254,4 @@ class ZoomInRefiner(nn.Module):
             refined = renumber_labels(
                 resize_nearest(refined, height=crop["out_size"][0], width=crop["out_size"][1])
             )
-        return refined, int(found.sum()) + extra_found
+        return refined, int(found.sum()) + extra_found, extra_found
