@@ -701,36 +701,33 @@ class TableRefiner:
                              refused=refused, explained=explained,
                              kept_learned=bool(self.keep_learned_masks and explained is not None
                                                and not explained > MOST_DROPPED * len(weighed)))
-        if self.keep_beyond_hull and not report.kept_learned:
-            # an instance it drops that stands above the plane beyond the table's hull keeps its
-            # learned mask where nothing else took the pixels: the table's visible top ends
-            # before it (an object on a large box or a shelf), which is no evidence against it
-            dropped_ids = [i for i in weighed if i not in kept]
-            back = 0
-            if dropped_ids:
-                mine = np.where(np.isin(label_map, dropped_ids), label_map, 0)
-                for i in beyond_hull_ids(plane, xyz, mine, min_height=lift):
-                    free = (label_map == i) & (refined == 0)
-                    if free.any():
-                        new_scores[len(new_scores) + 1] = float(scores.get(i, 0.0))
-                        refined[free] = len(new_scores)
-                        back += 1
-            report = replace(report, kept_beyond_hull=back)
-        if self.depthless_fraction is not None and not report.kept_learned:
-            # an instance it drops with valid depth on under depthless_fraction of its pixels keeps
-            # its learned mask where nothing else took the pixels: the depth cannot judge it (an
-            # object nearer than the sensor's minimum range, black or glossy)
-            back = 0
-            for i in weighed:
-                if i in kept:
-                    continue
-                m = label_map == i
-                free = m & (refined == 0)
-                if free.any() and (m & valid).sum() < self.depthless_fraction * m.sum():
+        kept_ids = set(kept)
+        dropped_ids = [i for i in weighed if i not in kept_ids]
+
+        def give_back(back_ids) -> int:
+            """Each instance of ``back_ids`` keeps its learned mask where nothing else took the
+            pixels, as a new object; returns how many did."""
+            n = 0
+            for i in back_ids:
+                free = (label_map == i) & (refined == 0)
+                if free.any():
                     new_scores[len(new_scores) + 1] = float(scores.get(i, 0.0))
                     refined[free] = len(new_scores)
-                    back += 1
-            report = replace(report, kept_without_depth=back)
+                    n += 1
+            return n
+
+        if self.keep_beyond_hull and not report.kept_learned and dropped_ids:
+            # an instance it drops that stands above the plane beyond the table's hull: the
+            # table's visible top ends before it (an object on a large box or a shelf), which is
+            # no evidence against it
+            mine = np.where(np.isin(label_map, dropped_ids), label_map, 0)
+            report = replace(report, kept_beyond_hull=give_back(beyond_hull_ids(plane, xyz, mine, min_height=lift)))
+        if self.depthless_fraction is not None and not report.kept_learned:
+            # an instance it drops with valid depth on under depthless_fraction of its pixels: the
+            # depth cannot judge it (an object nearer than the sensor's minimum range, black or glossy)
+            depthless = [i for i in dropped_ids
+                         if ((label_map == i) & valid).sum() < self.depthless_fraction * (label_map == i).sum()]
+            report = replace(report, kept_without_depth=give_back(depthless))
         if report.kept_learned:  # the self-check: the depth explains few of the learned objects
             lookup = np.zeros(max(ids, default=0) + 1, dtype=np.int64)
             lookup[weighed] = np.arange(1, len(weighed) + 1)
