@@ -69,7 +69,8 @@ model = L(TestTimeWrapper)(
     # the table's top leaves out the plane's inliers facing more than 60 degrees away (the band
     # where a wall crosses the table's height, which stretched the hull over the wall)
     table_refiner=L(TableRefiner)(min_support=0.3, min_share=0.2, keep_beyond_hull=True, depthless_fraction=0.5,
-                                  facing_angle=60.0),
+                                  facing_angle=60.0, max_added_height=0.3, depthless_support=0.5,
+                                  partial_takes=True, min_enclosure=0.4),
     edge_refiner=L(EdgeRefiner)(),
     final_edge_refiner=L(EdgeRefiner)(band=2, radius=9, step=3),
 )

@@ -74,7 +74,8 @@ model:
     keep_without_depth: true
   input_size: [240, 320]
   table_refiner: {_target_: msm_plugin.modeling.test_time.table_refine.TableRefiner, min_support: 0.3,
-    min_share: 0.2, keep_beyond_hull: true, depthless_fraction: 0.5, facing_angle: 60.0}
+    min_share: 0.2, keep_beyond_hull: true, depthless_fraction: 0.5, facing_angle: 60.0, max_added_height: 0.3,
+    depthless_support: 0.5, partial_takes: true, min_enclosure: 0.4}
   edge_refiner: {_target_: msm_plugin.modeling.test_time.edge_refine.EdgeRefiner}
   final_edge_refiner: {_target_: msm_plugin.modeling.test_time.edge_refine.EdgeRefiner, band: 2, radius: 9,
     step: 3}

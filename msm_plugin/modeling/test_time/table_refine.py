@@ -23,12 +23,18 @@ frame, on the other hand, marks an object's extent sharply wherever it stands on
    table);
 3. a model instance with too little support among its valid pixels (on the table top, the
    floor, a wall, the missing-depth border) is dropped (with ``depthless_fraction``, one with
-   valid depth on too few of its pixels to judge keeps its learned mask);
+   valid depth on too few of its pixels to judge keeps its learned mask; one it keeps whose
+   valid pixels are mostly support keeps its whole learned mask, unsplit: the depth it lacks is
+   more of it, an object nearer than the sensor's minimum range);
 4. every support component goes to the kept instances that cover it: to one instance whole,
    split between several by their masks (touching objects that depth alone merges; a pixel
    no mask covers goes to the nearest covered one), or, covered by none, it becomes an object
    of its own (one the model missed) when it lies inside the table's hull and is object-sized
-   (``strict_additions``: not a wall patch or a fixture that the hull cuts). A split the model
+   (``strict_additions``: not a wall patch or a fixture that the hull cuts; ``max_added_height``:
+   no taller than a tabletop object, not a robot arm reaching into the view). With
+   ``partial_takes``, a component that no mask covers a fair share of (a board that an
+   object's corner touches) or that is taller than ``max_added_height`` (an arm whose base a
+   mask covers) goes to no instance whole: each takes only what its mask covers. A split the model
    made is kept: objects side by side at one depth meet without a depth step, so its absence
    is no evidence of one object. Two masks of a component are joined only on positive
    evidence that a print cut one surface:
@@ -262,6 +268,9 @@ class _Standalone:
         cut = (high == main) & ~self.above  # what the table's hull cut off it
         if cut.sum() > comp.sum():
             return False  # mostly beyond the table: part of a wall, a fixture on it
+        limit = self.refiner.max_added_height
+        if limit is not None and np.percentile(self.plane.height(pts), 98) > limit:
+            return False  # taller than a tabletop object: an arm reaching into the view, a wall's fixture
         if cut.any():
             pts = np.concatenate([pts, self.xyz[cut].astype(np.float64)])
         uv = (pts - self.plane.origin) @ self.plane.axes.T
@@ -361,13 +370,30 @@ class TableRefiner:
             the table's height joins the top in the image and stretched its hull over the wall,
             whose patches then passed for objects on the table. None: the largest image-connected
             patch of inliers, as the baseline.
+        max_added_height: None, or metres: with ``strict_additions``, such a component must also
+            be no taller (98th percentile of its height above the plane) than this: a missed
+            tabletop object is at most about 30 cm tall; a robot arm reaching down into the view,
+            a fixture on a wall above the table are taller. With ``partial_takes``, a component
+            taller than this goes to no instance whole. 0.3 was measured on the validation suite
+            (docs/RESULTS.md). None: no limit.
+        depthless_support: with ``depthless_fraction``, a kept instance with valid depth on under
+            that fraction of its pixels, and at least this fraction of whose valid pixels are
+            support, keeps its whole learned mask where no other object took the pixels, and is
+            not split (step 5): its missing depth is more of the object (a box top nearer than the
+            sensor's minimum range). One whose valid pixels are mostly table (a mask over a glare
+            hole in the table) is refined as any other.
+        partial_takes: a support component that no instance's mask covers ``min_share`` of, or
+            that rises higher than ``max_added_height``, goes to no instance whole: each instance
+            that takes part in it (by the half-its-support rule) takes only the pixels its mask
+            covers. False: the one instance takes the whole component (the rule before: a board
+            that a plate's rim touched, the arm over a mask on its base became that object).
         added_rest_height: None, or metres: with ``strict_additions``, such a component must
             also stand on the table, its lowest points within this height of it (not a shelf or
             an arm over the table; but a stacked object whose support has no depth floats too).
     """
 
     def __init__(self, *, min_support: float = 0.3, min_share: float = 0.2, split_share: float = 0.2,
-                 min_enclosure: float = 0.3, edge_factor: float = 3.0, min_edge_share: float = 0.25,
+                 min_enclosure: float = 0.4, edge_factor: float = 3.0, min_edge_share: float = 0.25,
                  crease_angle: float = 30.0, max_crease_share: float = 0.5, normal_offset: int = 6,
                  add_missed: bool = True,
                  min_height: float = 0.01, neighbour_gap: float = 0.015, min_area: int = 300,
@@ -379,7 +405,8 @@ class TableRefiner:
                  keep_learned_masks: bool = True, keep_beyond_hull: bool = True, strict_additions: bool = True,
                  max_object_size: float = 0.5,
                  added_rest_height: Optional[float] = None, depthless_fraction: Optional[float] = 0.5,
-                 facing_angle: Optional[float] = 60.0):
+                 facing_angle: Optional[float] = 60.0, max_added_height: Optional[float] = 0.3,
+                 depthless_support: float = 0.5, partial_takes: bool = True):
         if not 0.0 <= min_support <= 1.0 or not 0.0 < min_share <= 1.0:
             raise ValueError(f"TableRefiner: need 0 <= min_support <= 1 and 0 < min_share <= 1, got "
                              f"{min_support}, {min_share}")
@@ -440,9 +467,16 @@ class TableRefiner:
         if depthless_fraction is not None and not 0.0 <= depthless_fraction <= 1.0:
             raise ValueError(f"TableRefiner: need depthless_fraction None or in [0, 1], got {depthless_fraction}")
         self.depthless_fraction = None if depthless_fraction is None else float(depthless_fraction)
+        if not 0.0 <= depthless_support <= 1.0:
+            raise ValueError(f"TableRefiner: need 0 <= depthless_support <= 1, got {depthless_support}")
+        self.depthless_support = float(depthless_support)
+        self.partial_takes = bool(partial_takes)
         if facing_angle is not None and not 0.0 < facing_angle <= 90.0:
             raise ValueError(f"TableRefiner: need facing_angle None or in (0, 90] degrees, got {facing_angle}")
         self.facing_angle = None if facing_angle is None else float(facing_angle)
+        if max_added_height is not None and not max_added_height > 0:
+            raise ValueError(f"TableRefiner: need max_added_height None or > 0 (metres), got {max_added_height}")
+        self.max_added_height = None if max_added_height is None else float(max_added_height)
 
     def _scored_out(self, score: float) -> bool:
         return self.score_threshold is not None and not score > self.score_threshold
@@ -555,6 +589,12 @@ class TableRefiner:
             return plane
         return facing_top(plane, xyz, max_angle=self.facing_angle)
 
+    def _too_tall(self, pts: np.ndarray, plane: TablePlane) -> bool:
+        """Whether (n, 3) points rise higher above ``plane`` than any tabletop object (98th
+        percentile above ``max_added_height``; False without a limit)."""
+        return (self.max_added_height is not None
+                and float(np.percentile(plane.height(pts.astype(np.float64)), 98)) > self.max_added_height)
+
     def _support_height(self, plane: TablePlane) -> float:
         """Metres: a point higher than this above ``plane`` is support (not table)."""
         if not self.adaptive_tolerance:
@@ -602,12 +642,20 @@ class TableRefiner:
         label_map = label_map.astype(np.int64)
 
         kept, weighed, no_depth, small = [], [], 0, 0  # weighed: the instances not scored out
+        # instances with valid depth on under depthless_fraction of their pixels: those it keeps
+        # whose valid pixels are mostly support keep their whole learned mask, those it drops are
+        # given it back
+        depthless = set()
         for i in ids:
             if self._scored_out(float(scores.get(i, 0.0))):
                 continue
             weighed.append(i)
             m = label_map == i
             n_valid = int((m & valid).sum())
+            on_support = int((m & support).sum())
+            if (self.depthless_fraction is not None and n_valid < self.depthless_fraction * m.sum()
+                    and (on_support >= self.depthless_support * n_valid or on_support < self.min_support * n_valid)):
+                depthless.add(i)
             no_depth += n_valid == 0
             if n_valid and (m & support).sum() >= self.min_support * n_valid:
                 kept.append(i)
@@ -637,6 +685,15 @@ class TableRefiner:
                 continue
             for i in takers:
                 taken[i].append(c)
+            if self.partial_takes and (not any(counts[i] >= self.min_share * size for i in takers)
+                                       or self._too_tall(xyz[box][comp], plane)):
+                # no mask covers a fair share of it (a board or a wall patch that an object's corner
+                # touches), or it is taller than any tabletop object (a robot arm whose base a mask
+                # covers): it is no one object; each mask takes what it covers of it
+                own_box = owner[box]
+                for i in takers:
+                    out[box][comp & (own_box == i)] = i
+                continue
             if len(takers) == 1:
                 out[box][comp] = takers[0]
                 continue
@@ -647,7 +704,7 @@ class TableRefiner:
             split = np.where(comp, own_box[iy, ix], 0)
             out[box][comp] = self._join_smooth(split, xyz[box], None if lab is None else lab[box])[comp]
         for i in kept:  # one instance over components apart in 3-D: the objects it merged
-            if len(taken[i]) < 2:
+            if len(taken[i]) < 2 or i in depthless:  # a depthless one: its depth cannot tell
                 continue
             parts = [(c, int(((out[boxes[c - 1]] == i) & (comps[boxes[c - 1]] == c)).sum())) for c in taken[i]]
             total = sum(n for _, n in parts)
@@ -682,6 +739,9 @@ class TableRefiner:
             extra = ((label_map[box] == source[k]) & (refined[box] == 0) & ~support[box]
                      & _hull_mask(refined[box] == k))
             refined[box][extra] = k
+        for k, i in source.items():  # a kept depthless one: the missing depth is more of it
+            if i in depthless:
+                refined[(label_map == i) & (refined == 0)] = k
         n_kept = int(lookup[kept].astype(bool).sum()) if kept else 0
         untaken = sum(1 for i in kept if not taken[i])
         dropped = len(weighed) - len(kept) + untaken
@@ -725,9 +785,7 @@ class TableRefiner:
         if self.depthless_fraction is not None and not report.kept_learned:
             # an instance it drops with valid depth on under depthless_fraction of its pixels: the
             # depth cannot judge it (an object nearer than the sensor's minimum range, black or glossy)
-            depthless = [i for i in dropped_ids
-                         if ((label_map == i) & valid).sum() < self.depthless_fraction * (label_map == i).sum()]
-            report = replace(report, kept_without_depth=give_back(depthless))
+            report = replace(report, kept_without_depth=give_back([i for i in dropped_ids if i in depthless]))
         if report.kept_learned:  # the self-check: the depth explains few of the learned objects
             lookup = np.zeros(max(ids, default=0) + 1, dtype=np.int64)
             lookup[weighed] = np.arange(1, len(weighed) + 1)

@@ -532,3 +532,64 @@ def test_beyond_hull_ids_are_the_objects_above_the_plane_past_the_tables_edge():
     plane = TableRefiner().fit_plane(s.xyz, objects=s.label)
     assert beyond_hull_ids(plane, s.xyz, s.label) == [2]
     assert beyond_hull_ids(plane, s.xyz, np.zeros_like(s.label)) == []
+
+
+def test_a_thing_taller_than_a_tabletop_object_is_not_added_from_depth_alone():
+    """max_added_height: a 45 cm post on the table (a robot arm reaching down into the view), which
+    no mask covers, is not added; box 2, which the network missed too, is. Without the limit the
+    post passes for an object (it is narrower than max_object_size)."""
+    s = make_scene(boxes=APART + ((0.0, -0.12, 0.02, 0.02, 0.45),), height=160, width=200)
+    post = s.label == 3
+    assert post.sum() > 50
+    pred = np.where(s.label == 1, 1, 0)
+    out, scores = _refiner()(pred, s.xyz, {1: 0.9})  # the default, 0.3 m
+    assert not (out[post] > 0).any()
+    assert _objects(out) == 2 and _is_box(out, s, 1) and _iou(out == 2, s.label == 2) > 0.9
+    unlimited = TableRefiner(max_added_height=None)(pred, s.xyz, {1: 0.9})[0]
+    assert (unlimited[post] > 0).mean() > 0.9 and _objects(unlimited) == 3
+    with pytest.raises(ValueError, match="max_added_height"):
+        TableRefiner(max_added_height=0.0)
+
+
+def test_a_component_no_mask_covers_a_fair_share_of_goes_to_no_mask_whole():
+    """partial_takes: a mask on a corner of a large flat board (under min_share of it, but all of
+    the mask's support) takes only what it covers, not the board; so does a mask on the foot of a
+    45 cm post (taller than max_added_height: an arm over a mask on its base). The rule before
+    gave each the whole component."""
+    s = make_scene(boxes=((0.0, 0.0, 0.15, 0.1, 0.03), (0.0, -0.2, 0.02, 0.02, 0.45)), height=160, width=200)
+    board, post = s.label == 1, s.label == 2
+    ys, xs = np.nonzero(board)
+    corner = board & (ys.max() - 8 <= np.arange(s.label.shape[0])[:, None]) & (np.arange(s.label.shape[1]) <= xs.min() + 8)
+    assert 0 < corner.sum() < 0.2 * board.sum()
+    height = np.abs(s.xyz @ s.normal + s.offset)
+    foot = post & (height < 0.3)
+    assert 0.25 * post.sum() < foot.sum() < 0.8 * post.sum()  # over min_share of it: the height decides
+    pred = np.zeros_like(s.label)
+    pred[corner], pred[foot] = 1, 2
+    ref = TableRefiner(add_missed=False)
+    out = ref(pred, s.xyz, {1: 0.9, 2: 0.8})[0]
+    assert _objects(out) == 2
+    assert (out[board] > 0).sum() <= corner.sum() and (out[post] > 0).sum() <= foot.sum()
+    whole = TableRefiner(add_missed=False, partial_takes=False)(pred, s.xyz, {1: 0.9, 2: 0.8})[0]
+    assert (whole[board] > 0).sum() > 3 * corner.sum() and (whole[post] > 0).mean() > 0.8
+
+
+def test_a_kept_mask_mostly_without_depth_keeps_its_whole_learned_mask():
+    """depthless_support: box 2 has valid depth only on a corner of its pixels (a box top nearer
+    than the sensor's range), all of it above the table: the refiner keeps its whole mask, not
+    the hull of the corner. With depthless_fraction=None the mask is cut to that hull."""
+    s = make_scene(boxes=((0.0, 0.0, 0.05, 0.04, 0.08), (0.13, 0.0, 0.06, 0.06, 0.06)), height=160, width=200)
+    xyz = s.xyz.copy()
+    box2 = s.label == 2
+    ys, xs = np.nonzero(box2)
+    keep = box2 & (np.arange(xyz.shape[0])[:, None] >= ys.max() - 5) & (np.arange(xyz.shape[1]) <= xs.min() + 8)
+    assert 10 < keep.sum() < 0.3 * box2.sum()
+    xyz[box2 & ~keep] = 0.0
+    scores = {1: 0.9, 2: 0.8}
+    out = TableRefiner(add_missed=False)(s.label, xyz, scores)[0]
+    assert np.array_equal(out == out[keep][0], box2) and out[keep][0] > 0
+    assert _is_box(out, s, 1)
+    cut = TableRefiner(add_missed=False, depthless_fraction=None)(s.label, xyz, scores)[0]
+    assert 0 < (cut == cut[keep][0]).sum() < 0.5 * box2.sum()
+    with pytest.raises(ValueError, match="depthless_support"):
+        TableRefiner(depthless_support=2.0)
