@@ -1,6 +1,8 @@
 """msm-segment's whole pipeline for real camera frames, as one model: the real-frames MSMFormer
-(configs/synthetic/msmformer_rgbd_real.py) on the frame at 240 x 320, its zoom-in network
-(configs/synthetic/msmformer_rgbd_real_zoomin_96.py) on a 96 x 96 crop of each object it
+(configs/synthetic/msmformer_rgbd_real.py, trained in three stages: the last is
+configs/synthetic/msmformer_rgbd_real_suite_s3.py) on the frame at 240 x 320, its zoom-in
+network (configs/synthetic/msmformer_rgbd_real_zoomin_96.py, then
+configs/synthetic/msmformer_rgbd_real_zoomin_suite.py) on a 96 x 96 crop of each object it
 finds, then the edge and table refiners at the frame's own resolution. Inference only: the two
 networks are trained by their own configs.
 
@@ -12,8 +14,8 @@ Each network loads its own weights (``with_weights``): the shipped ones by defau
 and with networks of your own:
 
     python tools/train_net.py --config-file configs/synthetic/msmformer_rgbd_real_pipeline.py --eval-only \\
-        model.model.first_stage.weights=output/synthetic_msmformer_rgbd_real/model_final.pth \\
-        model.model.second_stage.weights=output/synthetic_msmformer_rgbd_real_zoomin_96/model_final.pth
+        model.model.first_stage.weights=output/synthetic_msmformer_rgbd_real_suite_s3/model_final.pth \\
+        model.model.second_stage.weights=output/synthetic_msmformer_rgbd_real_zoomin_suite/model_final.pth
 
 The evaluator scores the first stage's own masks as "uois" and the pipeline's as "uois+".
 msm_plugin/model_zoo/real_msmformer_rgbd.yaml is this config's ``model`` (model_zoo.export_config),

@@ -6,7 +6,7 @@ crop size msm-segment runs it at.
     python tools/train_net.py --config-file configs/synthetic/msmformer_rgbd_real_zoomin_96.py   # stage 2
 
 Stage 2 starts from stage 1's model_final.pth (``train.init_checkpoint``; ``--weights FILE``
-starts it from another checkpoint, e.g. the shipped msm_plugin/model_zoo/real_msmformer_rgbd_zoomin.pth
+starts it from another checkpoint, e.g. the shipped msm_plugin/model_zoo/real_msmformer_rgbd_zoomin_96.pth
 to train the shipped network on). The crops are made as in stage 1 (a square around one random
 object, padded by 0.05-0.5 of its side), resized to 96 x 96 instead of 128 x 128: the network
 then sees at training the object sizes in pixels that it gets at test time, and an iteration
