@@ -268,8 +268,7 @@ class _Standalone:
         cut = (high == main) & ~self.above  # what the table's hull cut off it
         if cut.sum() > comp.sum():
             return False  # mostly beyond the table: part of a wall, a fixture on it
-        limit = self.refiner.max_added_height
-        if limit is not None and np.percentile(self.plane.height(pts), 98) > limit:
+        if self.refiner._too_tall(pts, self.plane):
             return False  # taller than a tabletop object: an arm reaching into the view, a wall's fixture
         if cut.any():
             pts = np.concatenate([pts, self.xyz[cut].astype(np.float64)])
@@ -657,7 +656,7 @@ class TableRefiner:
                     and (on_support >= self.depthless_support * n_valid or on_support < self.min_support * n_valid)):
                 depthless.add(i)
             no_depth += n_valid == 0
-            if n_valid and (m & support).sum() >= self.min_support * n_valid:
+            if n_valid and on_support >= self.min_support * n_valid:
                 kept.append(i)
             elif n_valid and (m & above).sum() >= self.min_support * n_valid:
                 small += 1  # above the table, but on parts under the minimum area
