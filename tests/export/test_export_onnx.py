@@ -28,8 +28,9 @@ from msm_plugin.utils.errors import UserInputError  # noqa: E402
 
 # float32 whole networks (tests/tolerance.py); the kappa = 30 decoder's masks amplify rounding
 RTOL = 1e-4
-# the shipped weights at the size the graph was traced at: onnxruntime's graph (constants folded
-# at 240 x 320) differs from torch by up to 3.4e-4 of the masks' scale (1e-5 at another size)
+# the shipped weights at 240 x 320: onnxruntime differs from torch by up to 3.4e-4 of the masks'
+# scale (1e-5 at 160 x 224, torch's own float32 against float64 3e-6), most likely a pixel of a
+# thresholded cross-attention mask (sigmoid < 0.5) that rounding flips between the two
 SHIPPED_RTOL = 1e-3
 THREADS = 1
 
