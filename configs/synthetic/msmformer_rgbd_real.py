@@ -67,7 +67,11 @@ model = L(TestTimeWrapper)(
     # a mask with valid depth on under half its pixels (nearer than the sensor's minimum range,
     # black or glossy) keeps its learned mask, the depth being no evidence against it. facing_angle:
     # the table's top leaves out the plane's inliers facing more than 60 degrees away (the band
-    # where a wall crosses the table's height, which stretched the hull over the wall)
+    # where a wall crosses the table's height, which stretched the hull over the wall).
+    # max_added_height: nothing taller than 30 cm (a robot arm) is added from depth alone;
+    # depthless_support: a kept mask mostly without depth whose depth is support keeps its whole
+    # mask; partial_takes: a component no mask covers a fair share of, or taller than 30 cm, goes
+    # to no mask whole; min_enclosure 0.4: a bottle against a box is not joined into it
     table_refiner=L(TableRefiner)(min_support=0.3, min_share=0.2, keep_beyond_hull=True, depthless_fraction=0.5,
                                   facing_angle=60.0, max_added_height=0.3, depthless_support=0.5,
                                   partial_takes=True, min_enclosure=0.4),
